@@ -1,0 +1,26 @@
+# The two commands of the README: `make up` (train) and `make test` (lint + tests).
+SHELL := /bin/bash
+VENV ?= .venv
+PY := $(VENV)/bin/python
+PIP := $(VENV)/bin/pip
+export MUJOCO_GL ?= egl
+export PYOPENGL_PLATFORM ?= egl
+
+.PHONY: up test
+
+$(VENV)/bin/activate:
+	python3 -m venv $(VENV)
+	$(PIP) install -q --upgrade pip
+	# torch 2.13.0 first: it is the CPU build on this disk; a plain torch requirement pulls a CUDA build.
+	$(PIP) install -q torch==2.13.0
+
+$(VENV)/.installed-test: $(VENV)/bin/activate pyproject.toml
+	$(PIP) install -q -e '.[test]'
+	touch $@
+
+up: $(VENV)/.installed-test
+	$(VENV)/bin/mac up --actors 4
+
+test: $(VENV)/.installed-test
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/pytest -q
