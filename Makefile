@@ -16,6 +16,7 @@ $(VENV)/bin/activate:
 
 $(VENV)/.installed-test: $(VENV)/bin/activate pyproject.toml
 	$(PIP) install -q -e '.[test]'
+	$(PY) -m common.gym_plugin
 	touch $@
 
 up: $(VENV)/.installed-test

@@ -1,0 +1,31 @@
+"""`mac`: the front door. Subcommands live in their own modules and are registered here."""
+
+from __future__ import annotations
+
+import logging
+
+import typer
+
+import common.sim  # noqa: F401  (selects EGL before anything imports mujoco)
+from mac import bench_env, sim_cmd
+
+app = typer.Typer(
+    help="MAC: morphology-aware control of a squeezable quadrotor, trained by distributed DDPG.",
+    no_args_is_help=True,
+    add_completion=False,
+)
+
+
+@app.callback()
+def main(
+    log_level: str = typer.Option("INFO", "--log-level", help="Logging level: DEBUG, INFO, WARNING, ERROR."),
+) -> None:
+    """Train, watch and evaluate squeezable-drone policies."""
+    logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+
+app.command("sim")(sim_cmd.sim)
+app.command("bench-env")(bench_env.bench_env)
+
+if __name__ == "__main__":
+    app()
