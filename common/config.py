@@ -1,0 +1,209 @@
+"""The one typed configuration of a run: frozen dataclasses, loaded from TOML plus CLI overrides.
+
+Every service receives the whole `RunConfig` file but unpacks only its own section into explicit
+keyword arguments at its edge; core classes never see this object.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field, fields, is_dataclass, replace
+from pathlib import Path
+from typing import Any, get_type_hints
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    morphology: str = "squeezable"  # "squeezable" or "fixed"
+    depth_shape: tuple[int, int] = (64, 112)
+    gap_width: tuple[float, float] = (0.5, 0.5)  # (min, max) metres
+    max_episode_steps: int = 1000
+
+
+@dataclass(frozen=True)
+class ActorConfig:
+    envs_per_actor: int = 1
+    publish_batch: int = 64  # transitions per message
+    publish_interval_s: float = 0.5  # flush a partial batch after this long
+    noise: str = "gaussian"  # "gaussian" or "ou"
+    noise_sigma: float = 0.2  # in action units ([-1, 1])
+    ou_theta: float = 0.15
+    torch_threads: int = 1
+    vae_path: str = ""  # empty: the shipped VAE for env.depth_shape
+
+
+@dataclass(frozen=True)
+class ReplayConfig:
+    capacity: int = 500_000  # Table 1
+    min_size_to_sample: int = 1_000
+    samples_per_insert: float = 32.0  # sampled transitions per inserted one (batch 64 -> 0.5 updates/step)
+    error_buffer: float = 64_000.0  # slack of the ratio, in sampled transitions
+    max_sample_batch: int = 4096
+    snapshot_interval_s: float = 300.0
+
+
+@dataclass(frozen=True)
+class LearnerConfig:
+    actor_lr: float = 2.5e-4  # Table 1
+    critic_lr: float = 2.5e-3
+    tau: float = 0.01
+    gamma: float = 0.95
+    critic_weight_decay: float = 1e-4
+    batch_size: int = 64
+    hidden: tuple[int, int] = (400, 300)
+    device: str = "cpu"
+    prefetch: int = 4  # sample queries in flight
+    publish_every: int = 20  # updates between weight broadcasts
+    checkpoint_interval_s: float = 300.0
+    log_every: int = 100  # updates between TensorBoard points
+    torch_threads: int = 1
+
+
+@dataclass(frozen=True)
+class SupervisorConfig:
+    restart_backoff_s: float = 1.0
+    restart_backoff_max_s: float = 30.0
+    stop_timeout_s: float = 60.0
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    run: str = "default"
+    run_dir: str = "runs"
+    seed: int = 0
+    actors: int = 4
+    max_steps: int = 0  # total env steps; 0 = until stopped
+    listen: str = DEFAULT_ENDPOINT  # where `mac up`'s router listens; services connect here
+    stats_interval_s: float = 1.0
+    env: EnvConfig = field(default_factory=EnvConfig)
+    actor: ActorConfig = field(default_factory=ActorConfig)
+    replay: ReplayConfig = field(default_factory=ReplayConfig)
+    learner: LearnerConfig = field(default_factory=LearnerConfig)
+    supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
+
+    @property
+    def path(self) -> Path:
+        """This run's directory: checkpoints, snapshots, logs, TensorBoard, the saved config."""
+        return Path(self.run_dir) / self.run
+
+
+class ConfigError(ValueError):
+    pass
+
+
+def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> RunConfig:
+    """Defaults <- TOML file <- overrides (dotted keys such as "learner.device"), type-checked."""
+    data: dict[str, Any] = {}
+    if path is not None:
+        try:
+            data = tomllib.loads(Path(path).read_text())
+        except (OSError, tomllib.TOMLDecodeError) as exc:
+            raise ConfigError(f"cannot read config {path}: {exc}") from exc
+    for key, value in (overrides or {}).items():
+        if value is None:
+            continue
+        node = data
+        *parents, leaf = key.split(".")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = value
+    config = _build(RunConfig, data, "")
+    _validate(config)
+    return config
+
+
+def _build(cls, data: dict, prefix: str):
+    if not isinstance(data, dict):
+        raise ConfigError(f"[{prefix.rstrip('.')}] must be a table, got {type(data).__name__}")
+    hints = get_type_hints(cls)
+    known = {f.name for f in fields(cls)}
+    unknown = set(data) - known
+    if unknown:
+        raise ConfigError(f"unknown config keys {sorted(prefix + k for k in unknown)}; known: {sorted(known)}")
+    kwargs = {}
+    for f in fields(cls):
+        if f.name not in data:
+            continue
+        hint, value = hints[f.name], data[f.name]
+        if is_dataclass(hint):
+            kwargs[f.name] = _build(hint, value, f"{prefix}{f.name}.")
+        else:
+            kwargs[f.name] = _coerce(value, hint, prefix + f.name)
+    return cls(**kwargs)
+
+
+def _coerce(value, hint, name: str):
+    origin = getattr(hint, "__origin__", None)
+    if origin is tuple:
+        if isinstance(value, str):
+            value = [v for v in value.replace("x", ",").split(",") if v.strip()]
+        if not isinstance(value, list | tuple) or len(value) != len(hint.__args__):
+            raise ConfigError(f"{name}: expected {len(hint.__args__)} values, got {value!r}")
+        return tuple(_coerce(v, t, name) for v, t in zip(value, hint.__args__, strict=True))
+    try:
+        if hint is bool:
+            if isinstance(value, str):
+                return value.lower() in ("1", "true", "yes", "on")
+            return bool(value)
+        if hint is int:
+            if isinstance(value, float) and not value.is_integer():
+                raise ValueError("not an integer")
+            return int(value)
+        if hint is float:
+            out = float(value)
+            if not math.isfinite(out):
+                raise ValueError("not finite")
+            return out
+        return str(value)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{name}: expected {hint.__name__}, got {value!r}") from exc
+
+
+def _validate(c: RunConfig) -> None:
+    checks = [
+        (c.env.morphology in ("squeezable", "fixed"),
+         f"env.morphology must be squeezable or fixed, got {c.env.morphology!r}"),
+        (c.actors >= 0, f"actors must be >= 0, got {c.actors}"),
+        (c.replay.capacity > 0, f"replay.capacity must be > 0, got {c.replay.capacity}"),
+        (c.learner.device in ("cpu", "cuda") or c.learner.device.startswith("cuda:"),
+         f"learner.device must be cpu or cuda, got {c.learner.device!r}"),
+        (c.actor.noise in ("gaussian", "ou"), f"actor.noise must be gaussian or ou, got {c.actor.noise!r}"),
+        (c.learner.prefetch >= 1, f"learner.prefetch must be >= 1, got {c.learner.prefetch}"),
+        (all(ch.isalnum() or ch in "-_" for ch in c.run) and c.run != "",
+         f"run must be letters, digits, - or _, got {c.run!r}"),
+    ]
+    for ok, message in checks:
+        if not ok:
+            raise ConfigError(message)
+
+
+def to_toml(config: RunConfig) -> str:
+    """TOML text of the config (round-trips through `load_config`)."""
+    top, tables = [], []
+    for f in fields(config):
+        value = getattr(config, f.name)
+        if is_dataclass(value):
+            body = "\n".join(f"{k} = {_toml_value(v)}" for k, v in dataclasses.asdict(value).items())
+            tables.append(f"[{f.name}]\n{body}\n")
+        else:
+            top.append(f"{f.name} = {_toml_value(value)}")
+    return "\n".join(top) + "\n\n" + "\n".join(tables)
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        return repr(v)
+    if isinstance(v, tuple | list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    return '"' + str(v).replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def with_overrides(config: RunConfig, **top_level) -> RunConfig:
+    """A copy with top-level fields replaced (sections stay as they are)."""
+    return replace(config, **top_level)

@@ -1,0 +1,548 @@
+"""The wire contract: key expressions, message types, msgpack codec and validation.
+
+This is the only module that calls msgpack or formats a key string. Every message is a msgpack map
+``{"v": SCHEMA_VERSION, "kind": <kind>, ...}``; arrays travel as
+``{"dtype": "<f4", "shape": [...], "data": <bytes>}``.
+
+Decoders raise :class:`ProtocolError` (and nothing else) on any malformed payload; the caller counts
+the message as rejected and drops it. Decoded arrays are read-only views on the payload unless
+``copy=True`` is asked for (the view keeps the payload's bytes alive, so it never dangles).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, fields
+from typing import Any, NamedTuple
+
+import msgpack
+import numpy as np
+
+SCHEMA_VERSION = 1
+OBS_DIM = 65  # 64-d VAE latent + normalised squeeze angle xi
+ACT_DIM = 5  # vx, vy, vz, yaw rate, squeeze; each in [-1, 1]
+
+MAX_BATCH = 4096
+MAX_NAME_LEN = 64
+MAX_WEIGHT_TENSORS = 64
+MAX_WEIGHT_ELEMENTS = 1 << 24  # total float32 elements in one weights message (64 MiB)
+MAX_STATS_FIELDS = 256
+MAX_STATS_LIST = 64
+MAX_STR_LEN = 1024
+CONTROL_COMMANDS = frozenset({"shutdown"})
+
+_NAME_RE = re.compile(r"[A-Za-z0-9_-]+")
+_INT_MAX = (1 << 63) - 1
+
+
+class ProtocolError(ValueError):
+    """A payload that does not follow the wire contract."""
+
+
+def _short(x: object) -> str:
+    r = repr(x)
+    return r if len(r) <= 80 else r[:77] + "..."
+
+
+# --------------------------------------------------------------------------------------------- keys
+
+
+def _check_name(what: str, value: object) -> str:
+    if not isinstance(value, str) or len(value) > MAX_NAME_LEN or not _NAME_RE.fullmatch(value):
+        raise ValueError(
+            f"{what} must match [A-Za-z0-9_-]+ and be at most {MAX_NAME_LEN} chars, got {value!r}"
+        )
+    return value
+
+
+def _id_or_star(value: object) -> str:
+    return "*" if value == "*" else _check_name("id", value)
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Key expressions of one run, all under ``mac/<run>/``."""
+
+    run: str
+
+    def __post_init__(self) -> None:
+        _check_name("run name", self.run)
+
+    @property
+    def prefix(self) -> str:
+        return f"mac/{self.run}"
+
+    def transitions(self, actor_id: str) -> str:
+        return f"{self.prefix}/transitions/{_check_name('actor id', actor_id)}"
+
+    @property
+    def transitions_all(self) -> str:
+        return f"{self.prefix}/transitions/*"
+
+    @property
+    def weights(self) -> str:
+        return f"{self.prefix}/weights"
+
+    @property
+    def replay_sample(self) -> str:
+        return f"{self.prefix}/replay/sample"
+
+    def stats(self, service: str, id: str) -> str:
+        """``id="*"`` gives the subscription expression for every instance of ``service``."""
+        return f"{self.prefix}/stats/{_check_name('service', service)}/{_id_or_star(id)}"
+
+    @property
+    def stats_all(self) -> str:
+        return f"{self.prefix}/stats/**"
+
+    def alive(self, service: str, id: str) -> str:
+        """``id="*"`` gives the subscription expression for every instance of ``service``."""
+        return f"{self.prefix}/alive/{_check_name('service', service)}/{_id_or_star(id)}"
+
+    @property
+    def alive_all(self) -> str:
+        return f"{self.prefix}/alive/**"
+
+    @property
+    def control(self) -> str:
+        return f"{self.prefix}/control"
+
+    @property
+    def flow(self) -> str:
+        """Replay -> actors back-pressure (``encode_flow``)."""
+        return f"{self.prefix}/replay/flow"
+
+    def service_and_id(self, key: object) -> tuple[str, str]:
+        """``(service, id)`` from a ``stats/<service>/<id>`` or ``alive/<service>/<id>`` key."""
+        parts = str(key).split("/")
+        if (
+            len(parts) != 5
+            or parts[:2] != ["mac", self.run]
+            or parts[2] not in ("stats", "alive")
+            or not all(_NAME_RE.fullmatch(p) for p in parts[3:])
+        ):
+            raise ProtocolError(f"expected {self.prefix}/(stats|alive)/<service>/<id>, got {str(key)!r}")
+        return parts[3], parts[4]
+
+    def actor_of(self, key: object) -> str:
+        """The actor id of a ``transitions/<actor_id>`` key."""
+        parts = str(key).split("/")
+        if len(parts) != 4 or parts[:3] != ["mac", self.run, "transitions"] or not _NAME_RE.fullmatch(
+            parts[3]
+        ):
+            raise ProtocolError(f"expected {self.prefix}/transitions/<actor_id>, got {str(key)!r}")
+        return parts[3]
+
+
+# ------------------------------------------------------------------------------------------ messages
+
+
+@dataclass(frozen=True, eq=False)
+class TransitionBatch:
+    """n transitions, one row each. ``policy_version`` is the weights version that acted."""
+
+    obs: np.ndarray  # (n, obs_dim) float32
+    action: np.ndarray  # (n, act_dim) float32
+    reward: np.ndarray  # (n,) float32
+    next_obs: np.ndarray  # (n, obs_dim) float32
+    terminated: np.ndarray  # (n,) bool
+    truncated: np.ndarray  # (n,) bool
+    policy_version: np.ndarray  # (n,) int64
+    episode_id: np.ndarray  # (n,) int64
+
+    def __len__(self) -> int:
+        return int(self.obs.shape[0])
+
+    @classmethod
+    def zeros(cls, n: int, obs_dim: int = OBS_DIM, act_dim: int = ACT_DIM) -> TransitionBatch:
+        return cls(**{f: np.zeros((n, *field_tail(f, obs_dim, act_dim)), d) for f, d in FIELD_DTYPES.items()})
+
+    @classmethod
+    def concat(cls, batches: Iterable[TransitionBatch]) -> TransitionBatch:
+        batches = list(batches)
+        if not batches:
+            raise ValueError("concat needs at least one batch, got none")
+        return cls(**{f: np.concatenate([getattr(b, f) for b in batches]) for f in FIELD_NAMES})
+
+    def select(self, index: Any) -> TransitionBatch:
+        """Rows picked by a slice, integer array or mask."""
+        return TransitionBatch(**{f: getattr(self, f)[index] for f in FIELD_NAMES})
+
+
+FIELD_NAMES = tuple(f.name for f in fields(TransitionBatch))
+FIELD_DTYPES: dict[str, np.dtype] = {
+    "obs": np.dtype("<f4"),
+    "action": np.dtype("<f4"),
+    "reward": np.dtype("<f4"),
+    "next_obs": np.dtype("<f4"),
+    "terminated": np.dtype("|b1"),
+    "truncated": np.dtype("|b1"),
+    "policy_version": np.dtype("<i8"),
+    "episode_id": np.dtype("<i8"),
+}
+# Whitelist of wire dtypes accepted per field (all map to the field's own dtype today).
+_ALLOWED_DTYPES = {f: {d.str: d} for f, d in FIELD_DTYPES.items()}
+
+
+def field_tail(field: str, obs_dim: int, act_dim: int) -> tuple[int, ...]:
+    """Per-row shape of a TransitionBatch field: ``(obs_dim,)``, ``(act_dim,)`` or ``()``."""
+    if field in ("obs", "next_obs"):
+        return (obs_dim,)
+    if field == "action":
+        return (act_dim,)
+    return ()
+
+
+class SampleRequest(NamedTuple):
+    n: int
+    request_id: int
+
+
+class SampleReply(NamedTuple):
+    request_id: int
+    batch: TransitionBatch | None  # None: not ready, see reason
+    reason: str
+
+
+class Stats(NamedTuple):
+    service: str
+    id: str
+    fields: dict[str, Any]
+
+
+# -------------------------------------------------------------------------------------- primitives
+
+
+def _pack(kind: str, body: dict[str, Any]) -> bytes:
+    body["v"] = SCHEMA_VERSION
+    body["kind"] = kind
+    return msgpack.packb(body, use_bin_type=True)
+
+
+def _unpack(payload: object, kind: str) -> dict[str, Any]:
+    if not isinstance(payload, bytes | bytearray | memoryview):
+        to_bytes = getattr(payload, "to_bytes", None)  # zenoh.ZBytes, without importing zenoh here
+        if not callable(to_bytes):
+            raise ProtocolError(f"expected a bytes payload, got {type(payload).__name__}")
+        payload = to_bytes()
+    try:
+        msg = msgpack.unpackb(payload, raw=False)
+    except Exception as exc:  # msgpack raises many types (ValueError, TypeError, StackError, ...)
+        raise ProtocolError(f"not a valid msgpack message: {exc}") from exc
+    if type(msg) is not dict:
+        raise ProtocolError(f"expected a msgpack map, got {type(msg).__name__}")
+    v = msg.get("v")
+    if type(v) is not int or v != SCHEMA_VERSION:
+        raise ProtocolError(f"schema version: expected {SCHEMA_VERSION}, got {_short(v)}")
+    if msg.get("kind") != kind:
+        raise ProtocolError(f"message kind: expected {kind!r}, got {_short(msg.get('kind'))}")
+    return msg
+
+
+def _get_int(msg: dict, key: str, lo: int, hi: int) -> int:
+    x = msg.get(key)
+    if type(x) is not int or not lo <= x <= hi:
+        raise ProtocolError(f"{key}: expected an int in [{lo}, {hi}], got {_short(x)}")
+    return x
+
+
+def _get_name(msg: dict, key: str) -> str:
+    x = msg.get(key)
+    if type(x) is not str or len(x) > MAX_NAME_LEN or not _NAME_RE.fullmatch(x):
+        raise ProtocolError(f"{key}: expected a name matching [A-Za-z0-9_-]+, got {_short(x)}")
+    return x
+
+
+def _array_to_wire(arr: np.ndarray, dtype: np.dtype, name: str) -> dict[str, Any]:
+    arr = np.ascontiguousarray(arr, dtype=dtype)
+    if dtype.kind == "f" and not np.isfinite(arr).all():
+        raise ValueError(f"{name}: expected finite floats, got NaN or inf")
+    return {"dtype": dtype.str, "shape": list(arr.shape), "data": arr.data if arr.size else b""}
+
+
+def _array_header(obj: object, name: str, allowed: dict[str, np.dtype]) -> tuple[np.dtype, list[int], object]:
+    """``(dtype, shape, data)`` of a wire array; the caller bounds the shape before ``_array_body``."""
+    if type(obj) is not dict:
+        raise ProtocolError(f"{name}: expected an array map, got {type(obj).__name__}")
+    name_ = obj.get("dtype")
+    dtype = allowed.get(name_) if type(name_) is str else None
+    if dtype is None:
+        raise ProtocolError(f"{name}: dtype expected one of {sorted(allowed)}, got {obj.get('dtype')!r:.40}")
+    shape = obj.get("shape")
+    if type(shape) is not list or not all(type(d) is int and d >= 0 for d in shape):
+        raise ProtocolError(f"{name}: shape expected a list of non-negative ints, got {shape!r:.80}")
+    return dtype, shape, obj.get("data")
+
+
+def _array_body(name: str, dtype: np.dtype, shape: list[int], data: object, copy: bool) -> np.ndarray:
+    nbytes = math.prod(shape) * dtype.itemsize
+    if type(data) is not bytes or len(data) != nbytes:
+        got = len(data) if isinstance(data, bytes) else type(data).__name__
+        raise ProtocolError(f"{name}: data expected {nbytes} bytes for shape {shape}, got {got}")
+    arr = np.frombuffer(data, dtype=dtype).reshape(shape)
+    if dtype.kind == "f":
+        if not np.isfinite(arr).all():
+            raise ProtocolError(f"{name}: expected finite floats, got NaN or inf")
+    elif dtype.kind == "b" and arr.size and arr.view(np.uint8).max() > 1:
+        raise ProtocolError(f"{name}: bool bytes must be 0 or 1")
+    return arr.copy() if copy else arr
+
+
+# ------------------------------------------------------------------------------------- transitions
+
+
+def _batch_to_wire(batch: TransitionBatch) -> dict[str, Any]:
+    if not isinstance(batch, TransitionBatch) or not isinstance(batch.obs, np.ndarray) or batch.obs.ndim != 2:
+        got = getattr(getattr(batch, "obs", None), "shape", type(batch).__name__)
+        raise ValueError(f"expected a TransitionBatch with obs of shape (n, obs_dim), got {got}")
+    n = len(batch)
+    for f in FIELD_NAMES:
+        arr = getattr(batch, f)
+        want_ndim = 2 if f in ("obs", "next_obs", "action") else 1
+        if not isinstance(arr, np.ndarray) or arr.ndim != want_ndim or arr.shape[0] != n:
+            got = getattr(arr, "shape", type(arr).__name__)
+            raise ValueError(f"TransitionBatch.{f}: expected {want_ndim}-d with {n} rows, got {got}")
+    if batch.next_obs.shape != batch.obs.shape:
+        raise ValueError(f"TransitionBatch: next_obs shape {batch.next_obs.shape} != obs {batch.obs.shape}")
+    return {f: _array_to_wire(getattr(batch, f), FIELD_DTYPES[f], f) for f in FIELD_NAMES}
+
+
+def _batch_from_wire(obj: object, obs_dim: int, act_dim: int, max_batch: int, copy: bool) -> TransitionBatch:
+    if type(obj) is not dict or len(obj) != len(FIELD_NAMES):
+        got = _short(sorted(map(str, obj))) if isinstance(obj, dict) else type(obj).__name__
+        raise ProtocolError(f"fields: expected {list(FIELD_NAMES)}, got {got}")
+    n = -1
+    arrays = {}
+    for f in FIELD_NAMES:
+        if f not in obj:
+            raise ProtocolError(f"fields: missing {f!r}, got {_short(sorted(map(str, obj)))}")
+        dtype, shape, data = _array_header(obj[f], f, _ALLOWED_DTYPES[f])
+        tail = field_tail(f, obs_dim, act_dim)
+        if len(shape) != 1 + len(tail) or tuple(shape[1:]) != tail or not 1 <= shape[0] <= max_batch:
+            want = ", ".join(["n", *map(str, tail)])
+            raise ProtocolError(
+                f"{f}: shape expected [{want}] with 1 <= n <= {max_batch}, got {_short(shape)}"
+            )
+        if n < 0:
+            n = shape[0]
+        elif shape[0] != n:
+            raise ProtocolError(f"{f}: expected {n} rows like the other fields, got {shape[0]}")
+        arrays[f] = _array_body(f, dtype, shape, data, copy)
+    return TransitionBatch(**arrays)
+
+
+def encode_transitions(actor_id: str, batch: TransitionBatch) -> bytes:
+    """A batch of transitions from one actor (put on ``Keys.transitions(actor_id)``)."""
+    _check_name("actor id", actor_id)
+    return _pack("transitions", {"actor": actor_id, "fields": _batch_to_wire(batch)})
+
+
+def decode_transitions(
+    payload: bytes, obs_dim: int, act_dim: int, max_batch: int = MAX_BATCH, copy: bool = False
+) -> tuple[str, TransitionBatch]:
+    """``(actor_id, batch)``; raises ProtocolError on anything malformed."""
+    msg = _unpack(payload, "transitions")
+    actor = _get_name(msg, "actor")
+    return actor, _batch_from_wire(msg.get("fields"), obs_dim, act_dim, max_batch, copy)
+
+
+# ------------------------------------------------------------------------------------------ sample
+
+
+def encode_sample_request(n: int, request_id: int) -> bytes:
+    """Ask the replay service for ``n`` uniformly sampled transitions."""
+    if type(n) is not int or not 1 <= n <= MAX_BATCH:
+        raise ValueError(f"n: expected an int in [1, {MAX_BATCH}], got {n!r}")
+    if type(request_id) is not int or not 0 <= request_id <= _INT_MAX:
+        raise ValueError(f"request_id: expected an int in [0, 2**63), got {request_id!r}")
+    return _pack("sample_request", {"n": n, "request_id": request_id})
+
+
+def decode_sample_request(payload: bytes, max_n: int = MAX_BATCH) -> SampleRequest:
+    msg = _unpack(payload, "sample_request")
+    return SampleRequest(_get_int(msg, "n", 1, max_n), _get_int(msg, "request_id", 0, _INT_MAX))
+
+
+def encode_sample_reply(request_id: int, batch: TransitionBatch | None, reason: str = "") -> bytes:
+    """A sampled batch, or ``batch=None`` with the reason it is not ready (rate limit, too few stored)."""
+    if type(request_id) is not int or not 0 <= request_id <= _INT_MAX:
+        raise ValueError(f"request_id: expected an int in [0, 2**63), got {request_id!r}")
+    if not isinstance(reason, str) or len(reason) > MAX_STR_LEN:
+        raise ValueError(f"reason: expected a str of at most {MAX_STR_LEN} chars, got {reason!r:.80}")
+    if batch is None and not reason:
+        reason = "not ready"
+    body = {"request_id": request_id, "reason": reason}
+    body["fields"] = None if batch is None else _batch_to_wire(batch)
+    return _pack("sample_reply", body)
+
+
+def decode_sample_reply(
+    payload: bytes, obs_dim: int, act_dim: int, max_batch: int = MAX_BATCH, copy: bool = True
+) -> SampleReply:
+    """Decoded arrays are writable copies by default (the learner hands them to torch)."""
+    msg = _unpack(payload, "sample_reply")
+    request_id = _get_int(msg, "request_id", 0, _INT_MAX)
+    reason = msg.get("reason")
+    if type(reason) is not str or len(reason) > MAX_STR_LEN:
+        raise ProtocolError(f"reason: expected a str of at most {MAX_STR_LEN} chars, got {reason!r:.80}")
+    fields_obj = msg.get("fields", ...)
+    if fields_obj is ...:
+        raise ProtocolError("sample_reply: missing 'fields' (a batch map or nil)")
+    if fields_obj is None:
+        if not reason:
+            raise ProtocolError("sample_reply without a batch must say why (empty reason)")
+        return SampleReply(request_id, None, reason)
+    return SampleReply(request_id, _batch_from_wire(fields_obj, obs_dim, act_dim, max_batch, copy), reason)
+
+
+# ----------------------------------------------------------------------------------------- weights
+
+_F32 = {"<f4": np.dtype("<f4")}
+
+
+def encode_weights(version: int, tensors: Mapping[str, np.ndarray]) -> bytes:
+    """Actor weights (float32) tagged with a monotonically increasing version."""
+    if type(version) is not int or not 0 <= version <= _INT_MAX:
+        raise ValueError(f"version: expected an int in [0, 2**63), got {version!r}")
+    if not 1 <= len(tensors) <= MAX_WEIGHT_TENSORS:
+        raise ValueError(f"tensors: expected 1..{MAX_WEIGHT_TENSORS} arrays, got {len(tensors)}")
+    wire = {}
+    for name, arr in tensors.items():
+        if not isinstance(name, str) or not 0 < len(name) <= MAX_STR_LEN:
+            raise ValueError(f"tensor name: expected a non-empty str, got {name!r:.80}")
+        wire[name] = _array_to_wire(arr, _F32["<f4"], name)
+    return _pack("weights", {"version": version, "tensors": wire})
+
+
+def decode_weights(
+    payload: bytes, expected: Mapping[str, tuple[int, ...]] | None = None
+) -> tuple[int, dict[str, np.ndarray]]:
+    """``(version, {name: float32 array})``, checked against ``expected`` names/shapes when given."""
+    msg = _unpack(payload, "weights")
+    version = _get_int(msg, "version", 0, _INT_MAX)
+    wire = msg.get("tensors")
+    if type(wire) is not dict or not 1 <= len(wire) <= MAX_WEIGHT_TENSORS:
+        got = len(wire) if isinstance(wire, dict) else type(wire).__name__
+        raise ProtocolError(f"tensors: expected a map of 1..{MAX_WEIGHT_TENSORS} arrays, got {got}")
+    if expected is not None and set(wire) != set(expected):
+        missing, extra = set(expected) - set(wire), set(wire) - set(expected)
+        raise ProtocolError(f"tensors: missing {sorted(missing)}, unexpected {sorted(map(str, extra))}")
+    budget = MAX_WEIGHT_ELEMENTS
+    out = {}
+    for name, obj in wire.items():
+        if type(name) is not str or not 0 < len(name) <= MAX_STR_LEN:
+            raise ProtocolError(f"tensor name: expected a non-empty str, got {name!r:.80}")
+        dtype, shape, data = _array_header(obj, name, _F32)
+        if expected is not None and tuple(shape) != tuple(expected[name]):
+            raise ProtocolError(f"{name}: shape expected {list(expected[name])}, got {_short(shape)}")
+        if len(shape) > 4 or any(d > MAX_WEIGHT_ELEMENTS for d in shape):
+            raise ProtocolError(
+                f"{name}: expected at most 4 dims of <= {MAX_WEIGHT_ELEMENTS}, got {_short(shape)}"
+            )
+        budget -= math.prod(shape)
+        if budget < 0:
+            raise ProtocolError(f"tensors: expected at most {MAX_WEIGHT_ELEMENTS} elements in total")
+        out[name] = _array_body(name, dtype, shape, data, copy=True)
+    return version, out
+
+
+# ------------------------------------------------------------------------------------ stats/control
+
+_SCALARS = (bool, int, float, str, type(None))
+
+
+def _clean_scalar(key: str, x: object) -> object:
+    if type(x) is float and not math.isfinite(x):
+        return None
+    if isinstance(x, np.generic):
+        x = x.item()
+        return _clean_scalar(key, x)
+    if type(x) not in _SCALARS:
+        raise ValueError(f"stats field {key!r}: expected int/float/str/bool/None, got {type(x).__name__}")
+    if type(x) is int and not -_INT_MAX - 1 <= x <= _INT_MAX:
+        raise ValueError(f"stats field {key!r}: int out of int64 range, got {x}")
+    if type(x) is str and len(x) > MAX_STR_LEN:
+        raise ValueError(f"stats field {key!r}: str longer than {MAX_STR_LEN} chars")
+    return x
+
+
+def encode_stats(service: str, id: str, fields: Mapping[str, Any]) -> bytes:
+    """Flat counters/rates; non-finite floats are sent as None."""
+    _check_name("service", service)
+    _check_name("id", id)
+    if len(fields) > MAX_STATS_FIELDS:
+        raise ValueError(f"stats: expected at most {MAX_STATS_FIELDS} fields, got {len(fields)}")
+    clean: dict[str, Any] = {}
+    for k, x in fields.items():
+        if not isinstance(k, str) or not 0 < len(k) <= MAX_NAME_LEN * 2:
+            raise ValueError(f"stats field name: expected a short non-empty str, got {k!r:.80}")
+        if isinstance(x, list | tuple):
+            if len(x) > MAX_STATS_LIST:
+                raise ValueError(f"stats field {k!r}: expected a list of <= {MAX_STATS_LIST}, got {len(x)}")
+            clean[k] = [_clean_scalar(k, e) for e in x]
+        else:
+            clean[k] = _clean_scalar(k, x)
+    return _pack("stats", {"service": service, "id": id, "fields": clean})
+
+
+def _check_stat_scalar(k: str, x: object) -> None:
+    t = type(x)
+    if t not in _SCALARS:
+        raise ProtocolError(f"stats field {k!r}: expected a scalar, got {t.__name__}")
+    if t is float and not math.isfinite(x):  # type: ignore[arg-type]
+        raise ProtocolError(f"stats field {k!r}: expected a finite float or nil, got {x}")
+    if t is str and len(x) > MAX_STR_LEN:  # type: ignore[arg-type]
+        raise ProtocolError(f"stats field {k!r}: str longer than {MAX_STR_LEN} chars")
+
+
+def decode_stats(payload: bytes) -> Stats:
+    msg = _unpack(payload, "stats")
+    service, id_ = _get_name(msg, "service"), _get_name(msg, "id")
+    flds = msg.get("fields")
+    if type(flds) is not dict or len(flds) > MAX_STATS_FIELDS:
+        raise ProtocolError(f"stats fields: expected a map of <= {MAX_STATS_FIELDS} entries")
+    for k, x in flds.items():
+        if type(k) is not str or not 0 < len(k) <= MAX_NAME_LEN * 2:
+            raise ProtocolError(f"stats field name: expected a short non-empty str, got {k!r:.80}")
+        if type(x) is list:
+            if len(x) > MAX_STATS_LIST:
+                raise ProtocolError(f"stats field {k!r}: list longer than {MAX_STATS_LIST}")
+            for e in x:
+                _check_stat_scalar(k, e)
+        else:
+            _check_stat_scalar(k, x)
+    return Stats(service, id_, flds)
+
+
+def encode_flow(insert_ok: bool, size: int) -> bytes:
+    """Replay back-pressure: whether inserts are welcome now, and the stored item count."""
+    if type(insert_ok) is not bool:
+        raise ValueError(f"insert_ok: expected a bool, got {insert_ok!r}")
+    if type(size) is not int or not 0 <= size <= _INT_MAX:
+        raise ValueError(f"size: expected an int >= 0, got {size!r}")
+    return _pack("flow", {"insert_ok": insert_ok, "size": size})
+
+
+def decode_flow(payload: bytes) -> tuple[bool, int]:
+    """``(insert_ok, size)``."""
+    msg = _unpack(payload, "flow")
+    ok = msg.get("insert_ok")
+    if type(ok) is not bool:
+        raise ProtocolError(f"insert_ok: expected a bool, got {_short(ok)}")
+    return ok, _get_int(msg, "size", 0, _INT_MAX)
+
+
+def encode_control(command: str) -> bytes:
+    """A run-wide command (put on ``Keys.control``)."""
+    if command not in CONTROL_COMMANDS:
+        raise ValueError(f"command: expected one of {sorted(CONTROL_COMMANDS)}, got {command!r}")
+    return _pack("control", {"command": command})
+
+
+def decode_control(payload: bytes) -> str:
+    cmd = _unpack(payload, "control").get("command")
+    if type(cmd) is not str or cmd not in CONTROL_COMMANDS:
+        raise ProtocolError(f"command: expected one of {sorted(CONTROL_COMMANDS)}, got {cmd!r:.80}")
+    return cmd

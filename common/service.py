@@ -1,0 +1,150 @@
+"""What every service process shares: its Zenoh session, presence, stats, shutdown and atomic files.
+
+A service's thin shell wraps its pure core like this::
+
+    with ServiceShell("replay", "0", config, connect=[endpoint]) as shell:
+        ...declare subscribers / queryables on shell.session...
+        while not shell.stop.wait(0.05):
+            shell.maybe_publish_stats(lambda: {...})
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from common import bus, protocol
+from common.config import RunConfig
+
+log = logging.getLogger(__name__)
+
+
+class ServiceShell:
+    """Session (client of the run's router), liveliness token, stats publisher, control channel."""
+
+    def __init__(self, service: str, service_id: str, config: RunConfig, connect: list[str],
+                 install_signals: bool = True):
+        self.service = service
+        self.id = service_id
+        self.config = config
+        self.keys = protocol.Keys(config.run)
+        self.stop = threading.Event()
+        self.rejected = 0  # bad messages received on any key, counted and dropped
+        self._rejected_lock = threading.Lock()
+        self._last_stats = 0.0
+        self.session = bus.open_session(mode="client", connect=connect)
+        self._token = self.session.liveliness().declare_token(self.keys.alive(service, service_id))
+        self._stats_pub = self.session.declare_publisher(self.keys.stats(service, service_id))
+        self._control = self.session.declare_subscriber(self.keys.control, self._on_control)
+        if install_signals:
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                signal.signal(sig, self._on_signal)
+        log.info("%s/%s connected to %s (run %s)", service, service_id, connect, config.run)
+
+    def _on_signal(self, signum, _frame) -> None:
+        log.info("%s/%s: signal %d, stopping", self.service, self.id, signum)
+        self.stop.set()
+
+    def _on_control(self, sample) -> None:
+        try:
+            command = protocol.decode_control(sample.payload.to_bytes())
+        except protocol.ProtocolError as exc:
+            self.reject("control", exc)
+            return
+        if command == "shutdown":
+            log.info("%s/%s: shutdown requested over the bus", self.service, self.id)
+            self.stop.set()
+
+    def reject(self, what: str, exc: Exception) -> None:
+        """Count a bad message and drop it (logged at debug level: floods must not flood the log)."""
+        with self._rejected_lock:
+            self.rejected += 1
+            n = self.rejected
+        if n <= 5 or n % 1000 == 0:
+            log.warning("%s/%s rejected %s message #%d: %s", self.service, self.id, what, n, exc)
+
+    def maybe_publish_stats(self, fields: Callable[[], dict[str, Any]], force: bool = False) -> bool:
+        now = time.monotonic()
+        if not force and now - self._last_stats < self.config.stats_interval_s:
+            return False
+        self._last_stats = now
+        body = {"rejected": self.rejected, "pid": os.getpid(), "time": time.time(), **fields()}
+        self._stats_pub.put(protocol.encode_stats(self.service, self.id, body))
+        return True
+
+    def close(self) -> None:
+        try:
+            self._token.undeclare()
+        except Exception:  # the session may already be closing
+            pass
+        self.session.close()
+        log.info("%s/%s closed", self.service, self.id)
+
+    def __enter__(self) -> ServiceShell:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class RateMeter:
+    """Events per second over the last reporting window."""
+
+    def __init__(self):
+        self.total = 0
+        self._mark_total = 0
+        self._mark_time = time.monotonic()
+        self.rate = 0.0
+
+    def add(self, n: int = 1) -> None:
+        self.total += n
+
+    def tick(self) -> float:
+        now = time.monotonic()
+        dt = now - self._mark_time
+        if dt >= 0.5:
+            self.rate = (self.total - self._mark_total) / dt
+            self._mark_total, self._mark_time = self.total, now
+        return self.rate
+
+
+def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
+    """Write through a temporary file in the same folder, then rename: readers never see half a file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        write(Path(tmp))
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def service_main(name: str, run: Callable[..., None], argv: list[str] | None = None) -> None:
+    """`python -m services.<name> --config run.toml --connect tcp/127.0.0.1:7447 [--id N] [--resume]`."""
+    import argparse
+
+    from common.config import load_config
+
+    parser = argparse.ArgumentParser(prog=f"python -m services.{name}", description=f"Run the MAC {name} service.")
+    parser.add_argument("--config", required=True, help="The run's TOML config (mac up writes one per run).")
+    parser.add_argument("--connect", action="append", default=[],
+                        help="Zenoh endpoint of the run's router, e.g. tcp/127.0.0.1:7447 (repeatable); "
+                             "default: the config's `listen`.")
+    parser.add_argument("--id", default="0", help="Service id (actors: their index).")
+    parser.add_argument("--resume", action="store_true", help="Restore the run's snapshot / checkpoint.")
+    parser.add_argument("--log-level", default="INFO", help="Logging level.")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(),
+                        format=f"%(asctime)s %(levelname)s {name}/{args.id} %(name)s: %(message)s")
+    config = load_config(args.config)
+    run(config, connect=args.connect or [config.listen], service_id=args.id, resume=args.resume)

@@ -1,0 +1,234 @@
+"""The process supervisor behind `mac up`: a Zenoh router, the services as child processes, restarts.
+
+Layout of a run (one function lays out the whole distributed program)::
+
+    router session (this process) <- replay, learner, actor 0..N-1 (child processes, Zenoh clients)
+
+Children are started with `python -m services.<name>` (spawned, so each opens its own session after
+it starts). A child that dies while the run is up is restarted with exponential backoff and the
+restart is logged and counted. Stopping goes actors -> learner (final checkpoint) -> replay (final
+snapshot), each with SIGTERM, then SIGKILL after `stop_timeout_s`.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from common import bus, protocol
+from common.config import RunConfig
+from common.service import atomic_write
+
+log = logging.getLogger("mac.supervisor")
+
+STATE_FILE = "state.json"
+
+
+@dataclass
+class Child:
+    service: str
+    id: str
+    proc: subprocess.Popen | None = None
+    restarts: int = 0
+    backoff_s: float = 0.0
+    restart_at: float = 0.0
+    started_at: float = 0.0
+    last_exit: int | None = None
+    log_path: Path | None = None
+    history: list = field(default_factory=list)
+
+    @property
+    def name(self) -> str:
+        return f"{self.service}/{self.id}"
+
+    @property
+    def pid(self) -> int | None:
+        return self.proc.pid if self.proc is not None else None
+
+
+def read_state(run_path: Path) -> dict | None:
+    try:
+        return json.loads((run_path / STATE_FILE).read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+class Supervisor:
+    """Starts, watches, restarts and stops a run's services."""
+
+    def __init__(self, config: RunConfig, config_file: Path, resume: bool):
+        self.config = config
+        self.config_file = config_file
+        self.resume = resume
+        self.keys = protocol.Keys(config.run)
+        self.run_path = config.path
+        self.stop_requested = threading.Event()
+        self.status = "starting"
+        self.stats: dict[tuple[str, str], dict] = {}
+        self.alive: set[str] = set()
+        self._lock = threading.Lock()
+        self.children = [Child("replay", "0"), Child("learner", "0")]
+        self.children += [Child("actor", str(i)) for i in range(config.actors)]
+        self.session = None
+
+    # ------------------------------------------------------------------------------- bus side
+    def open_bus(self) -> None:
+        self.session = bus.open_session(mode="router", listen=[self.config.listen])
+        self._stats_sub = self.session.declare_subscriber(self.keys.stats_all, self._on_stats)
+        self._alive_sub = self.session.liveliness().declare_subscriber(
+            self.keys.alive_all, self._on_alive, history=True)
+        self._stats_pub = self.session.declare_publisher(self.keys.stats("supervisor", "0"))
+
+    def _on_stats(self, sample) -> None:
+        try:
+            st = protocol.decode_stats(sample.payload.to_bytes())
+        except protocol.ProtocolError:
+            return
+        with self._lock:
+            self.stats[(st.service, st.id)] = st.fields
+
+    def _on_alive(self, sample) -> None:
+        try:
+            service, sid = self.keys.service_and_id(str(sample.key_expr))
+        except protocol.ProtocolError:
+            return
+        name = f"{service}/{sid}"
+        with self._lock:
+            if sample.kind == sample.kind.PUT:
+                self.alive.add(name)
+            else:
+                self.alive.discard(name)
+
+    def snapshot_stats(self) -> dict[tuple[str, str], dict]:
+        with self._lock:
+            return dict(self.stats)
+
+    # --------------------------------------------------------------------------- process side
+    def _spawn(self, child: Child) -> None:
+        logs = self.run_path / "logs"
+        logs.mkdir(parents=True, exist_ok=True)
+        child.log_path = logs / f"{child.service}-{child.id}.log"
+        cmd = [sys.executable, "-m", f"services.{child.service}", "--config", str(self.config_file),
+               "--connect", self.config.listen, "--id", child.id]
+        # Restarted learner / replay always resume from their own last checkpoint / snapshot.
+        if self.resume or child.restarts > 0:
+            cmd.append("--resume")
+        env = dict(os.environ)
+        env.setdefault("MUJOCO_GL", "egl")
+        env.setdefault("LP_NUM_THREADS", "1")
+        env.setdefault("OMP_NUM_THREADS", "1")
+        with open(child.log_path, "ab") as fh:
+            child.proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                          env=env, start_new_session=True)
+        child.started_at = time.monotonic()
+        log.info("started %s (pid %d)", child.name, child.proc.pid)
+
+    def start(self) -> None:
+        self.run_path.mkdir(parents=True, exist_ok=True)
+        self.open_bus()
+        for child in self.children:
+            self._spawn(child)
+        self.write_state()
+
+    def all_alive(self) -> bool:
+        with self._lock:
+            return all(c.name in self.alive for c in self.children)
+
+    def check_children(self) -> None:
+        """Restart children that exited while the run is up (exponential backoff)."""
+        sc = self.config.supervisor
+        now = time.monotonic()
+        for child in self.children:
+            if child.proc is not None:
+                code = child.proc.poll()
+                if code is None:
+                    if now - child.started_at > 60.0:
+                        child.backoff_s = 0.0  # healthy for a minute: forget earlier crashes
+                    continue
+                child.last_exit = code
+                child.proc = None
+                child.backoff_s = min(max(sc.restart_backoff_s, 2 * child.backoff_s), sc.restart_backoff_max_s)
+                child.restart_at = now + child.backoff_s
+                log.warning("%s exited with code %s; restarting in %.1f s (restart #%d)", child.name, code,
+                            child.backoff_s, child.restarts + 1)
+            elif now >= child.restart_at:
+                child.restarts += 1
+                child.history.append({"time": time.time(), "exit": child.last_exit})
+                self._spawn(child)
+                log.warning("restarted %s (restart #%d, pid %d)", child.name, child.restarts, child.pid)
+                self.write_state()
+
+    def stop(self) -> None:
+        """Actors first (they flush), then the learner (checkpoint), then the replay (snapshot)."""
+        self.status = "stopping"
+        self.write_state()
+        timeout = self.config.supervisor.stop_timeout_s
+        for group in ("actor", "learner", "replay"):
+            members = [c for c in self.children if c.service == group and c.proc is not None]
+            for c in members:
+                if c.proc.poll() is None:
+                    c.proc.send_signal(signal.SIGTERM)
+            deadline = time.monotonic() + timeout
+            for c in members:
+                try:
+                    c.proc.wait(max(0.1, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    log.error("%s did not stop in %.0f s; killing it", c.name, timeout)
+                    c.proc.kill()
+                    c.proc.wait()
+                c.last_exit = c.proc.returncode
+                log.info("%s stopped (exit %s)", c.name, c.last_exit)
+        self.status = "stopped"
+        self.write_state()
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+
+    def publish_stats(self) -> None:
+        if self.session is None:
+            return
+        fields = {"status": self.status, "restarts": sum(c.restarts for c in self.children),
+                  "children": len(self.children), "alive": len(self.alive), "pid": os.getpid()}
+        self._stats_pub.put(protocol.encode_stats("supervisor", "0", fields))
+
+    def write_state(self) -> None:
+        state = {
+            "run": self.config.run,
+            "listen": self.config.listen,
+            "status": self.status,
+            "supervisor_pid": os.getpid(),
+            "updated": time.time(),
+            "services": {
+                c.name: {"pid": c.pid, "restarts": c.restarts, "last_exit": c.last_exit,
+                         "log": str(c.log_path) if c.log_path else None, "alive": c.name in self.alive}
+                for c in self.children
+            },
+        }
+        atomic_write(self.run_path / STATE_FILE, lambda tmp: tmp.write_text(json.dumps(state, indent=2)))
+
+    # --------------------------------------------------------------------------------- totals
+    def totals(self) -> dict:
+        """Run-level figures for the progress line (env steps count what the replay stored)."""
+        stats = self.snapshot_stats()
+        replay = stats.get(("replay", "0"), {})
+        learner = stats.get(("learner", "0"), {})
+        actors = [v for (s, _), v in stats.items() if s == "actor"]
+        returns = [a["mean_return"] for a in actors if isinstance(a.get("mean_return"), int | float)]
+        success = [a["success_rate"] for a in actors if isinstance(a.get("success_rate"), int | float)]
+        return {
+            "env_steps": int(replay.get("total_inserted", 0)),
+            "steps_per_s": float(sum(a.get("steps_per_s", 0.0) or 0.0 for a in actors)),
+            "updates": int(learner.get("updates", 0)),
+            "updates_per_s": float(learner.get("updates_per_s", 0.0) or 0.0),
+            "mean_return": sum(returns) / len(returns) if returns else None,
+            "success_rate": sum(success) / len(success) if success else None,
+            "restarts": sum(c.restarts for c in self.children),
+        }

@@ -1,0 +1,205 @@
+"""Pure DDPG core (Lillicrap et al. 2016; hyperparameters from the MAC paper, Table 1). No I/O.
+
+Calling loop::
+
+    ddpg = DDPG(obs_dim=65, act_dim=5, config=DDPGConfig(), device="cpu", seed=0)
+    while training:
+        metrics = ddpg.update(sampled_batch)   # any object with TransitionBatch field names
+        if time_to_publish:
+            publish(ddpg.updates, ddpg.actor_weights())
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+
+from common.nets.policy import Actor, Critic, actor_weights_numpy
+
+ADAM_IMPLS = ("fused", "foreach", "for-loop")
+
+
+@dataclass(frozen=True)
+class DDPGConfig:
+    """DDPG hyperparameters; defaults are the paper's Table 1."""
+
+    actor_lr: float = 2.5e-4
+    critic_lr: float = 2.5e-3
+    tau: float = 0.01  # Polyak: target <- (1 - tau) * target + tau * online (paper: 0.99 kept)
+    gamma: float = 0.95
+    critic_weight_decay: float = 1e-4  # L2 on the critic, through Adam's weight_decay
+    batch_size: int = 64  # what the learner asks the replay for; update() takes any n
+    hidden: tuple[int, ...] = (400, 300)
+    # "fused" | "foreach" | "for-loop". On CPU, 1 thread, 400-300 nets: fused ~300 updates/s,
+    # foreach ~250, for-loop ~240 (CPU foreach kernels loop per tensor; fused is one kernel).
+    adam_impl: str = "fused"
+
+    def __post_init__(self) -> None:
+        for name in ("actor_lr", "critic_lr"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
+        if not 0 < self.tau <= 1:
+            raise ValueError(f"tau: expected in (0, 1], got {self.tau}")
+        if not 0 <= self.gamma <= 1:
+            raise ValueError(f"gamma: expected in [0, 1], got {self.gamma}")
+        if self.critic_weight_decay < 0:
+            raise ValueError(f"critic_weight_decay: expected >= 0, got {self.critic_weight_decay}")
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size: expected >= 1, got {self.batch_size}")
+        if not self.hidden or min(self.hidden) < 1:
+            raise ValueError(f"hidden: expected positive layer sizes, got {self.hidden}")
+        if self.adam_impl not in ADAM_IMPLS:
+            raise ValueError(f"adam_impl: expected one of {ADAM_IMPLS}, got {self.adam_impl!r}")
+
+
+class Batch(Protocol):
+    """What ``update`` reads: numpy arrays named like ``common.protocol.TransitionBatch``."""
+
+    obs: np.ndarray
+    action: np.ndarray
+    reward: np.ndarray
+    next_obs: np.ndarray
+    terminated: np.ndarray
+
+
+def _adam(params, lr: float, weight_decay: float, impl: str) -> torch.optim.Adam:
+    kw: dict[str, Any] = {"foreach": impl == "foreach"}
+    if impl == "fused":
+        kw = {"fused": True}
+    return torch.optim.Adam(params, lr=lr, weight_decay=weight_decay, **kw)
+
+
+class DDPG:
+    """Actor, critic, their Polyak targets and Adam optimizers; ``update`` does one gradient step."""
+
+    def __init__(
+        self,
+        obs_dim: int = 65,
+        act_dim: int = 5,
+        config: DDPGConfig | None = None,
+        device: str | torch.device = "cpu",
+        seed: int | None = None,
+    ):
+        self.config = config = config or DDPGConfig()
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+        self.device = torch.device(device)
+        if self.device.type == "cuda" and not torch.cuda.is_available():
+            raise ValueError(f"device {device!r} asked for, but torch sees no CUDA GPU; use device='cpu'")
+        with torch.random.fork_rng(devices=[]):  # a seed here leaves the global RNG alone
+            if seed is not None:
+                torch.manual_seed(seed)
+            self.actor = Actor(obs_dim, act_dim, config.hidden).to(self.device)
+            self.critic = Critic(obs_dim, act_dim, config.hidden).to(self.device)
+        self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self._actor_params = list(self.actor.parameters())
+        self._online = self._actor_params + list(self.critic.parameters())
+        self._targets = list(self.actor_target.parameters()) + list(self.critic_target.parameters())
+        self.actor_opt = _adam(self._actor_params, config.actor_lr, 0.0, config.adam_impl)
+        self.critic_opt = _adam(
+            self.critic.parameters(), config.critic_lr, config.critic_weight_decay, config.adam_impl
+        )
+        self.updates = 0
+
+    # ------------------------------------------------------------------------------------ update
+
+    def _tensor(self, x: np.ndarray, name: str, shape: tuple[int, ...], dtype=torch.float32) -> torch.Tensor:
+        if not isinstance(x, np.ndarray) or x.shape != shape:
+            got = getattr(x, "shape", type(x).__name__)
+            raise ValueError(f"batch.{name}: expected a numpy array of shape {shape}, got {got}")
+        if not x.flags.writeable:  # torch cannot wrap read-only memory without a warning
+            x = x.copy()
+        return torch.from_numpy(x).to(self.device, dtype, non_blocking=True)  # no copy when it already fits
+
+    def _tensors(self, batch: Batch) -> tuple[torch.Tensor, ...]:
+        n = int(np.shape(batch.obs)[0])
+        obs = self._tensor(batch.obs, "obs", (n, self.obs_dim))
+        action = self._tensor(batch.action, "action", (n, self.act_dim))
+        reward = self._tensor(batch.reward, "reward", (n,))
+        next_obs = self._tensor(batch.next_obs, "next_obs", (n, self.obs_dim))
+        terminated = self._tensor(batch.terminated, "terminated", (n,))
+        return obs, action, reward, next_obs, terminated
+
+    def _target_q(self, reward: torch.Tensor, terminated: torch.Tensor, next_obs: torch.Tensor):
+        # Bootstrap through truncation (time limit) but not through termination (crash, goal).
+        with torch.no_grad():
+            q_next = self.critic_target(next_obs, self.actor_target(next_obs))
+            not_done = 1.0 - terminated.to(torch.float32).unsqueeze(1)
+            return reward.unsqueeze(1) + self.config.gamma * not_done * q_next
+
+    def target_q(self, batch: Batch) -> np.ndarray:
+        """The critic's regression target r + gamma * (1 - terminated) * Q'(s', pi'(s')), shape (n, 1)."""
+        _, _, reward, next_obs, terminated = self._tensors(batch)
+        return self._target_q(reward, terminated, next_obs).cpu().numpy()
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        """One critic step, one actor step, one Polyak step. Returns namespaced scalar metrics."""
+        obs, action, reward, next_obs, terminated = self._tensors(batch)
+        target = self._target_q(reward, terminated, next_obs)
+
+        q = self.critic(obs, action)
+        td = q - target
+        critic_loss = td.square().mean()
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_opt.step()
+
+        actor_loss = -self.critic(obs, self.actor(obs)).mean()
+        self.actor_opt.zero_grad(set_to_none=True)
+        actor_loss.backward(inputs=self._actor_params)  # no wasted critic weight gradients
+        self.actor_opt.step()
+
+        self.soft_update()
+        self.updates += 1
+        with torch.no_grad():  # one device sync for all metrics
+            stacked = [critic_loss, actor_loss, q.mean(), target.mean(), td.abs().mean()]
+            values = torch.stack([v.detach() for v in stacked]).tolist()
+        return dict(zip(_METRICS, values, strict=True))
+
+    @torch.no_grad()
+    def soft_update(self) -> None:
+        """target <- (1 - tau) * target + tau * online, for actor and critic at once.
+
+        One lerp pass (target += tau * (online - target)): ~75 us against ~110 us for
+        ``_foreach_mul_`` + ``_foreach_add_`` and ~125 us for a per-parameter loop (CPU, 1 thread).
+        """
+        torch._foreach_lerp_(self._targets, self._online, self.config.tau)
+
+    # ----------------------------------------------------------------------------------- weights
+
+    def actor_weights(self) -> dict[str, np.ndarray]:
+        """A float32 numpy copy of the online actor's weights, for broadcast to actors."""
+        return actor_weights_numpy(self.actor)
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to resume. Tensors are live references: save or deepcopy before updating."""
+        return {
+            "obs_dim": self.obs_dim,
+            "act_dim": self.act_dim,
+            "config": dataclasses.asdict(self.config),
+            "updates": self.updates,
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "actor_target": self.actor_target.state_dict(),
+            "critic_target": self.critic_target.state_dict(),
+            "actor_opt": self.actor_opt.state_dict(),
+            "critic_opt": self.critic_opt.state_dict(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore from :meth:`state_dict`; dims and hidden sizes must match this instance."""
+        got = (state.get("obs_dim"), state.get("act_dim"), tuple(state.get("config", {}).get("hidden", ())))
+        want = (self.obs_dim, self.act_dim, self.config.hidden)
+        if got != want:
+            raise ValueError(f"DDPG state: expected (obs_dim, act_dim, hidden) = {want}, got {got}")
+        for name in ("actor", "critic", "actor_target", "critic_target", "actor_opt", "critic_opt"):
+            getattr(self, name).load_state_dict(state[name])
+        self.updates = int(state["updates"])
+
+
+_METRICS = ("losses/critic", "losses/actor", "q/mean", "q/target_mean", "td_error_abs_mean")

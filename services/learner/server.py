@@ -1,0 +1,232 @@
+"""Learner service: DDPG fed by the replay service, weights broadcast to actors, atomic checkpoints.
+
+The sampler keeps `prefetch` sample queries in flight, so the bus round trip overlaps the update.
+Weights go out on `weights` every `publish_every` updates with version = number of updates so far
+(monotonic, restored on resume); a queryable on the same key answers late-joining actors with the
+latest weights. Policy lag = current version - the version that produced each sampled transition.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import queue
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import zenoh
+
+from common import protocol
+from common.config import RunConfig
+from common.protocol import ACT_DIM, OBS_DIM
+from common.service import RateMeter, ServiceShell, atomic_write
+from services.learner.ddpg import DDPG, DDPGConfig
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT_NAME = "checkpoint.pt"
+_DONE = object()
+
+
+def checkpoint_path(config: RunConfig) -> Path:
+    return config.path / "learner" / CHECKPOINT_NAME
+
+
+class PrefetchSampler:
+    """Keeps `depth` sample queries in flight; decoded replies land in a queue for the update loop."""
+
+    def __init__(self, shell: ServiceShell, batch_size: int, depth: int, timeout_s: float = 2.0):
+        self.shell = shell
+        self.batch_size = batch_size
+        self.depth = depth
+        self.timeout_s = timeout_s
+        self.ready: queue.Queue = queue.Queue()
+        self.in_flight = 0
+        self.not_ready = 0
+        self._ids = itertools.count()
+        self._querier = shell.session.declare_querier(shell.keys.replay_sample, timeout=timeout_s)
+
+    def _on_reply(self, reply: zenoh.Reply) -> None:
+        if reply.ok is None:
+            self.shell.reject("sample reply", RuntimeError(reply.err.payload.to_bytes()[:200]))
+            return
+        try:
+            msg = protocol.decode_sample_reply(reply.ok.payload.to_bytes(), OBS_DIM, ACT_DIM)
+        except protocol.ProtocolError as exc:
+            self.shell.reject("sample reply", exc)
+            return
+        self.ready.put(msg)
+
+    def fill(self) -> None:
+        while self.in_flight < self.depth:
+            payload = protocol.encode_sample_request(self.batch_size, next(self._ids))
+            self.in_flight += 1
+            self._querier.get(handler=zenoh.handlers.Callback(self._on_reply, lambda: self.ready.put(_DONE)),
+                              payload=payload)
+
+    def next_batch(self, stop: threading.Event) -> protocol.TransitionBatch | None:
+        """The next sampled batch, or None when stopping. Waits (briefly backing off) while not ready."""
+        while not stop.is_set():
+            self.fill()
+            try:
+                item = self.ready.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            if item is _DONE:
+                self.in_flight -= 1
+            elif item.batch is None:
+                self.not_ready += 1
+                stop.wait(0.005)  # the replay asked us to wait for data
+            else:
+                return item.batch
+        return None
+
+    def close(self) -> None:
+        self._querier.undeclare()
+
+
+class LearnerServer:
+    def __init__(self, shell: ServiceShell, ddpg: DDPG, sampler: PrefetchSampler, publish_every: int,
+                 checkpoint_file: Path, checkpoint_interval_s: float, log_every: int, tb_dir: Path | None,
+                 resume: bool):
+        self.shell = shell
+        self.ddpg = ddpg
+        self.sampler = sampler
+        self.publish_every = publish_every
+        self.checkpoint_file = checkpoint_file
+        self.checkpoint_interval_s = checkpoint_interval_s
+        self.log_every = log_every
+        self.updates = RateMeter()
+        self.version = 0
+        self.metrics: dict[str, float] = {}
+        self.lag = (0, 0.0, 0)
+        self.wait_s = 0.0
+        self.actor_stats: dict[str, dict] = {}
+        if resume and checkpoint_file.exists():
+            self._restore()
+        self.updates.total = self.ddpg.updates
+        self._latest_weights = b""
+        keys = shell.keys
+        s = shell.session
+        self._pub = s.declare_publisher(keys.weights, congestion_control=zenoh.CongestionControl.DROP)
+        self._weights_q = s.declare_queryable(keys.weights, self._on_weights_query)
+        self._actor_stats_sub = s.declare_subscriber(keys.stats("actor", "*"), self._on_actor_stats)
+        self._tb = None
+        if tb_dir is not None:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._tb = SummaryWriter(str(tb_dir))
+        self.publish()
+
+    def _restore(self) -> None:
+        state = torch.load(self.checkpoint_file, map_location=self.ddpg.device, weights_only=False)
+        self.ddpg.load_state_dict(state["ddpg"])
+        self.version = int(state["version"])
+        log.info("learner resumed from %s: %d updates, version %d", self.checkpoint_file, self.ddpg.updates,
+                 self.version)
+
+    def checkpoint(self) -> None:
+        state = {"ddpg": self.ddpg.state_dict(), "version": self.version, "time": time.time()}
+        atomic_write(self.checkpoint_file, lambda tmp: torch.save(state, tmp))
+        log.info("learner checkpoint: %d updates to %s", self.ddpg.updates, self.checkpoint_file)
+
+    def publish(self) -> None:
+        self.version = self.ddpg.updates
+        self._latest_weights = protocol.encode_weights(self.version, self.ddpg.actor_weights())
+        self._pub.put(self._latest_weights)
+
+    def _on_weights_query(self, query) -> None:
+        with query:
+            if self._latest_weights:
+                query.reply(query.key_expr, self._latest_weights)
+
+    def _on_actor_stats(self, sample) -> None:
+        try:
+            st = protocol.decode_stats(sample.payload.to_bytes())
+        except protocol.ProtocolError as exc:
+            self.shell.reject("actor stats", exc)
+            return
+        self.actor_stats[st.id] = st.fields
+
+    def stats(self) -> dict:
+        out = {
+            "updates": self.ddpg.updates,
+            "updates_per_s": self.updates.tick(),
+            "policy_version": self.version,
+            "lag_min": self.lag[0],
+            "lag_mean": self.lag[1],
+            "lag_max": self.lag[2],
+            "not_ready": self.sampler.not_ready,
+            "wait_s": self.wait_s,
+            "device": str(self.ddpg.device),
+        }
+        out.update({k.replace("/", "_"): v for k, v in self.metrics.items()})
+        return out
+
+    def _log_tb(self) -> None:
+        if self._tb is None:
+            return
+        step = self.ddpg.updates
+        for k, v in self.metrics.items():
+            self._tb.add_scalar(k if "/" in k else f"losses/{k}", v, step)
+        self._tb.add_scalar("policy_lag/min", self.lag[0], step)
+        self._tb.add_scalar("policy_lag/mean", self.lag[1], step)
+        self._tb.add_scalar("policy_lag/max", self.lag[2], step)
+        self._tb.add_scalar("charts/updates_per_s", self.updates.rate, step)
+        actors = list(self.actor_stats.values())
+        for key in ("mean_return", "success_rate", "gap_pass_rate"):
+            vals = [a[key] for a in actors if isinstance(a.get(key), int | float)]
+            if vals:
+                self._tb.add_scalar(f"charts/{key}", float(np.mean(vals)), step)
+        steps = sum(int(a.get("env_steps", 0)) for a in actors)
+        self._tb.add_scalar("charts/env_steps", steps, step)
+
+    def serve(self) -> None:
+        last_ckpt = time.monotonic()
+        stop = self.shell.stop
+        while not stop.is_set():
+            t0 = time.perf_counter()
+            batch = self.sampler.next_batch(stop)
+            self.wait_s += time.perf_counter() - t0
+            if batch is None:
+                break
+            self.metrics = self.ddpg.update(batch)
+            self.updates.add(1)
+            lag = self.version - batch.policy_version
+            self.lag = (int(lag.min()), float(lag.mean()), int(lag.max()))
+            if self.ddpg.updates % self.publish_every == 0:
+                self.publish()
+            if self.ddpg.updates % self.log_every == 0:
+                self._log_tb()
+            self.shell.maybe_publish_stats(self.stats)
+            if self.checkpoint_interval_s > 0 and time.monotonic() - last_ckpt > self.checkpoint_interval_s:
+                self.checkpoint()
+                last_ckpt = time.monotonic()
+        self.publish()
+        self.checkpoint()
+        self.shell.maybe_publish_stats(self.stats, force=True)
+        self.sampler.close()
+        if self._tb is not None:
+            self._tb.close()
+
+
+def run(config: RunConfig, connect: list[str], service_id: str = "0", resume: bool = False) -> None:
+    """Run the learner until stopped (SIGTERM/SIGINT or a shutdown on the bus)."""
+    lc = config.learner
+    torch.set_num_threads(lc.torch_threads)
+    ddpg_config = DDPGConfig(
+        actor_lr=lc.actor_lr, critic_lr=lc.critic_lr, tau=lc.tau, gamma=lc.gamma,
+        critic_weight_decay=lc.critic_weight_decay, batch_size=lc.batch_size, hidden=tuple(lc.hidden),
+    )
+    with ServiceShell("learner", service_id, config, connect) as shell:
+        ddpg = DDPG(OBS_DIM, ACT_DIM, ddpg_config, device=lc.device, seed=config.seed)
+        sampler = PrefetchSampler(shell, lc.batch_size, lc.prefetch)
+        server = LearnerServer(
+            shell, ddpg, sampler, publish_every=lc.publish_every, checkpoint_file=checkpoint_path(config),
+            checkpoint_interval_s=lc.checkpoint_interval_s, log_every=lc.log_every,
+            tb_dir=config.path / "tb" / "learner", resume=resume,
+        )
+        server.serve()

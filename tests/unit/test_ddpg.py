@@ -1,0 +1,183 @@
+"""DDPG core and nets: learning on a fixed batch, Polyak math, TD targets, state round trip."""
+
+from __future__ import annotations
+
+import copy
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from common import protocol as P
+from common.nets.policy import Actor, Critic, actor_weights_numpy, load_actor_weights, weight_shapes
+from common.protocol import TransitionBatch
+from services.learner.ddpg import DDPG, DDPGConfig
+
+OBS, ACT = 65, 5
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
+def make_batch(n: int = 64, seed: int = 0) -> TransitionBatch:
+    rng = np.random.default_rng(seed)
+    return TransitionBatch(
+        obs=rng.standard_normal((n, OBS), dtype=np.float32),
+        action=rng.uniform(-1, 1, (n, ACT)).astype(np.float32),
+        reward=rng.standard_normal(n, dtype=np.float32),
+        next_obs=rng.standard_normal((n, OBS), dtype=np.float32),
+        terminated=rng.random(n) < 0.2,
+        truncated=rng.random(n) < 0.2,
+        policy_version=np.zeros(n, np.int64),
+        episode_id=np.arange(n, dtype=np.int64),
+    )
+
+
+def test_config_defaults_are_table_1_and_validated():
+    c = DDPGConfig()
+    assert (c.actor_lr, c.critic_lr, c.tau, c.gamma) == (2.5e-4, 2.5e-3, 0.01, 0.95)
+    assert (c.critic_weight_decay, c.batch_size, c.hidden) == (1e-4, 64, (400, 300))
+    for bad in ({"tau": 0.0}, {"gamma": 1.5}, {"actor_lr": -1.0}, {"adam_impl": "sgd"}, {"hidden": ()}):
+        with pytest.raises(ValueError):
+            DDPGConfig(**bad)
+
+
+def test_repeated_updates_on_a_fixed_batch_lower_the_td_error():
+    ddpg = DDPG(OBS, ACT, seed=0)
+    batch = make_batch()
+    first = ddpg.update(batch)
+    assert set(first) == {"losses/critic", "losses/actor", "q/mean", "q/target_mean", "td_error_abs_mean"}
+    assert all(isinstance(v, float) and np.isfinite(v) for v in first.values())
+    for _ in range(50):
+        last = ddpg.update(batch)
+    assert ddpg.updates == 51
+    assert last["td_error_abs_mean"] < 0.3 * first["td_error_abs_mean"]
+    assert last["losses/critic"] < 0.1 * first["losses/critic"]
+
+
+@pytest.mark.parametrize("adam_impl", ["fused", "foreach", "for-loop"])
+def test_adam_implementations_agree(adam_impl):
+    ref = DDPG(OBS, ACT, DDPGConfig(adam_impl="for-loop"), seed=1)
+    other = DDPG(OBS, ACT, DDPGConfig(adam_impl=adam_impl), seed=1)
+    for i in range(3):
+        a, b = ref.update(make_batch(seed=i)), other.update(make_batch(seed=i))
+    for k in a:
+        assert a[k] == pytest.approx(b[k], rel=1e-4, abs=1e-6)
+
+
+def test_polyak_averaging_matches_hand_computation():
+    tau = 0.25
+    ddpg = DDPG(OBS, ACT, DDPGConfig(tau=tau), seed=0)
+    with torch.no_grad():
+        for p in ddpg.actor_target.parameters():
+            p.fill_(1.0)
+        for p in ddpg.actor.parameters():
+            p.fill_(3.0)
+        for p in ddpg.critic_target.parameters():
+            p.fill_(-2.0)
+        for p in ddpg.critic.parameters():
+            p.fill_(2.0)
+    ddpg.soft_update()
+    # (1 - 0.25) * 1 + 0.25 * 3 = 1.5 and 0.75 * -2 + 0.25 * 2 = -1.0, exact in float32
+    assert all(torch.equal(p, torch.full_like(p, 1.5)) for p in ddpg.actor_target.parameters())
+    assert all(torch.equal(p, torch.full_like(p, -1.0)) for p in ddpg.critic_target.parameters())
+    assert all(torch.equal(p, torch.full_like(p, 3.0)) for p in ddpg.actor.parameters())  # online untouched
+    # and on random weights, against the formula
+    fresh = DDPG(OBS, ACT, DDPGConfig(tau=0.01), seed=3)
+    fresh.update(make_batch())  # online moved away from target
+    before = [(t.clone(), o.clone()) for t, o in zip(fresh._targets, fresh._online, strict=True)]
+    fresh.soft_update()
+    for (t0, o0), t1 in zip(before, fresh._targets, strict=True):
+        torch.testing.assert_close(t1, 0.99 * t0 + 0.01 * o0, rtol=1e-6, atol=1e-7)
+
+
+def test_truncation_bootstraps_and_termination_does_not():
+    ddpg = DDPG(OBS, ACT, DDPGConfig(gamma=0.9), seed=0)
+    with torch.no_grad():  # a target critic with a large, known bias: Q'(s', a') is far from 0
+        ddpg.critic_target.net[-1].bias.fill_(10.0)
+    b = make_batch(4)
+    batch = TransitionBatch(
+        **{
+            **vars(b),
+            "reward": np.array([1.0, 2.0, 3.0, 4.0], np.float32),
+            "terminated": np.array([False, False, True, True]),
+            "truncated": np.array([False, True, False, True]),
+        }
+    )
+    with torch.no_grad():
+        s2 = torch.from_numpy(batch.next_obs)
+        q_next = ddpg.critic_target(s2, ddpg.actor_target(s2)).squeeze(1).numpy()
+    assert np.all(q_next > 9)
+    target = ddpg.target_q(batch)
+    assert target.shape == (4, 1)
+    np.testing.assert_allclose(target[:2, 0], [1.0 + 0.9 * q_next[0], 2.0 + 0.9 * q_next[1]], rtol=1e-6)
+    np.testing.assert_array_equal(target[2:, 0], [3.0, 4.0])  # no bootstrap at all
+    metrics = ddpg.update(batch)  # the update regresses onto the same target
+    assert metrics["q/target_mean"] == pytest.approx(float(target.mean()), rel=1e-6)
+
+
+def test_state_dict_round_trip_reproduces_the_next_update():
+    a = DDPG(OBS, ACT, seed=0)
+    for i in range(4):
+        a.update(make_batch(seed=i))
+    saved = copy.deepcopy(a.state_dict())
+    b = DDPG(OBS, ACT, seed=123)  # different initial weights, overwritten by the load
+    b.load_state_dict(saved)
+    assert b.updates == a.updates == 4
+    batch = make_batch(seed=99)
+    ma, mb = a.update(batch), b.update(batch)
+    assert ma == mb
+    for name in ("actor", "critic", "actor_target", "critic_target"):
+        for pa, pb in zip(getattr(a, name).parameters(), getattr(b, name).parameters(), strict=True):
+            assert torch.equal(pa, pb), name
+
+
+def test_load_state_dict_rejects_other_dims():
+    small = DDPG(10, 2, DDPGConfig(hidden=(8, 8)), seed=0)
+    with pytest.raises(ValueError, match="obs_dim, act_dim, hidden"):
+        DDPG(OBS, ACT, seed=0).load_state_dict(small.state_dict())
+
+
+def test_update_checks_shapes_and_accepts_read_only_views():
+    ddpg = DDPG(OBS, ACT, seed=0)
+    b = make_batch(8)
+    with pytest.raises(ValueError, match=r"batch.action: expected a numpy array of shape \(8, 5\)"):
+        ddpg.update(TransitionBatch(**{**vars(b), "action": b.action[:, :4]}))
+    _, decoded = P.decode_transitions(P.encode_transitions("a0", b), OBS, ACT)  # read-only views
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        ddpg.update(decoded)
+
+
+def test_nets_shapes_and_bounds():
+    actor, critic = Actor(OBS, ACT), Critic(OBS, ACT)
+    obs = torch.randn(7, OBS) * 1e3
+    act = actor(obs)
+    assert act.shape == (7, ACT) and act.abs().max() <= 1.0
+    assert critic(obs, act).shape == (7, 1)
+    assert critic.net[0].in_features == OBS + ACT  # action joins at the input
+
+
+def test_actor_weights_travel_and_load():
+    ddpg = DDPG(OBS, ACT, seed=0)
+    ddpg.update(make_batch())
+    weights = ddpg.actor_weights()
+    version, got = P.decode_weights(P.encode_weights(ddpg.updates, weights), weight_shapes(ddpg.actor))
+    remote = Actor(OBS, ACT)
+    load_actor_weights(remote, got)
+    x = torch.randn(5, OBS)
+    assert version == 1
+    assert torch.equal(remote(x), ddpg.actor(x))
+    snapshot = actor_weights_numpy(ddpg.actor)
+    ddpg.update(make_batch(seed=1))  # later updates do not leak into an earlier snapshot
+    assert not np.array_equal(snapshot["net.0.weight"], actor_weights_numpy(ddpg.actor)["net.0.weight"])
+    with pytest.raises(ValueError, match="shape mismatch"):
+        load_actor_weights(Actor(OBS + 1, ACT), got)
+    with pytest.raises(ValueError, match="missing"):
+        load_actor_weights(remote, {k: v for k, v in got.items() if k != "net.0.bias"})
