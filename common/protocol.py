@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import re
+import zlib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, fields
 from typing import Any, NamedTuple
@@ -259,7 +260,9 @@ def _array_to_wire(arr: np.ndarray, dtype: np.dtype, name: str) -> dict[str, Any
     arr = np.ascontiguousarray(arr, dtype=dtype)
     if dtype.kind == "f" and not np.isfinite(arr).all():
         raise ValueError(f"{name}: expected finite floats, got NaN or inf")
-    return {"dtype": dtype.str, "shape": list(arr.shape), "data": arr.data if arr.size else b""}
+    data = arr.data if arr.size else b""
+    # A CRC-32 per array catches corruption that still decodes (a flipped bit in a float).
+    return {"dtype": dtype.str, "shape": list(arr.shape), "data": data, "crc": zlib.crc32(data)}
 
 
 def _array_header(obj: object, name: str, allowed: dict[str, np.dtype]) -> tuple[np.dtype, list[int], object]:
@@ -273,10 +276,11 @@ def _array_header(obj: object, name: str, allowed: dict[str, np.dtype]) -> tuple
     shape = obj.get("shape")
     if type(shape) is not list or not all(type(d) is int and d >= 0 for d in shape):
         raise ProtocolError(f"{name}: shape expected a list of non-negative ints, got {shape!r:.80}")
-    return dtype, shape, obj.get("data")
+    return dtype, shape, (obj.get("data"), obj.get("crc"))
 
 
-def _array_body(name: str, dtype: np.dtype, shape: list[int], data: object, copy: bool) -> np.ndarray:
+def _array_body(name: str, dtype: np.dtype, shape: list[int], data_crc: object, copy: bool) -> np.ndarray:
+    data, crc = data_crc
     nbytes = math.prod(shape) * dtype.itemsize
     if type(data) is not bytes or len(data) != nbytes:
         got = len(data) if isinstance(data, bytes) else type(data).__name__
@@ -287,6 +291,8 @@ def _array_body(name: str, dtype: np.dtype, shape: list[int], data: object, copy
             raise ProtocolError(f"{name}: expected finite floats, got NaN or inf")
     elif dtype.kind == "b" and arr.size and arr.view(np.uint8).max() > 1:
         raise ProtocolError(f"{name}: bool bytes must be 0 or 1")
+    if type(crc) is not int or zlib.crc32(data) != crc:
+        raise ProtocolError(f"{name}: CRC-32 mismatch (corrupted data), expected {crc!r:.20}")
     return arr.copy() if copy else arr
 
 

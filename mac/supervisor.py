@@ -23,6 +23,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import zenoh
+
 from common import bus, protocol
 from common.config import RunConfig
 from common.service import atomic_write
@@ -64,7 +66,8 @@ def read_state(run_path: Path) -> dict | None:
 class Supervisor:
     """Starts, watches, restarts and stops a run's services."""
 
-    def __init__(self, config: RunConfig, config_file: Path, resume: bool):
+    def __init__(self, config: RunConfig, config_file: Path, resume: bool,
+                 layout: list[tuple[str, str]] | None = None):
         self.config = config
         self.config_file = config_file
         self.resume = resume
@@ -75,8 +78,9 @@ class Supervisor:
         self.stats: dict[tuple[str, str], dict] = {}
         self.alive: set[str] = set()
         self._lock = threading.Lock()
-        self.children = [Child("replay", "0"), Child("learner", "0")]
-        self.children += [Child("actor", str(i)) for i in range(config.actors)]
+        if layout is None:  # the whole program: replay, learner, N actors
+            layout = [("replay", "0"), ("learner", "0")] + [("actor", str(i)) for i in range(config.actors)]
+        self.children = [Child(service, sid) for service, sid in layout]
         self.session = None
 
     # ------------------------------------------------------------------------------- bus side
@@ -102,7 +106,7 @@ class Supervisor:
             return
         name = f"{service}/{sid}"
         with self._lock:
-            if sample.kind == sample.kind.PUT:
+            if sample.kind == zenoh.SampleKind.PUT:
                 self.alive.add(name)
             else:
                 self.alive.discard(name)
@@ -137,6 +141,12 @@ class Supervisor:
         for child in self.children:
             self._spawn(child)
         self.write_state()
+
+    def add_child(self, service: str, sid: str) -> None:
+        """Start one more service in a running layout."""
+        child = Child(service, sid)
+        self.children.append(child)
+        self._spawn(child)
 
     def all_alive(self) -> bool:
         with self._lock:

@@ -61,6 +61,11 @@ class Mixer:
         return max(s, 0.0)
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    # np.cross costs ~45 us per call in axis bookkeeping; this is the 3-vector formula.
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
 @dataclass(frozen=True)
 class ControllerGains:
     vel_p: tuple[float, float, float] = (2.2, 2.2, 3.0)  # 1/s: velocity error -> acceleration
@@ -110,9 +115,10 @@ class VelocityController:
         vx, vy, vz, yaw_rate = command
         v_cmd = np.array([c * vx - s * vy, s * vx + c * vy, vz])
         err = v_cmd - vel_world
-        self._integral = np.clip(self._integral + err * dt, -g.integral_limit, g.integral_limit)
+        self._integral += err * dt
+        np.clip(self._integral, -g.integral_limit, g.integral_limit, out=self._integral)
         acc = self._kvp * err + self._kvi * self._integral
-        acc[2] = np.clip(acc[2], -g.max_acc_z, g.max_acc_z)
+        acc[2] = min(max(acc[2], -g.max_acc_z), g.max_acc_z)
         # Desired thrust direction, tilt limited.
         f = np.array([acc[0], acc[1], acc[2] + GRAVITY])
         f[2] = max(f[2], 0.2 * GRAVITY)
@@ -124,10 +130,9 @@ class VelocityController:
         b3 = rot[:, 2]
         thrust = self.mass * float(np.dot(f, b3))
         # Desired rotation with the current yaw heading; yaw itself is rate controlled.
-        b1c = np.array([c, s, 0.0])
-        b2d = np.cross(b3d, b1c)
+        b2d = _cross(b3d, np.array([c, s, 0.0]))
         b2d /= np.linalg.norm(b2d)
-        b1d = np.cross(b2d, b3d)
+        b1d = _cross(b2d, b3d)
         rd = np.column_stack([b1d, b2d, b3d])
         e = rd.T @ rot - rot.T @ rd
         e_rot = 0.5 * np.array([e[2, 1], e[0, 2], e[1, 0]])

@@ -60,7 +60,8 @@ class SqueezeDroneEnv(gym.Env):
 
     ## Info
     `is_success`, `gap_passed`, `collision`, `out_of_bounds`, `xi` (normalised), `xi_rad`,
-    `width_m` (current lateral width), `distance_to_person`, and the `reward_*` terms.
+    `width_m` (current lateral width from the arm geometry; `width_m()` measures it from the collision
+    geoms), `distance_to_person`, and the `reward_*` terms.
 
     ## Arguments
     `morphology` ("squeezable" | "fixed"), `depth_shape` (H, W; (480, 848) reproduces the paper),
@@ -305,7 +306,7 @@ class SqueezeDroneEnv(gym.Env):
             "out_of_bounds": bool(out),
             "xi": min(max(self.xi / self.drone.xi_max, 0.0), 1.0),
             "xi_rad": self.xi,
-            "width_m": self.width_m(),
+            "width_m": 2.0 * self.drone.half_width(max(self.xi, 0.0)),
             "distance_to_person": float(np.linalg.norm(pos[:2] - np.array(self.scene.person_pos[:2]))),
             "reward_progress": float(terms[0]),
             "reward_success": float(terms[1]),

@@ -67,19 +67,22 @@ class PrefetchSampler:
             self._querier.get(handler=zenoh.handlers.Callback(self._on_reply, lambda: self.ready.put(_DONE)),
                               payload=payload)
 
-    def next_batch(self, stop: threading.Event) -> protocol.TransitionBatch | None:
-        """The next sampled batch, or None when stopping. Waits (briefly backing off) while not ready."""
+    def next_batch(self, stop: threading.Event, idle=lambda: None) -> protocol.TransitionBatch | None:
+        """The next sampled batch, or None when stopping. While the replay is not ready it backs off
+        briefly and calls `idle()` (the server publishes its stats from there)."""
         while not stop.is_set():
             self.fill()
             try:
                 item = self.ready.get(timeout=0.1)
             except queue.Empty:
+                idle()
                 continue
             if item is _DONE:
                 self.in_flight -= 1
             elif item.batch is None:
                 self.not_ready += 1
-                stop.wait(0.005)  # the replay asked us to wait for data
+                idle()
+                stop.wait(0.02)  # the replay asked us to wait for data
             else:
                 return item.batch
         return None
@@ -189,7 +192,7 @@ class LearnerServer:
         stop = self.shell.stop
         while not stop.is_set():
             t0 = time.perf_counter()
-            batch = self.sampler.next_batch(stop)
+            batch = self.sampler.next_batch(stop, idle=lambda: self.shell.maybe_publish_stats(self.stats))
             self.wait_s += time.perf_counter() - t0
             if batch is None:
                 break

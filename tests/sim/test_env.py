@@ -53,6 +53,7 @@ def test_width_ratio_from_collision_geometry(env):
     ratio = env.width_m() / w_x
     assert ratio == pytest.approx(WIDTH_RATIO, abs=0.005)
     assert info["xi"] > 0.9 and info["width_m"] < 0.3
+    assert info["width_m"] == pytest.approx(env.width_m(), abs=0.01)  # info agrees with the geoms
 
 
 def test_servo_has_finite_speed(env):

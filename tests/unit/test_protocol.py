@@ -339,3 +339,13 @@ def test_decode_is_fast():
         P.decode_transitions(payload, OBS, ACT)
     per_call_us = (time.perf_counter() - t0) / n * 1e6
     assert per_call_us < 500, f"decode of a 64-transition batch took {per_call_us:.0f} us"
+
+
+def test_flipped_bit_inside_float_data_is_caught_by_crc():
+    good = P.encode_transitions("a0", make_batch(8))
+    msg = raw(good)
+    data = bytearray(msg["fields"]["obs"]["data"])
+    data[17] ^= 0x01  # still a finite float: only the checksum can tell
+    msg["fields"]["obs"]["data"] = bytes(data)
+    with pytest.raises(ProtocolError, match="CRC"):
+        P.decode_transitions(repack(msg), OBS, ACT)

@@ -1,0 +1,457 @@
+"""`mac bench`: MAC's throughput side by side with bare in-process loops and Stable-Baselines3 DDPG.
+
+Every figure is measured in this one run, so ratios compare like with like on a noisy machine:
+1. actor: bare loop (env step + encode + actor forward) vs the actor service publishing to a replay
+2. learner: bare DDPG updates on an in-memory batch vs the learner fed by the replay over Zenoh
+3. replay: ingest from several publishers, and sampled batches of 64 per second, at 10 k and 500 k
+4. SB3 DDPG on the same env, encoder, nets, hyperparameters and update-to-data ratio
+5. scaling: the whole system with 1, 2 and 4 actors
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import typer
+
+from common import bus, protocol
+from common.config import RunConfig, load_config, to_toml
+from common.protocol import ACT_DIM, OBS_DIM
+
+log = logging.getLogger("mac.bench")
+
+
+# ----------------------------------------------------------------------------- bare loops
+def _encoded_env(config: RunConfig, seed: int):
+    import gymnasium as gym
+
+    from common.nets.vae import DepthEncoder
+
+    env = gym.make("mac/SqueezeDrone-v0", morphology=config.env.morphology, depth_shape=config.env.depth_shape,
+                   max_episode_steps=config.env.max_episode_steps)
+    encoder = DepthEncoder.load(config.actor.vae_path or None)
+    return env, encoder
+
+
+def bare_actor_steps_per_s(config: RunConfig, steps: int) -> float:
+    """Env step + encode + actor forward in one process: what the actor service does minus the bus."""
+    import torch
+
+    from common.nets.policy import Actor
+
+    torch.set_num_threads(1)
+    env, encoder = _encoded_env(config, 0)
+    actor = Actor(OBS_DIM, ACT_DIM, tuple(config.learner.hidden)).requires_grad_(False)
+    rng = np.random.default_rng(0)
+    obs, _ = env.reset(seed=0)
+    for k in range(steps + 10):
+        if k == 10:
+            t0 = time.perf_counter()
+        x = np.concatenate([encoder.encode(obs["depth"][None])[0], obs["xi"]])[None]
+        with torch.inference_mode():
+            a = actor(torch.from_numpy(x)).numpy()[0]
+        a = np.clip(a + rng.normal(0, 0.2, ACT_DIM), -1, 1).astype(np.float32)
+        obs, _, term, trunc, _ = env.step(a)
+        if term or trunc:
+            obs, _ = env.reset()
+    rate = steps / (time.perf_counter() - t0)
+    env.close()
+    return rate
+
+
+def synthetic_batch(n: int, seed: int = 0) -> protocol.TransitionBatch:
+    rng = np.random.default_rng(seed)
+    b = protocol.TransitionBatch.zeros(n)
+    b.obs[:] = rng.normal(size=b.obs.shape)
+    b.next_obs[:] = rng.normal(size=b.obs.shape)
+    b.action[:] = rng.uniform(-1, 1, b.action.shape)
+    b.reward[:] = rng.normal(size=n)
+    b.episode_id[:] = np.arange(n)
+    return b
+
+
+def bare_learner_updates_per_s(config: RunConfig, updates: int) -> float:
+    import torch
+
+    from services.learner.ddpg import DDPG, DDPGConfig
+
+    torch.set_num_threads(config.learner.torch_threads)
+    ddpg = DDPG(OBS_DIM, ACT_DIM, DDPGConfig(batch_size=64), device=config.learner.device, seed=0)
+    batch = synthetic_batch(64)
+    for _ in range(10):
+        ddpg.update(batch)
+    t0 = time.perf_counter()
+    for _ in range(updates):
+        ddpg.update(batch)
+    return updates / (time.perf_counter() - t0)
+
+
+# ------------------------------------------------------------------------- service runs
+class ServiceRun:
+    """Some of the run's services as real processes behind a router in this process."""
+
+    def __init__(self, base: RunConfig, layout: list[tuple[str, str]], tmp: Path, name: str, **sections):
+        from mac.supervisor import Supervisor
+
+        cfg = replace(base, run=name, run_dir=str(tmp), listen=bus.free_tcp_endpoint(), stats_interval_s=0.5)
+        for section, values in sections.items():
+            cfg = replace(cfg, **{section: replace(getattr(cfg, section), **values)})
+        cfg.path.mkdir(parents=True, exist_ok=True)
+        self.config_file = cfg.path / "config.toml"
+        self.config_file.write_text(to_toml(cfg))
+        self.config = cfg
+        self.sup = Supervisor(cfg, self.config_file, resume=False, layout=layout)
+
+    def __enter__(self) -> ServiceRun:
+        self.sup.start()
+        deadline = time.monotonic() + 120
+        while not self.sup.all_alive():
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"services did not come up; logs in {self.config.path / 'logs'}")
+            time.sleep(0.1)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.sup.stop()
+
+    def stats(self, service: str, sid: str = "0") -> dict:
+        return self.sup.snapshot_stats().get((service, sid), {})
+
+    def wait(self, predicate, timeout: float = 120.0) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if predicate():
+                return
+            time.sleep(0.1)
+        raise RuntimeError("benchmark condition not reached in time")
+
+    def window(self, seconds: float, fields: dict) -> dict:
+        """Rates over a window: counters sampled at both ends (fields: name -> (service, id, counter))."""
+        def read():
+            return {k: float(self.stats(s, i).get(c, 0) or 0) for k, (s, i, c) in fields.items()}
+
+        a, t0 = read(), time.monotonic()
+        time.sleep(seconds)
+        b, t1 = read(), time.monotonic()
+        return {k: (b[k] - a[k]) / (t1 - t0) for k in fields}
+
+
+def actor_service_steps_per_s(base: RunConfig, tmp: Path, seconds: float) -> float:
+    no_limit = {"error_buffer": 1e12, "snapshot_interval_s": 0.0}
+    with ServiceRun(base, [("replay", "0"), ("actor", "0")], tmp, "bench-actor", replay=no_limit) as run:
+        run.wait(lambda: run.stats("actor").get("env_steps", 0) > 20)
+        return run.window(seconds, {"steps": ("actor", "0", "env_steps")})["steps"]
+
+
+def fill_replay(endpoint: str, run: str, total: int, batch: int = 256) -> None:
+    keys = protocol.Keys(run)
+    with bus.open_session(mode="client", connect=[endpoint]) as s:
+        import zenoh
+
+        pub = s.declare_publisher(keys.transitions("fill"), congestion_control=zenoh.CongestionControl.BLOCK)
+        payload = protocol.encode_transitions("fill", synthetic_batch(batch))
+        for _ in range(-(-total // batch)):
+            pub.put(payload)
+
+
+def learner_service_updates_per_s(base: RunConfig, tmp: Path, seconds: float) -> dict:
+    no_limit = {"error_buffer": 1e12, "min_size_to_sample": 1000, "snapshot_interval_s": 0.0}
+    with ServiceRun(base, [("replay", "0")], tmp, "bench-learner", replay=no_limit,
+                    learner={"checkpoint_interval_s": 0.0}) as run:
+        fill_replay(run.config.listen, run.config.run, 10_000)
+        run.wait(lambda: run.stats("replay").get("size", 0) >= 10_000)
+        run.sup.add_child("learner", "0")
+        run.wait(lambda: run.stats("learner").get("updates", 0) > 50)
+        return run.window(seconds, {"updates": ("learner", "0", "updates")})
+
+
+def replay_figures(base: RunConfig, tmp: Path, seconds: float, stored: int, publishers: int = 3) -> dict:
+    """Ingest from `publishers` threads, then sampled batches of 64 with 16 queries in flight."""
+    no_limit = {"error_buffer": 1e15, "min_size_to_sample": 64, "snapshot_interval_s": 0.0,
+                "capacity": max(stored, 10_000)}
+    with ServiceRun(base, [("replay", "0")], tmp, f"bench-replay-{stored}", replay=no_limit) as run:
+        fill_replay(run.config.listen, run.config.run, stored)
+        run.wait(lambda: run.stats("replay").get("size", 0) >= stored * 0.99, 300)
+        # Ingest: publishers stream batches of 256 for `seconds`.
+        stop = threading.Event()
+
+        def publish(i):
+            keys = protocol.Keys(run.config.run)
+            with bus.open_session(mode="client", connect=[run.config.listen]) as s:
+                import zenoh
+
+                pub = s.declare_publisher(keys.transitions(f"p{i}"),
+                                          congestion_control=zenoh.CongestionControl.BLOCK)
+                payload = protocol.encode_transitions(f"p{i}", synthetic_batch(256, i))
+                while not stop.is_set():
+                    pub.put(payload)
+
+        threads = [threading.Thread(target=publish, args=(i,), daemon=True) for i in range(publishers)]
+        for t in threads:
+            t.start()
+        time.sleep(0.5)
+        ingest = run.window(seconds, {"inserts": ("replay", "0", "total_inserted")})["inserts"]
+        stop.set()
+        for t in threads:
+            t.join(10)
+        batches = _sample_rate(run.config.listen, run.config.run, seconds)
+    return {"inserts_per_s": ingest, "sampled_batches_per_s": batches}
+
+
+def _sample_rate(endpoint: str, run: str, seconds: float, in_flight: int = 16) -> float:
+    import zenoh
+
+    keys = protocol.Keys(run)
+    done = threading.Semaphore(0)
+    got = [0]
+    with bus.open_session(mode="client", connect=[endpoint]) as s:
+        q = s.declare_querier(keys.replay_sample, timeout=5.0)
+        payload = protocol.encode_sample_request(64, 1)
+
+        def on_reply(reply):
+            if reply.ok is not None:
+                protocol.decode_sample_reply(reply.ok.payload.to_bytes(), OBS_DIM, ACT_DIM)
+                got[0] += 1
+
+        def issue():
+            q.get(handler=zenoh.handlers.Callback(on_reply, done.release), payload=payload)
+
+        for _ in range(in_flight):
+            issue()
+        t0 = time.monotonic()
+        start_count = None
+        while time.monotonic() - t0 < seconds + 0.5:
+            done.acquire(timeout=5.0)
+            if start_count is None and time.monotonic() - t0 > 0.5:
+                start_count, t_start = got[0], time.monotonic()
+            issue()
+        rate = (got[0] - (start_count or 0)) / (time.monotonic() - t_start)
+        for _ in range(in_flight):
+            done.acquire(timeout=5.0)
+        q.undeclare()
+    return rate
+
+
+def system_figures(base: RunConfig, tmp: Path, actors: int, seconds: float) -> dict:
+    """The whole program (replay, learner, N actors) at its configured update-to-data ratio."""
+    layout = [("replay", "0"), ("learner", "0")] + [("actor", str(i)) for i in range(actors)]
+    # A narrow limiter window, so that the measured window runs at the configured update-to-data ratio.
+    rc = base.replay
+    narrow = max(rc.samples_per_insert * base.actor.publish_batch * 2, 4 * base.learner.batch_size)
+    with ServiceRun(base, layout, tmp, f"bench-system-{actors}",
+                    replay={"snapshot_interval_s": 0.0, "error_buffer": narrow, "min_size_to_sample": 500},
+                    learner={"checkpoint_interval_s": 0.0}) as run:
+        run.wait(lambda: run.stats("learner").get("updates", 0) > 20, 240)
+        fields = {f"a{i}": ("actor", str(i), "env_steps") for i in range(actors)}
+        fields.update(updates=("learner", "0", "updates"), inserts=("replay", "0", "total_inserted"),
+                      sampled=("replay", "0", "total_sampled"))
+        w = run.window(seconds, fields)
+        lrn = run.stats("learner")
+        return {
+            "actors": actors,
+            "env_steps_per_s": sum(w[f"a{i}"] for i in range(actors)),
+            "updates_per_s": w["updates"],
+            "replay_inserts_per_s": w["inserts"],
+            "replay_samples_per_s": w["sampled"],
+            "policy_lag_mean": lrn.get("lag_mean"),
+            "policy_lag_max": lrn.get("lag_max"),
+        }
+
+
+# ------------------------------------------------------------------------------------ SB3
+def sb3_figures(config: RunConfig, steps: int, learning_starts: int) -> dict:
+    """SB3 DDPG on the same frozen-encoder observation, nets, hyperparameters and update-to-data ratio."""
+    import gymnasium as gym
+    import torch
+    from stable_baselines3 import DDPG as SB3DDPG
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.noise import NormalActionNoise
+
+    torch.set_num_threads(1)
+    env, encoder = _encoded_env(config, 0)
+
+    class Encoded(gym.ObservationWrapper):
+        def __init__(self, env):
+            super().__init__(env)
+            self.observation_space = gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32)
+
+        def observation(self, obs):
+            return np.concatenate([encoder.encode(obs["depth"][None])[0], obs["xi"]]).astype(np.float32)
+
+    lc = config.learner
+    utd = config.replay.samples_per_insert / lc.batch_size  # updates per env step
+    train_freq = max(1, round(1 / utd)) if utd <= 1 else 1
+    gradient_steps = max(1, round(utd)) if utd > 1 else 1
+
+    class Clock(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            self.t0 = None
+
+        def _on_step(self) -> bool:
+            if self.num_timesteps == learning_starts:
+                self.t0 = time.perf_counter()
+            return True
+
+    model = SB3DDPG(
+        "MlpPolicy", Encoded(env), learning_rate=lc.actor_lr, buffer_size=config.replay.capacity,
+        learning_starts=learning_starts, batch_size=lc.batch_size, tau=lc.tau, gamma=lc.gamma,
+        train_freq=train_freq, gradient_steps=gradient_steps,
+        action_noise=NormalActionNoise(np.zeros(ACT_DIM), config.actor.noise_sigma * np.ones(ACT_DIM)),
+        policy_kwargs=dict(net_arch=list(lc.hidden)), seed=0, device=lc.device, verbose=0,
+    )
+    # SB3 has one learning-rate schedule for both nets (speed does not depend on it); the critic's
+    # weight decay is Table 1's, as in MAC's learner.
+    for group in model.critic.optimizer.param_groups:
+        group["weight_decay"] = lc.critic_weight_decay
+    clock = Clock()
+    model.learn(total_timesteps=learning_starts + steps, callback=clock)
+    elapsed = time.perf_counter() - clock.t0
+    env.close()
+    return {"env_steps_per_s": steps / elapsed, "updates_per_s": steps * utd / elapsed,
+            "train_freq": train_freq, "gradient_steps": gradient_steps}
+
+
+# ---------------------------------------------------------------------------------- command
+@dataclass(frozen=True)
+class Budget:
+    window_s: float  # measuring window of each service figure
+    steps: int  # bare-loop steps / updates, SB3 steps after learning starts
+    stored: tuple[int, int]  # replay sizes for the "does cost grow with size" pair
+    actor_counts: tuple[int, ...]
+    name: str
+
+
+FULL = Budget(15.0, 1500, (10_000, 500_000), (1, 2, 4), "full")
+QUICK = Budget(4.0, 300, (10_000, 100_000), (1, 2, 4), "quick")
+TINY = Budget(1.0, 20, (1_000, 4_000), (1,), "tiny")  # the benchmark's own tests
+
+
+def run_bench(config: RunConfig, budget: Budget, progress=None) -> dict:
+    window, steps = budget.window_s, budget.steps
+    small, large = budget.stored
+    tmp = Path(tempfile.mkdtemp(prefix="mac-bench-"))
+    results: dict = {"budget": budget.name, "date": time.strftime("%Y-%m-%d"), "window_s": window,
+                     "replay_sizes": [small, large]}
+    phases = [
+        ("bare actor", lambda: results.update(bare_actor_steps_per_s=bare_actor_steps_per_s(config, steps))),
+        ("actor service", lambda: results.update(
+            actor_service_steps_per_s=actor_service_steps_per_s(config, tmp, window))),
+        ("bare learner", lambda: results.update(
+            bare_learner_updates_per_s=bare_learner_updates_per_s(config, steps))),
+        ("learner service", lambda: results.update(
+            learner_service_updates_per_s=learner_service_updates_per_s(config, tmp, window)["updates"])),
+        ("replay small", lambda: results.update(replay_small=replay_figures(config, tmp, window / 2, small))),
+        ("replay large", lambda: results.update(replay_large=replay_figures(config, tmp, window / 2, large))),
+        ("sb3", lambda: results.update(sb3=sb3_figures(config, steps, min(200, 10 * steps)))),
+    ]
+    for n in budget.actor_counts:
+        phases.append((f"system x{n}", lambda n=n: results.setdefault("scaling", []).append(
+            system_figures(config, tmp, n, window))))
+    for name, fn in phases:
+        if progress is not None:
+            progress(name)
+        log.info("bench: %s", name)
+        fn()
+    best = max(results["scaling"], key=lambda r: r["env_steps_per_s"])
+    results.update(
+        actor_overhead_ratio=results["actor_service_steps_per_s"] / results["bare_actor_steps_per_s"],
+        learner_ratio=results["learner_service_updates_per_s"] / results["bare_learner_updates_per_s"],
+        replay_inserts_per_s=min(results["replay_small"]["inserts_per_s"], results["replay_large"]["inserts_per_s"]),
+        replay_samples_per_s=min(results["replay_small"]["sampled_batches_per_s"],
+                                 results["replay_large"]["sampled_batches_per_s"]),
+        vs_sb3_steps_ratio=best["env_steps_per_s"] / results["sb3"]["env_steps_per_s"],
+        best_actors=best["actors"],
+    )
+    return results
+
+
+def _print_table(r: dict) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=f"mac bench ({r['budget']}, {r['date']})")
+    t.add_column("figure")
+    t.add_column("MAC", justify="right")
+    t.add_column("baseline", justify="right")
+    t.add_column("ratio", justify="right")
+    t.add_row("actor env steps/s (service vs bare loop)", f"{r['actor_service_steps_per_s']:.0f}",
+              f"{r['bare_actor_steps_per_s']:.0f}", f"{r['actor_overhead_ratio']:.2f}")
+    t.add_row("learner updates/s (service vs bare loop)", f"{r['learner_service_updates_per_s']:.0f}",
+              f"{r['bare_learner_updates_per_s']:.0f}", f"{r['learner_ratio']:.2f}")
+    for key, size in zip(("replay_small", "replay_large"), r["replay_sizes"], strict=True):
+        t.add_row(f"replay at {size:,}: inserts/s | batches of 64/s", f"{r[key]['inserts_per_s']:,.0f}",
+                  f"{r[key]['sampled_batches_per_s']:,.0f}", "")
+    t.add_row(f"env steps/s: MAC ({r['best_actors']} actors) vs SB3 DDPG",
+              f"{max(s['env_steps_per_s'] for s in r['scaling']):.0f}", f"{r['sb3']['env_steps_per_s']:.0f}",
+              f"{r['vs_sb3_steps_ratio']:.2f}")
+    for s in r["scaling"]:
+        t.add_row(f"system, {s['actors']} actor(s): steps/s | updates/s | lag mean",
+                  f"{s['env_steps_per_s']:.0f}", f"{s['updates_per_s']:.0f}", _f(s["policy_lag_mean"]))
+    Console().print(t)
+
+
+def _f(x) -> str:
+    return "-" if x is None else f"{x:.1f}"
+
+
+def plot(r: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(13, 4))
+    ratios = {"actor overhead": r["actor_overhead_ratio"], "learner": r["learner_ratio"],
+              "vs SB3 steps": r["vs_sb3_steps_ratio"]}
+    axes[0].bar(list(ratios), list(ratios.values()), color=["tab:blue", "tab:orange", "tab:green"])
+    axes[0].axhline(0.9, ls="--", c="gray", lw=1)
+    axes[0].set_title("ratios (goal: >= 0.9, >= 0.9, >= 2)")
+    n = [s["actors"] for s in r["scaling"]]
+    axes[1].plot(n, [s["env_steps_per_s"] for s in r["scaling"]], "o-", label="env steps/s")
+    axes[1].plot(n, [s["updates_per_s"] for s in r["scaling"]], "s-", label="updates/s")
+    axes[1].axhline(r["sb3"]["env_steps_per_s"], ls="--", c="tab:red", label="SB3 env steps/s")
+    axes[1].set_xlabel("actors")
+    axes[1].set_xticks(n)
+    axes[1].legend()
+    axes[1].set_title("scaling on this machine")
+    keys = ("replay_small", "replay_large")
+    labels = [f"{n // 1000}k" for n in r["replay_sizes"]]
+    axes[2].bar([f"ingest {x}" for x in labels], [r[k]["inserts_per_s"] / 1e3 for k in keys])
+    axes[2].bar([f"sample {x}" for x in labels], [r[k]["sampled_batches_per_s"] / 1e3 for k in keys])
+    axes[2].set_title("replay: k transitions/s in, k batches of 64/s out")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def bench(
+    quick: Annotated[bool, typer.Option(help="Short windows (a few minutes) instead of steadier ones.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the figures as JSON.")] = False,
+    out: Annotated[Path | None, typer.Option(help="Also write bench.json and bench.png to this folder.")] = None,
+    config: Annotated[Path | None, typer.Option(help="Run config (TOML) to benchmark with.")] = None,
+) -> None:
+    """Measure MAC against bare loops and Stable-Baselines3 DDPG, as ratios from one run."""
+    from rich.progress import Progress
+
+    cfg = load_config(config)
+    budget = QUICK if quick else FULL
+    with Progress(transient=True) as progress:
+        task = progress.add_task("bench", total=7 + len(budget.actor_counts))
+        results = run_bench(cfg, budget, progress=lambda name: progress.update(task, advance=1, description=name))
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "bench.json").write_text(json.dumps(results, indent=2))
+        plot(results, out / "bench.png")
+    if as_json:
+        typer.echo(json.dumps(results))
+    else:
+        _print_table(results)

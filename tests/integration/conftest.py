@@ -1,0 +1,127 @@
+"""Fixtures for integration tests: real Zenoh sessions on free loopback ports, real service processes."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from common import bus, protocol
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def write_config(tmp_path: Path, endpoint: str, run: str = "it", **sections) -> Path:
+    """A small, fast run config (tiny replay, frequent stats) with per-test sections merged in."""
+    base = {
+        "": {"run": run, "run_dir": str(tmp_path / "runs"), "listen": endpoint, "stats_interval_s": 0.5},
+        "replay": {"capacity": 20000, "min_size_to_sample": 128, "snapshot_interval_s": 0},
+        "learner": {"checkpoint_interval_s": 0, "publish_every": 10},
+        "actor": {"publish_interval_s": 0.2, "publish_batch": 32},
+        "env": {"max_episode_steps": 200},
+        "supervisor": {"restart_backoff_s": 0.5, "stop_timeout_s": 30.0},
+    }
+    for name, values in sections.items():
+        base.setdefault(name, {}).update(values)
+    lines = [f"{k} = {json.dumps(v)}" for k, v in base.pop("").items()]
+    for name, values in base.items():
+        lines.append(f"[{name}]")
+        lines += [f"{k} = {json.dumps(v)}" for k, v in values.items()]
+    path = tmp_path / "mac.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@pytest.fixture
+def endpoint() -> str:
+    return bus.free_tcp_endpoint()
+
+
+@pytest.fixture
+def router(endpoint):
+    """This test's Zenoh router on a free loopback port; services connect to it as clients."""
+    with bus.open_session(mode="router", listen=[endpoint]) as session:
+        yield session
+
+
+class ServiceProcs:
+    """Starts `python -m services.<name>` processes and makes sure none outlives the test."""
+
+    def __init__(self, tmp_path: Path):
+        self.tmp_path = tmp_path
+        self.procs: list[subprocess.Popen] = []
+
+    def start(self, name: str, config: Path, endpoint: str, sid: str = "0", resume: bool = False):
+        log = open(self.tmp_path / f"{name}-{sid}.log", "ab")
+        cmd = [sys.executable, "-m", f"services.{name}", "--config", str(config), "--connect", endpoint, "--id", sid]
+        if resume:
+            cmd.append("--resume")
+        env = {**os.environ, "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"}
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT, env=env)
+        self.procs.append(proc)
+        return proc
+
+    def stop(self, proc: subprocess.Popen, timeout: float = 30.0) -> int:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+        return proc.wait(timeout)
+
+    def log(self, name: str, sid: str = "0") -> str:
+        return (self.tmp_path / f"{name}-{sid}.log").read_text(errors="replace")
+
+    def close(self) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+
+
+@pytest.fixture
+def services(tmp_path):
+    procs = ServiceProcs(tmp_path)
+    yield procs
+    procs.close()
+
+
+class StatsWatch:
+    """Latest stats per (service, id) of one run, from a subscriber in the test's own session."""
+
+    def __init__(self, session, run: str):
+        self.latest: dict[tuple[str, str], dict] = {}
+        self._sub = session.declare_subscriber(protocol.Keys(run).stats_all, self._on)
+
+    def _on(self, sample) -> None:
+        try:
+            st = protocol.decode_stats(sample.payload.to_bytes())
+        except protocol.ProtocolError:
+            return  # the flood test sends junk here too
+        self.latest[(st.service, st.id)] = st.fields
+
+    def get(self, service: str, sid: str = "0") -> dict:
+        return self.latest.get((service, sid), {})
+
+    def wait(self, predicate, timeout: float = 60.0, what: str = "condition") -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            try:
+                if predicate(self):
+                    return
+            except (KeyError, TypeError):
+                pass
+            time.sleep(0.1)
+        raise AssertionError(f"timed out after {timeout} s waiting for {what}; last stats: {self.latest}")
+
+
+def wait_until(predicate, timeout: float = 30.0, what: str = "condition") -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")

@@ -1,0 +1,26 @@
+"""`mac bench` on a tiny budget: every figure is there and positive (speed itself is never asserted)."""
+
+from __future__ import annotations
+
+import json
+
+from common.config import load_config
+from mac.bench import TINY, plot, run_bench
+
+REQUIRED = ("actor_overhead_ratio", "learner_ratio", "replay_inserts_per_s", "replay_samples_per_s",
+            "vs_sb3_steps_ratio")
+
+
+def test_bench_tiny_budget(tmp_path):
+    results = run_bench(load_config(None), TINY)
+    for key in REQUIRED:
+        assert results[key] > 0, key
+    assert results["bare_actor_steps_per_s"] > 0 and results["actor_service_steps_per_s"] > 0
+    assert results["bare_learner_updates_per_s"] > 0 and results["learner_service_updates_per_s"] > 0
+    assert results["sb3"]["env_steps_per_s"] > 0 and results["sb3"]["updates_per_s"] > 0
+    assert [s["actors"] for s in results["scaling"]] == [1]
+    s = results["scaling"][0]
+    assert s["env_steps_per_s"] > 0 and s["updates_per_s"] > 0 and s["policy_lag_mean"] is not None
+    json.dumps(results)  # the --json output is plain JSON
+    plot(results, tmp_path / "bench.png")
+    assert (tmp_path / "bench.png").stat().st_size > 10_000

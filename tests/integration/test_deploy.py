@@ -1,0 +1,255 @@
+"""deploy/: the compose file validates, its configs load, and services on "other hosts" train through a lone router.
+
+The multi-host test stays on loopback: a standalone router (deploy/router.py, with the compose router's own
+settings file) on a free 127.0.0.1 port, and the replay, the learner and an actor as separate processes that
+know the router only from --connect, as they would on other machines.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from common import bus
+from common.config import load_config
+from common.nets.vae import default_vae_path
+from tests.integration.conftest import ROOT, StatsWatch, wait_until, write_config
+
+DEPLOY = ROOT / "deploy"
+SERVICES = {"router", "replay", "learner", "actor"}
+ROUTER_ENDPOINT = "tcp/router:7447"  # what every service in the compose network connects to
+
+
+# ------------------------------------------------------------------------------------------------ helpers
+def _json5(path: Path) -> dict:
+    """The deploy/zenoh files are JSON apart from whole-line // comments."""
+    lines = [ln for ln in path.read_text().splitlines() if not ln.lstrip().startswith("//")]
+    return json.loads("\n".join(lines))
+
+
+def _compose_tools() -> list[list[str]]:
+    tools = []
+    if shutil.which("docker-compose"):
+        tools.append(["docker-compose"])
+    docker = shutil.which("docker")
+    if docker and subprocess.run([docker, "compose", "version"], capture_output=True, timeout=30).returncode == 0:
+        tools.append([docker, "compose"])
+    return tools
+
+
+def _compose_env() -> dict:
+    # The file's defaults, not whatever the caller's shell sets.
+    return {k: v for k, v in os.environ.items() if k not in ("ZENOH_IMAGE", "MAC_ROUTER_PUBLISH", "RUST_LOG")}
+
+
+def _compose(tool: list[str], files: list[str], *args: str) -> str:
+    cmd = tool + [a for f in files for a in ("-f", f)] + ["config", *args]
+    out = subprocess.run(cmd, cwd=DEPLOY, capture_output=True, text=True, timeout=60, env=_compose_env())
+    assert out.returncode == 0, f"{' '.join(cmd)} rejected the compose file:\n{out.stderr}"
+    return out.stdout
+
+
+def _parsed_config(tool: list[str], files: list[str]) -> dict | None:
+    """The resolved compose config as a dict, or None where no YAML reader is at hand."""
+    if tool[-1] == "compose":  # the Docker CLI plugin prints JSON itself
+        return json.loads(_compose(tool, files, "--format", "json"))
+    text = _compose(tool, files)
+    try:
+        import yaml
+    except ImportError:
+        yaml = None
+    if yaml is not None:
+        return yaml.safe_load(text)
+    # Debian's docker-compose is a Python program built on PyYAML: read its output with its own interpreter.
+    with open(shutil.which(tool[0]), "rb") as fh:
+        first = fh.readline()
+    if not first.startswith(b"#!"):
+        return None
+    to_json = "import json, sys, yaml; json.dump(yaml.safe_load(sys.stdin), sys.stdout)"
+    reader = first[2:].decode().split() + ["-c", to_json]
+    out = subprocess.run(reader, input=text, capture_output=True, text=True, timeout=60)
+    return json.loads(out.stdout) if out.returncode == 0 else None
+
+
+def _mounts(service: dict) -> dict[str, str]:
+    """target -> source of a service's volumes, from the short (`src:dst:ro`) or the long form."""
+    out = {}
+    for v in service.get("volumes", []):
+        if isinstance(v, str):
+            source, target = v.split(":")[:2]
+        else:
+            source, target = v.get("source", ""), v["target"]
+        out[target] = source
+    return out
+
+
+def _port_open(endpoint: str) -> bool:
+    host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
+    try:
+        with socket.create_connection((host, int(port)), timeout=0.2):
+            return True
+    except OSError:
+        return False
+
+
+# ----------------------------------------------------------------------------------------- compose file
+@pytest.mark.parametrize("files", [["docker-compose.yml"], ["docker-compose.yml", "docker-compose.pyrouter.yml"]],
+                         ids=["zenohd-router", "python-router"])
+def test_compose_file_validates_and_wires_the_star(files):
+    tools = _compose_tools()
+    if not tools:
+        pytest.skip("neither Debian's docker-compose nor the `docker compose` plugin is installed "
+                    "(apt-get install -y docker-compose; .ci/run installs it)")
+    run_config = load_config(DEPLOY / "config" / "mac.toml")
+    for tool in tools:
+        _compose(tool, files, "-q")
+        assert set(_compose(tool, files, "--services").split()) == SERVICES
+        cfg = _parsed_config(tool, files)
+        if cfg is None:
+            pytest.skip(f"{tool[0]} validated the file, but no YAML reader is available to inspect it")
+        services = cfg["services"]
+        assert set(services) == SERVICES
+        for name, svc in services.items():
+            assert svc.get("restart") == "unless-stopped", name
+
+        router = services["router"]
+        assert _mounts(router).get("/etc/zenoh") == str(DEPLOY / "zenoh")
+        assert "/etc/zenoh/router.json5" in router["command"]
+        assert any(int(p["target"] if isinstance(p, dict) else str(p).split(":")[-1].split("/")[0]) == 7447
+                   for p in router.get("ports", [])), router.get("ports")
+        if files == ["docker-compose.yml"]:
+            assert router["image"].startswith("eclipse/zenoh")
+        else:
+            assert router["command"][:2] == ["python", "deploy/router.py"]
+
+        for name in ("replay", "learner"):
+            svc = services[name]
+            command = svc["command"]
+            assert command[:3] == ["python", "-m", f"services.{name}"], command
+            assert command[command.index("--connect") + 1] == ROUTER_ENDPOINT
+            assert command[command.index("--config") + 1] == "/etc/mac/mac.toml"
+            assert "--resume" in command  # restarts continue from the checkpoint / snapshot in the volume
+            mounts = _mounts(svc)
+            assert mounts.get("/etc/mac") == str(DEPLOY / "config")
+            assert run_config.run_dir in mounts, f"{name} must keep {run_config.run_dir} in a volume: {mounts}"
+            assert not mounts[run_config.run_dir].startswith("/"), "the run dir is a named volume"
+            assert Path(svc["build"]["context"]).resolve() == ROOT
+            assert (ROOT / svc["build"]["dockerfile"]).is_file()
+
+        actor = services["actor"]
+        assert "container_name" not in actor and not actor.get("ports"), "a fixed name or port blocks --scale"
+        assert actor["entrypoint"][-1].endswith("deploy/actor-entrypoint.sh")
+        assert actor["environment"]["MAC_CONNECT"] == ROUTER_ENDPOINT
+        assert actor["environment"]["MAC_CONFIG"] == "/etc/mac/mac.toml"
+        assert _mounts(actor).get("/etc/mac") == str(DEPLOY / "config")
+        assert "runs" in cfg.get("volumes", {})
+
+
+# ------------------------------------------------------------------------------------------------ configs
+def test_run_config_and_zenoh_configs_agree():
+    config = load_config(DEPLOY / "config" / "mac.toml")
+    assert config.listen == ROUTER_ENDPOINT and config.run_dir == "/runs"
+    assert config.actor.vae_path == "" and tuple(config.env.depth_shape) == (64, 112)  # the shipped VAE
+
+    router, client = _json5(DEPLOY / "zenoh" / "router.json5"), _json5(DEPLOY / "zenoh" / "client.json5")
+    for name, doc in (("router", router), ("client", client)):
+        assert doc["scouting"]["multicast"]["enabled"] is False, name
+        # Zenoh's own JSON5 reader takes the file as it is, comments and all.
+        parsed = zenoh.Config.from_file(str(DEPLOY / "zenoh" / f"{name}.json5"))
+        assert json.loads(parsed.get_json("scouting/multicast/enabled")) is False
+        assert json.loads(parsed.get_json("mode")) == name
+    port = ROUTER_ENDPOINT.rsplit(":", 1)[1]
+    assert router["listen"]["endpoints"] == [f"tcp/0.0.0.0:{port}"]
+    assert client["connect"]["endpoints"] == [ROUTER_ENDPOINT]
+    # client.json5 states what common.bus builds in code for every service session.
+    built = bus.zenoh_config(mode="client", connect=[ROUTER_ENDPOINT])
+    for key in ("mode", "connect/endpoints", "scouting/multicast/enabled", "scouting/gossip/enabled"):
+        assert json.loads(built.get_json(key)) == json.loads(
+            zenoh.Config.from_file(str(DEPLOY / "zenoh" / "client.json5")).get_json(key)), key
+
+
+def _entrypoint(**env) -> subprocess.CompletedProcess:
+    full = {"PATH": os.environ["PATH"], "MAC_DRY_RUN": "1", **env}
+    return subprocess.run(["sh", str(DEPLOY / "actor-entrypoint.sh")], env=full, capture_output=True, text=True,
+                          timeout=30)
+
+
+def _actor_id(out: subprocess.CompletedProcess) -> str:
+    assert out.returncode == 0, out.stderr
+    words = out.stdout.split()
+    assert words[:3] == ["python", "-m", "services.actor"]
+    assert words[words.index("--connect") + 1] == ROUTER_ENDPOINT
+    return words[words.index("--id") + 1]
+
+
+def test_actor_entrypoint_gives_each_replica_an_integer_id():
+    hosts = [f"{i:012x}" for i in range(0x3F2A9C1B7E00, 0x3F2A9C1B7E00 + 16)]  # container ids look like this
+    ids = [_actor_id(_entrypoint(HOSTNAME=h)) for h in hosts]
+    assert all(re.fullmatch(r"\d{1,6}", i) for i in ids), ids
+    assert len(set(ids)) == len(ids), "replicas must not share an id"
+    assert _actor_id(_entrypoint(HOSTNAME=hosts[0])) == ids[0], "a restarted container keeps its id"
+    assert _actor_id(_entrypoint(HOSTNAME=hosts[0], ACTOR_ID="7")) == "7"
+    assert _actor_id(_entrypoint(ACTOR_ID="007")) == "7"
+    for bad in ("x7", "-1", "1000000"):
+        out = _entrypoint(ACTOR_ID=bad)
+        assert out.returncode == 2 and "ACTOR_ID" in out.stderr, (bad, out)
+
+
+# ------------------------------------------------------------------------------------ services elsewhere
+def test_services_on_other_hosts_train_through_a_standalone_router(tmp_path, endpoint, services):
+    run = "deploy"
+    assert default_vae_path().exists(), f"the shipped VAE {default_vae_path()} is missing: actors cannot start"
+    # The config's own `listen` leads nowhere: as on another host, each process learns the router from --connect.
+    # The actor uses the shipped VAE (no vae_path), as a deployed actor does.
+    config = write_config(tmp_path, bus.free_tcp_endpoint(), run=run, actor={"vae_path": ""})
+    with open(tmp_path / "router.log", "ab") as log:
+        router = subprocess.Popen([sys.executable, str(DEPLOY / "router.py"), "--config",
+                                   str(DEPLOY / "zenoh" / "router.json5"), "--listen", endpoint],
+                                  cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+    services.procs.append(router)  # killed at teardown if the test fails half-way
+    wait_until(lambda: router.poll() is not None or _port_open(endpoint), 30, "the router to listen")
+    assert router.poll() is None, (tmp_path / "router.log").read_text()
+
+    replay = services.start("replay", config, endpoint)
+    learner = services.start("learner", config, endpoint)
+    actor = services.start("actor", config, endpoint, sid="7")
+
+    # Watch through a session built from deploy/zenoh/client.json5, pointed at this router.
+    client = zenoh.Config.from_file(str(DEPLOY / "zenoh" / "client.json5"))
+    client.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    with zenoh.open(client) as session:
+        watch = StatsWatch(session, run)
+        try:
+            watch.wait(lambda w: w.get("actor", "7")["env_steps"] > 0 and w.get("replay")["size"] > 0
+                       and w.get("learner")["updates"] > 0, 90, "actor steps, replay inserts and learner updates")
+        except AssertionError:
+            for p, name, sid in ((replay, "replay", "0"), (learner, "learner", "0"), (actor, "actor", "7")):
+                if p.poll() is not None:
+                    raise AssertionError(
+                        f"{name} exited with {p.returncode}:\n{services.log(name, sid)[-3000:]}") from None
+            raise
+
+    out = subprocess.run([sys.executable, "-m", "mac.cli", "status", "--connect", endpoint, "--run", run, "--json",
+                          "--once"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    summary = json.loads([ln for ln in out.stdout.splitlines() if ln.startswith("{")][-1])
+    assert [a["id"] for a in summary["actors"]] == ["7"]
+    assert summary["actors"][0]["env_steps"] > 0
+    assert summary["replay"]["size"] > 0 and summary["learner"]["updates"] > 0
+    assert {"actor/7", "replay/0", "learner/0"} <= set(summary["alive"])
+
+    # Stop as `docker compose stop` does (reverse dependency order): every process exits cleanly.
+    for p in (actor, learner, replay, router):
+        assert services.stop(p) == 0
+    # What --resume reads after a restart.
+    assert (tmp_path / "runs" / run / "learner" / "checkpoint.pt").exists()
+    assert (tmp_path / "runs" / run / "replay" / "replay.npz").exists()

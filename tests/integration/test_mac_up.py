@@ -1,0 +1,103 @@
+"""`mac up` / `mac status` / `mac down` end to end, with real processes on loopback."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+
+import torch
+
+from mac.run_cmd import _pid_alive
+from mac.supervisor import read_state
+from tests.integration.conftest import ROOT, wait_until, write_config
+
+
+def mac(*args: str, timeout: float = 240.0) -> subprocess.CompletedProcess:
+    env = {**os.environ, "MUJOCO_GL": "egl"}
+    return subprocess.run([sys.executable, "-m", "mac.cli", *args], capture_output=True, text=True, timeout=timeout,
+                          cwd=ROOT, env=env)
+
+
+def status_json(run: str, run_dir) -> dict:
+    out = mac("status", "--run", run, "--run-dir", str(run_dir), "--json", "--once", "--wait", "4")
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout)
+
+
+def test_up_foreground_until_max_steps(tmp_path, endpoint):
+    config = write_config(tmp_path, endpoint, run="fg")
+    out = mac("up", "--actors", "2", "--max-steps", "300", "--config", str(config))
+    assert out.returncode == 0, out.stderr[-3000:]
+    run = tmp_path / "runs" / "fg"
+    state = read_state(run)
+    assert state["status"] == "stopped"
+    assert all(not _pid_alive(s["pid"]) for s in state["services"].values() if s["pid"])
+    assert (run / "learner" / "checkpoint.pt").exists() and (run / "replay" / "replay.npz").exists()
+    assert (run / "config.toml").exists()
+    assert "reached --max-steps 300" in out.stderr
+
+
+def test_detached_run_status_kill_restart_down_resume(tmp_path, endpoint):
+    config = write_config(tmp_path, endpoint, run="det")
+    run_dir = tmp_path / "runs"
+    run = run_dir / "det"
+    up = mac("up", "--actors", "2", "--config", str(config), "--detach")
+    assert up.returncode == 0, up.stderr[-3000:]
+    try:
+        # Every service moves.
+        wait_until(lambda: _moving(status_json("det", run_dir)), 120, "all services to move")
+        s = status_json("det", run_dir)
+        assert {a["id"] for a in s["actors"]} == {"0", "1"}
+        assert all(a["env_steps"] > 0 and a["steps_per_s"] >= 0 for a in s["actors"])
+        assert s["replay"]["size"] > 0 and s["replay"]["inserts_per_s"] >= 0 and s["replay"]["rejected"] == 0
+        assert s["learner"]["updates"] > 0 and s["learner"]["policy_version"] >= 0
+
+        # kill -9 one actor: the supervisor restarts it; learner and replay are unaffected.
+        state = read_state(run)
+        victim = state["services"]["actor/1"]["pid"]
+        others = {k: state["services"][k]["pid"] for k in ("learner/0", "replay/0", "actor/0")}
+        os.kill(victim, signal.SIGKILL)
+        wait_until(lambda: read_state(run)["services"]["actor/1"]["restarts"] == 1
+                   and read_state(run)["services"]["actor/1"]["pid"] not in (None, victim), 60, "actor restart")
+        after = read_state(run)["services"]
+        assert {k: after[k]["pid"] for k in others} == others
+        assert after["actor/1"]["last_exit"] == -signal.SIGKILL
+        supervisor_log = (run / "supervisor.log").read_text()
+        assert "actor/1 exited with code -9" in supervisor_log and "restarted actor/1" in supervisor_log
+        updates_before = status_json("det", run_dir)["learner"]["updates"]
+        wait_until(lambda: status_json("det", run_dir)["learner"]["updates"] > updates_before, 60, "learner going on")
+    finally:
+        down = mac("down", "--run", "det", "--run-dir", str(run_dir))
+    assert down.returncode == 0, down.stderr
+    state = read_state(run)
+    pids = [state["supervisor_pid"]] + [s["pid"] for s in state["services"].values() if s["pid"]]
+    assert not any(_pid_alive(p) for p in pids)
+    ckpt = torch.load(run / "learner" / "checkpoint.pt", weights_only=False)
+    updates = ckpt["ddpg"]["updates"]
+    assert updates > 0
+
+    # Resume: the counters and weights continue from the checkpoint and the snapshot.
+    import numpy as np
+
+    with np.load(run / "replay" / "replay.npz") as z:
+        stored = int(z["meta_total_inserted"])
+    up = mac("up", "--run", "det", "--run-dir", str(run_dir), "--resume", "--detach", "--listen", endpoint)
+    assert up.returncode == 0, up.stderr[-3000:]
+    try:
+        s = status_json("det", run_dir)
+        wait_until(lambda: status_json("det", run_dir)["learner"].get("updates", 0) > updates, 90, "resumed updates")
+        s = status_json("det", run_dir)
+        assert s["replay"]["total_inserted"] >= stored
+        assert s["learner"]["policy_version"] >= updates
+    finally:
+        down = mac("down", "--run", "det", "--run-dir", str(run_dir))
+    assert down.returncode == 0
+    assert "learner resumed from" in (run / "logs" / "learner-0.log").read_text()
+
+
+def _moving(s: dict) -> bool:
+    return (len(s["actors"]) == 2 and all(a.get("env_steps", 0) > 0 for a in s["actors"])
+            and s["replay"].get("size", 0) > 0 and s["learner"].get("updates", 0) > 0)
