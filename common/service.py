@@ -148,3 +148,60 @@ def service_main(name: str, run: Callable[..., None], argv: list[str] | None = N
                         format=f"%(asctime)s %(levelname)s {name}/{args.id} %(name)s: %(message)s")
     config = load_config(args.config)
     run(config, connect=args.connect or [config.listen], service_id=args.id, resume=args.resume)
+
+
+class StatsBoard:
+    """The latest stats of every service of a run, and which services are alive (liveliness).
+
+    Callbacks run on Zenoh threads and only record under a lock; readers take copies.
+    """
+
+    def __init__(self, session, run: str, services: str = "**", on_reject: Callable | None = None):
+        import zenoh
+
+        self.keys = protocol.Keys(run)
+        self._lock = threading.Lock()
+        self._latest: dict[tuple[str, str], dict] = {}
+        self._alive: set[str] = set()
+        self._on_reject = on_reject
+        self._put = zenoh.SampleKind.PUT
+        key = self.keys.stats_all if services == "**" else self.keys.stats(services, "*")
+        self._sub = session.declare_subscriber(key, self._on_stats)
+        self._alive_sub = session.liveliness().declare_subscriber(self.keys.alive_all, self._on_alive, history=True)
+
+    def _on_stats(self, sample) -> None:
+        try:
+            st = protocol.decode_stats(sample.payload.to_bytes())
+        except protocol.ProtocolError as exc:
+            if self._on_reject is not None:
+                self._on_reject("stats", exc)
+            return
+        with self._lock:
+            self._latest[(st.service, st.id)] = st.fields
+
+    def _on_alive(self, sample) -> None:
+        try:
+            service, sid = self.keys.service_and_id(str(sample.key_expr))
+        except protocol.ProtocolError:
+            return
+        with self._lock:
+            if sample.kind == self._put:
+                self._alive.add(f"{service}/{sid}")
+            else:
+                self._alive.discard(f"{service}/{sid}")
+
+    def latest(self) -> dict[tuple[str, str], dict]:
+        with self._lock:
+            return dict(self._latest)
+
+    def get(self, service: str, sid: str = "0") -> dict:
+        with self._lock:
+            return self._latest.get((service, sid), {})
+
+    def alive(self) -> set[str]:
+        with self._lock:
+            return set(self._alive)
+
+    def close(self) -> None:
+        self._sub.undeclare()
+        self._alive_sub.undeclare()

@@ -30,6 +30,7 @@ app.command("bench-env")(bench_env.bench_env)
 app.command("up")(run_cmd.up)
 app.command("down")(run_cmd.down)
 app.command("status")(status_cmd.status)
+app.command("config")(run_cmd.show_config)
 app.command("supervise", hidden=True)(run_cmd.supervise_cmd)
 
 if __name__ == "__main__":

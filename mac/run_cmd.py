@@ -131,6 +131,16 @@ def up(
     raise typer.Exit(_fail("services did not all come up within 180 s; see the logs in " + str(cfg.path / "logs")))
 
 
+def show_config(
+    config: Annotated[Path | None, typer.Option(help="TOML config file to merge over the defaults.")] = None,
+) -> None:
+    """Print the effective run config as TOML (a starting point for --config files)."""
+    try:
+        typer.echo(to_toml(load_config(config)), nl=False)
+    except ConfigError as exc:
+        raise typer.BadParameter(str(exc)) from exc
+
+
 def supervise_cmd(
     config_file: Annotated[Path, typer.Option(help="The run's saved config.toml.")],
     resume: Annotated[bool, typer.Option(help="Resume from the run's checkpoint and snapshot.")] = False,

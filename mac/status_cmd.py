@@ -3,61 +3,36 @@
 from __future__ import annotations
 
 import json
-import threading
 import time
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from common import bus, protocol
+from common import bus
 from common.config import DEFAULT_ENDPOINT
+from common.service import StatsBoard
 from mac.supervisor import read_state
 
 
-class StatsView:
-    """Latest stats per (service, id), gathered by a subscriber on the run's stats keys."""
+def summarize(board: StatsBoard, run: str) -> dict:
+    """One JSON-able object: actors (sorted by id), replay, learner, supervisor, alive services."""
+    latest = board.latest()
+    actors = sorted(((i, f) for (s, i), f in latest.items() if s == "actor"), key=lambda x: (len(x[0]), x[0]))
+    return {
+        "run": run,
+        "actors": [{"id": i, **f} for i, f in actors],
+        "replay": latest.get(("replay", "0"), {}),
+        "learner": latest.get(("learner", "0"), {}),
+        "supervisor": latest.get(("supervisor", "0"), {}),
+        "alive": sorted(board.alive()),
+    }
 
-    def __init__(self, session, run: str):
-        self.keys = protocol.Keys(run)
-        self._lock = threading.Lock()
-        self.latest: dict[tuple[str, str], dict] = {}
-        self.alive: set[str] = set()
-        self._sub = session.declare_subscriber(self.keys.stats_all, self._on_stats)
-        for reply in session.liveliness().get(self.keys.alive_all, timeout=2.0):
-            if reply.ok is not None:
-                try:
-                    service, sid = self.keys.service_and_id(str(reply.ok.key_expr))
-                except protocol.ProtocolError:
-                    continue
-                self.alive.add(f"{service}/{sid}")
 
-    def _on_stats(self, sample) -> None:
-        try:
-            st = protocol.decode_stats(sample.payload.to_bytes())
-        except protocol.ProtocolError:
-            return
-        with self._lock:
-            self.latest[(st.service, st.id)] = st.fields
-
-    def complete(self) -> bool:
-        with self._lock:
-            seen = {f"{s}/{i}" for s, i in self.latest}
-        return bool(self.alive) and self.alive <= seen
-
-    def summary(self, run: str) -> dict:
-        with self._lock:
-            latest = dict(self.latest)
-        actors = sorted(((i, f) for (s, i), f in latest.items() if s == "actor"), key=lambda x: int(x[0]))
-        out = {
-            "run": run,
-            "actors": [{"id": i, **f} for i, f in actors],
-            "replay": latest.get(("replay", "0"), {}),
-            "learner": latest.get(("learner", "0"), {}),
-            "supervisor": latest.get(("supervisor", "0"), {}),
-            "alive": sorted(self.alive),
-        }
-        return out
+def _complete(board: StatsBoard) -> bool:
+    seen = {f"{s}/{i}" for s, i in board.latest()}
+    alive = board.alive()
+    return bool(alive) and alive <= seen
 
 
 def _table(summary: dict):
@@ -101,12 +76,12 @@ def status(
         state = read_state(run_dir / run)
         connect = state["listen"] if state and state.get("listen") else DEFAULT_ENDPOINT
     with bus.open_session(mode="client", connect=[connect]) as session:
-        view = StatsView(session, run)
+        board = StatsBoard(session, run)
         deadline = time.monotonic() + wait
-        while time.monotonic() < deadline and not view.complete():
+        while time.monotonic() < deadline and not _complete(board):
             time.sleep(0.1)
         if once:
-            summary = view.summary(run)
+            summary = summarize(board, run)
             if as_json:
                 typer.echo(json.dumps(summary))
             else:
@@ -117,13 +92,13 @@ def status(
         try:
             if as_json:
                 while True:
-                    typer.echo(json.dumps(view.summary(run)))
+                    typer.echo(json.dumps(summarize(board, run)))
                     time.sleep(1.0)
             from rich.live import Live
 
-            with Live(_table(view.summary(run)), refresh_per_second=1) as live:
+            with Live(_table(summarize(board, run)), refresh_per_second=1) as live:
                 while True:
                     time.sleep(1.0)
-                    live.update(_table(view.summary(run)))
+                    live.update(_table(summarize(board, run)))
         except KeyboardInterrupt:
             pass

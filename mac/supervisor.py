@@ -23,11 +23,9 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import zenoh
-
 from common import bus, protocol
 from common.config import RunConfig
-from common.service import atomic_write
+from common.service import StatsBoard, atomic_write
 
 log = logging.getLogger("mac.supervisor")
 
@@ -75,9 +73,7 @@ class Supervisor:
         self.run_path = config.path
         self.stop_requested = threading.Event()
         self.status = "starting"
-        self.stats: dict[tuple[str, str], dict] = {}
-        self.alive: set[str] = set()
-        self._lock = threading.Lock()
+        self.board: StatsBoard | None = None
         if layout is None:  # the whole program: replay, learner, N actors
             layout = [("replay", "0"), ("learner", "0")] + [("actor", str(i)) for i in range(config.actors)]
         self.children = [Child(service, sid) for service, sid in layout]
@@ -86,34 +82,11 @@ class Supervisor:
     # ------------------------------------------------------------------------------- bus side
     def open_bus(self) -> None:
         self.session = bus.open_session(mode="router", listen=[self.config.listen])
-        self._stats_sub = self.session.declare_subscriber(self.keys.stats_all, self._on_stats)
-        self._alive_sub = self.session.liveliness().declare_subscriber(
-            self.keys.alive_all, self._on_alive, history=True)
+        self.board = StatsBoard(self.session, self.config.run)
         self._stats_pub = self.session.declare_publisher(self.keys.stats("supervisor", "0"))
 
-    def _on_stats(self, sample) -> None:
-        try:
-            st = protocol.decode_stats(sample.payload.to_bytes())
-        except protocol.ProtocolError:
-            return
-        with self._lock:
-            self.stats[(st.service, st.id)] = st.fields
-
-    def _on_alive(self, sample) -> None:
-        try:
-            service, sid = self.keys.service_and_id(str(sample.key_expr))
-        except protocol.ProtocolError:
-            return
-        name = f"{service}/{sid}"
-        with self._lock:
-            if sample.kind == zenoh.SampleKind.PUT:
-                self.alive.add(name)
-            else:
-                self.alive.discard(name)
-
     def snapshot_stats(self) -> dict[tuple[str, str], dict]:
-        with self._lock:
-            return dict(self.stats)
+        return self.board.latest() if self.board is not None else {}
 
     # --------------------------------------------------------------------------- process side
     def _spawn(self, child: Child) -> None:
@@ -149,8 +122,8 @@ class Supervisor:
         self._spawn(child)
 
     def all_alive(self) -> bool:
-        with self._lock:
-            return all(c.name in self.alive for c in self.children)
+        alive = self.board.alive() if self.board is not None else set()
+        return all(c.name in alive for c in self.children)
 
     def check_children(self) -> None:
         """Restart children that exited while the run is up (exponential backoff)."""
@@ -206,10 +179,11 @@ class Supervisor:
         if self.session is None:
             return
         fields = {"status": self.status, "restarts": sum(c.restarts for c in self.children),
-                  "children": len(self.children), "alive": len(self.alive), "pid": os.getpid()}
+                  "children": len(self.children), "alive": len(self.board.alive()), "pid": os.getpid()}
         self._stats_pub.put(protocol.encode_stats("supervisor", "0", fields))
 
     def write_state(self) -> None:
+        alive = self.board.alive() if self.board is not None else set()
         state = {
             "run": self.config.run,
             "listen": self.config.listen,
@@ -218,7 +192,7 @@ class Supervisor:
             "updated": time.time(),
             "services": {
                 c.name: {"pid": c.pid, "restarts": c.restarts, "last_exit": c.last_exit,
-                         "log": str(c.log_path) if c.log_path else None, "alive": c.name in self.alive}
+                         "log": str(c.log_path) if c.log_path else None, "alive": c.name in alive}
                 for c in self.children
             },
         }

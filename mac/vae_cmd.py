@@ -33,6 +33,7 @@ REGION_P = (0.55, 0.25, 0.20)
 YAW_SPREAD = 0.35  # rad, std of the yaw jitter around +x
 YAW_ANY_P = 0.15  # fraction of poses with any yaw
 TILT_STD = 0.08  # rad, roll and pitch std (clipped at 3 std)
+MAX_TRIES = 50  # poses drawn per image before giving up on a scene
 
 
 def parse_shape(text: str) -> tuple[int, int]:
@@ -105,13 +106,15 @@ def collect_depth(n: int, seed: int, depth_shape: tuple[int, int] = DEFAULT_DEPT
         if i % per_scene == 0:
             scene_seed = int(np.random.SeedSequence((seed, i // per_scene)).generate_state(1)[0])
             env.reset(seed=scene_seed)
-        for _ in range(50):
+        for _ in range(MAX_TRIES):
             pos, quat, xi, region = sample_pose(rng, env)
             if _place(env, pos, quat, xi):
                 depth = env._camera.render(env.data)
                 if np.median(depth) > 0.005:  # not pressed against a surface or inside the person
                     break
             redrawn += 1
+        else:
+            raise RuntimeError(f"no free pose in {MAX_TRIES} tries in scene {i // per_scene} of seed {seed}")
         out[i] = depth
         counts[region] += 1
     env.close()
@@ -186,8 +189,8 @@ def _validate(model, val, beta: float, batch: int = 512) -> dict:
     return {k: v / len(val) for k, v in sums.items()}
 
 
-def train_vae(depth: np.ndarray, *, epochs: int, beta: float, per_scene: int = 8, val_fraction: float = 0.1,
-              batch_size: int = 128, lr: float = 1e-3, seed: int = 0, log_dir: Path | None = None,
+def train_vae(depth: np.ndarray, *, epochs: int, beta: float = 0.5, per_scene: int = 8, val_fraction: float = 0.1,
+              batch_size: int = 32, lr: float = 1e-3, seed: int = 0, log_dir: Path | None = None,
               progress: bool = True):
     """Fit a DepthVAE; returns (model, history) with per-epoch train and held-out figures."""
     import torch
@@ -279,8 +282,8 @@ def train(
     out: Annotated[Path, typer.Option(help="Checkpoint to write; a .json card is written beside it.")] = Path(
         "data/vae-64x112.pt"),
     epochs: Annotated[int, typer.Option(help="Passes over the training images.", min=1)] = 12,
-    beta: Annotated[float, typer.Option(help="KL weight: loss = (sum of pixel BCE + beta * KL) / pixels.")] = 3.0,
-    batch_size: Annotated[int, typer.Option(help="Images per Adam step.", min=2)] = 128,
+    beta: Annotated[float, typer.Option(help="KL weight: loss = (sum of pixel BCE + beta * KL) / pixels.")] = 0.5,
+    batch_size: Annotated[int, typer.Option(help="Images per Adam step.", min=2)] = 32,
     lr: Annotated[float, typer.Option(help="Adam learning rate (cosine decay to 5 %).")] = 1e-3,
     val_fraction: Annotated[float, typer.Option(help="Fraction of scenes held out (the last ones).")] = 0.1,
     seed: Annotated[int, typer.Option(help="Seed of initialisation and batch order.")] = 0,
@@ -388,3 +391,8 @@ def eval_cmd(
     else:
         typer.echo(f"{path}: {result['images']} images, MAE {result['mae']:.4f} (mean image: "
                    f"{result['baseline_mae']:.4f}), MSE {result['mse']:.5f}, latent {result['latent_dim']}")
+
+
+if __name__ == "__main__":  # `python -m mac.vae_cmd ...` is `mac vae ...`
+    logging.basicConfig(level="INFO", format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    app()

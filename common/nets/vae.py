@@ -132,9 +132,10 @@ def vae_loss(logits: torch.Tensor, target: torch.Tensor, mean: torch.Tensor, log
 
 
 def save_checkpoint(path: Path, model: DepthVAE, meta: dict) -> None:
-    """Write state_dict + config + metadata (torch.save; loadable with weights_only=True)."""
+    """Write state_dict (float16, half the bytes) + config + metadata; loadable with weights_only=True."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    state = {k: v.detach().cpu().contiguous().clone() for k, v in model.state_dict().items()}
+    state = {k: v.detach().cpu().contiguous().to(torch.float16 if v.is_floating_point() else v.dtype)
+             for k, v in model.state_dict().items()}
     torch.save({"format": CHECKPOINT_FORMAT, "config": model.config(), "state_dict": state, "meta": meta}, path)
 
 
@@ -148,7 +149,7 @@ def load_vae(path: Path | str | None = None, device: str = "cpu") -> tuple[Depth
         got = ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__
         raise ValueError(f"{path} is not a {CHECKPOINT_FORMAT} checkpoint (format: {got!r})")
     model = DepthVAE(**ckpt["config"]).to(device)
-    model.load_state_dict(ckpt["state_dict"])
+    model.load_state_dict(ckpt["state_dict"])  # copies cast the stored float16 to float32
     model.eval()
     return model, dict(ckpt.get("meta", {}))
 
@@ -188,11 +189,12 @@ class DepthEncoder:
             raise ValueError(f"expected a numpy array of shape (n, 1, {h}, {w}) float32, got {type(depth).__name__}")
         if depth.dtype != np.float32:
             raise ValueError(f"expected depth dtype float32, got {depth.dtype}; use depth.astype(np.float32)")
+        got = tuple(depth.shape)
         if depth.ndim == 3:
             depth = depth[None]
         if depth.ndim != 4 or depth.shape[1:] != (1, h, w) or depth.shape[0] == 0:
             raise ValueError(
-                f"expected depth of shape (n, 1, {h}, {w}) or (1, {h}, {w}), got {tuple(depth.shape)}; "
+                f"expected depth of shape (n, 1, {h}, {w}) or (1, {h}, {w}), got {got}; "
                 f"this encoder was trained at {h}x{w}: make the env with depth_shape=({h}, {w}) or load another VAE"
             )
         return np.ascontiguousarray(depth)

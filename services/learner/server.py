@@ -22,7 +22,7 @@ import zenoh
 from common import protocol
 from common.config import RunConfig
 from common.protocol import ACT_DIM, OBS_DIM
-from common.service import RateMeter, ServiceShell, atomic_write
+from common.service import RateMeter, ServiceShell, StatsBoard, atomic_write
 from services.learner.ddpg import DDPG, DDPGConfig
 
 log = logging.getLogger(__name__)
@@ -107,7 +107,6 @@ class LearnerServer:
         self.metrics: dict[str, float] = {}
         self.lag = (0, 0.0, 0)
         self.wait_s = 0.0
-        self.actor_stats: dict[str, dict] = {}
         if resume and checkpoint_file.exists():
             self._restore()
         self.updates.total = self.ddpg.updates
@@ -116,7 +115,7 @@ class LearnerServer:
         s = shell.session
         self._pub = s.declare_publisher(keys.weights, congestion_control=zenoh.CongestionControl.DROP)
         self._weights_q = s.declare_queryable(keys.weights, self._on_weights_query)
-        self._actor_stats_sub = s.declare_subscriber(keys.stats("actor", "*"), self._on_actor_stats)
+        self._actor_stats = StatsBoard(s, shell.config.run, services="actor", on_reject=shell.reject)
         self._tb = None
         if tb_dir is not None:
             from torch.utils.tensorboard import SummaryWriter
@@ -146,14 +145,6 @@ class LearnerServer:
             if self._latest_weights:
                 query.reply(query.key_expr, self._latest_weights)
 
-    def _on_actor_stats(self, sample) -> None:
-        try:
-            st = protocol.decode_stats(sample.payload.to_bytes())
-        except protocol.ProtocolError as exc:
-            self.shell.reject("actor stats", exc)
-            return
-        self.actor_stats[st.id] = st.fields
-
     def stats(self) -> dict:
         out = {
             "updates": self.ddpg.updates,
@@ -179,7 +170,7 @@ class LearnerServer:
         self._tb.add_scalar("policy_lag/mean", self.lag[1], step)
         self._tb.add_scalar("policy_lag/max", self.lag[2], step)
         self._tb.add_scalar("charts/updates_per_s", self.updates.rate, step)
-        actors = list(self.actor_stats.values())
+        actors = list(self._actor_stats.latest().values())
         for key in ("mean_return", "success_rate", "gap_pass_rate"):
             vals = [a[key] for a in actors if isinstance(a.get(key), int | float)]
             if vals:

@@ -12,7 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from common import bus, protocol
+from common import bus
+from common.service import StatsBoard
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -90,21 +91,13 @@ def services(tmp_path):
 
 
 class StatsWatch:
-    """Latest stats per (service, id) of one run, from a subscriber in the test's own session."""
+    """Latest stats per (service, id) of one run, seen from the test's own session."""
 
     def __init__(self, session, run: str):
-        self.latest: dict[tuple[str, str], dict] = {}
-        self._sub = session.declare_subscriber(protocol.Keys(run).stats_all, self._on)
-
-    def _on(self, sample) -> None:
-        try:
-            st = protocol.decode_stats(sample.payload.to_bytes())
-        except protocol.ProtocolError:
-            return  # the flood test sends junk here too
-        self.latest[(st.service, st.id)] = st.fields
+        self.board = StatsBoard(session, run)
 
     def get(self, service: str, sid: str = "0") -> dict:
-        return self.latest.get((service, sid), {})
+        return self.board.get(service, sid)
 
     def wait(self, predicate, timeout: float = 60.0, what: str = "condition") -> None:
         deadline = time.monotonic() + timeout
@@ -115,7 +108,7 @@ class StatsWatch:
             except (KeyError, TypeError):
                 pass
             time.sleep(0.1)
-        raise AssertionError(f"timed out after {timeout} s waiting for {what}; last stats: {self.latest}")
+        raise AssertionError(f"timed out after {timeout} s waiting for {what}; last stats: {self.board.latest()}")
 
 
 def wait_until(predicate, timeout: float = 30.0, what: str = "condition") -> None:

@@ -142,3 +142,27 @@ def test_bad_input_is_counted_and_dropped(tmp_path, endpoint, router, services):
     np.testing.assert_array_equal(reply.batch.reward, good.reward[idx])
     watch.wait(lambda w: w.get("learner")["rejected"] >= 20, 30, "learner to count bad actor stats")
     assert services.stop(learner) == 0 and services.stop(replay) == 0
+
+
+def test_actor_survives_junk_on_weights_flow_and_control(tmp_path, endpoint, router, services):
+    config = write_config(tmp_path, endpoint, run="it2")
+    keys = protocol.Keys("it2")
+    watch = StatsWatch(router, "it2")
+    actor = services.start("actor", config, endpoint, sid="3")
+    watch.wait(lambda w: w.get("actor", "3").get("env_steps", 0) > 5, 90, "actor stepping")
+    bad = _bad_payloads(protocol.encode_transitions("a0", _valid_batch(16, 5)))
+    real_weights = protocol.encode_weights(7, {k: v.numpy() for k, v in Actor().state_dict().items()})
+    bad += [real_weights[: len(real_weights) // 2], real_weights[:-3]]
+    wrong_shape = protocol.encode_weights(9, {k: np.zeros((3, 3), np.float32) for k in Actor().state_dict()})
+    bad.append(wrong_shape)
+    for key in (keys.weights, keys.flow, keys.control):
+        for payload in bad:
+            router.put(key, payload)
+    n_bad = 3 * len(bad)
+    watch.wait(lambda w: w.get("actor", "3")["rejected"] >= n_bad, 30, "actor to count every bad message")
+    steps = watch.get("actor", "3")["env_steps"]
+    watch.wait(lambda w: w.get("actor", "3")["env_steps"] > steps, 30, "actor still stepping")
+    assert watch.get("actor", "3")["policy_version"] == 0  # no junk was taken for weights
+    router.put(keys.weights, real_weights)  # and real weights still are
+    watch.wait(lambda w: w.get("actor", "3")["policy_version"] == 7, 30, "actor to load real weights")
+    assert services.stop(actor) == 0

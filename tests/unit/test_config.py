@@ -1,0 +1,40 @@
+"""The typed run config: TOML + overrides, type checks, round trip."""
+
+import pytest
+
+from common.config import ConfigError, load_config, to_toml
+
+
+def test_defaults_are_the_paper_table_1():
+    c = load_config(None)
+    lc = c.learner
+    assert (lc.actor_lr, lc.critic_lr, lc.tau, lc.gamma, lc.critic_weight_decay, lc.batch_size) == (
+        2.5e-4, 2.5e-3, 0.01, 0.95, 1e-4, 64)
+    assert c.replay.capacity == 500_000 and lc.hidden == (400, 300)
+    assert c.listen == "tcp/127.0.0.1:7447"
+
+
+def test_toml_then_overrides_and_round_trip(tmp_path):
+    f = tmp_path / "c.toml"
+    f.write_text('run = "a"\nactors = 2\n[learner]\ndevice = "cpu"\nhidden = [64, 32]\n[env]\ndepth_shape = "64x112"\n')
+    c = load_config(f, {"actors": 3, "learner.publish_every": 5, "seed": None})
+    assert c.run == "a" and c.actors == 3 and c.learner.publish_every == 5 and c.learner.hidden == (64, 32)
+    assert c.env.depth_shape == (64, 112)
+    g = tmp_path / "g.toml"
+    g.write_text(to_toml(c))
+    assert load_config(g) == c
+
+
+@pytest.mark.parametrize("text, match", [
+    ("actorz = 2\n", "unknown config keys"),
+    ("[learner]\nbatch_size = 1.5\n", "learner.batch_size"),
+    ("[env]\nmorphology = \"wobbly\"\n", "morphology"),
+    ("[learner]\ndevice = \"tpu\"\n", "device"),
+    ("run = \"a b\"\n", "run must be"),
+    ("[replay\n", "cannot read config"),
+])
+def test_bad_configs_say_what_is_wrong(tmp_path, text, match):
+    f = tmp_path / "bad.toml"
+    f.write_text(text)
+    with pytest.raises(ConfigError, match=match):
+        load_config(f)
