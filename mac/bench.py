@@ -151,23 +151,27 @@ def actor_service_steps_per_s(base: RunConfig, tmp: Path, seconds: float) -> flo
         return run.window(seconds, {"steps": ("actor", "0", "env_steps")})["steps"]
 
 
-def fill_replay(endpoint: str, run: str, total: int, batch: int = 256) -> None:
-    keys = protocol.Keys(run)
-    with bus.open_session(mode="client", connect=[endpoint]) as s:
-        import zenoh
+def fill_replay(run: ServiceRun, total: int, batch: int = 256) -> None:
+    """Publish `total` synthetic transitions and wait until the replay holds them (the session stays
+    open until then: closing it right after the last put could drop what is still queued)."""
+    import zenoh
 
+    keys = protocol.Keys(run.config.run)
+    start = int(run.stats("replay").get("total_inserted", 0))
+    n = -(-total // batch)
+    with bus.open_session(mode="client", connect=[run.config.listen]) as s:
         pub = s.declare_publisher(keys.transitions("fill"), congestion_control=zenoh.CongestionControl.BLOCK)
         payload = protocol.encode_transitions("fill", synthetic_batch(batch))
-        for _ in range(-(-total // batch)):
+        for _ in range(n):
             pub.put(payload)
+        run.wait(lambda: run.stats("replay").get("total_inserted", 0) >= start + n * batch, 300)
 
 
 def learner_service_updates_per_s(base: RunConfig, tmp: Path, seconds: float) -> dict:
     no_limit = {"error_buffer": 1e12, "min_size_to_sample": 1000, "snapshot_interval_s": 0.0}
     with ServiceRun(base, [("replay", "0")], tmp, "bench-learner", replay=no_limit,
                     learner={"checkpoint_interval_s": 0.0}) as run:
-        fill_replay(run.config.listen, run.config.run, 10_000)
-        run.wait(lambda: run.stats("replay").get("size", 0) >= 10_000)
+        fill_replay(run, 10_000)
         run.sup.add_child("learner", "0")
         run.wait(lambda: run.stats("learner").get("updates", 0) > 50)
         return run.window(seconds, {"updates": ("learner", "0", "updates")})
@@ -178,8 +182,7 @@ def replay_figures(base: RunConfig, tmp: Path, seconds: float, stored: int, publ
     no_limit = {"error_buffer": 1e15, "min_size_to_sample": 64, "snapshot_interval_s": 0.0,
                 "capacity": max(stored, 10_000)}
     with ServiceRun(base, [("replay", "0")], tmp, f"bench-replay-{stored}", replay=no_limit) as run:
-        fill_replay(run.config.listen, run.config.run, stored)
-        run.wait(lambda: run.stats("replay").get("size", 0) >= stored * 0.99, 300)
+        fill_replay(run, stored)
         # Ingest: publishers stream batches of 256 for `seconds`.
         stop = threading.Event()
 

@@ -7,7 +7,7 @@ import logging
 import typer
 
 import common.sim  # noqa: F401  (selects EGL before anything imports mujoco)
-from mac import bench, bench_env, run_cmd, sim_cmd, status_cmd
+from mac import bench, bench_env, run_cmd, sim_cmd, status_cmd, vae_cmd
 
 app = typer.Typer(
     help="MAC: morphology-aware control of a squeezable quadrotor, trained by distributed DDPG.",
@@ -32,6 +32,7 @@ app.command("down")(run_cmd.down)
 app.command("status")(status_cmd.status)
 app.command("config")(run_cmd.show_config)
 app.command("supervise", hidden=True)(run_cmd.supervise_cmd)
+app.add_typer(vae_cmd.app, name="vae")
 
 if __name__ == "__main__":
     app()

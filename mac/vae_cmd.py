@@ -293,10 +293,13 @@ def train(
     """Train the depth beta-VAE (64-d latent) and save state_dict + metadata."""
     import torch
 
-    from common.nets.vae import save_checkpoint
+    from common.nets.vae import DOWNSAMPLE, save_checkpoint
 
     torch.set_num_threads(threads)
     depth, settings = load_depth(data)
+    if depth.shape[2] % DOWNSAMPLE or depth.shape[3] % DOWNSAMPLE:
+        raise typer.BadParameter(f"{data} holds {depth.shape[2]}x{depth.shape[3]} images; the VAE needs multiples "
+                                 f"of {DOWNSAMPLE} (collect with --depth-shape 64x112, say)")
     per_scene = int(settings.get("per_scene", 1))
     log_dir = log_dir or out.with_name(out.stem + "-logs")
     t0 = time.perf_counter()
@@ -305,7 +308,7 @@ def train(
     wall = time.perf_counter() - t0
     plot_history(hist, log_dir / "loss.png")
     command = (f"mac vae train --data {data} --out {out} --epochs {epochs} --beta {beta:g} --batch-size {batch_size} "
-               f"--lr {lr:g} --val-fraction {val_fraction:g} --seed {seed} --threads {threads}")
+               f"--lr {lr:g} --val-fraction {val_fraction:g} --seed {seed} --log-dir {log_dir} --threads {threads}")
     meta = {
         "command": command, "depth_shape": list(depth.shape[2:]), "latent_dim": model.latent_dim,
         "beta": beta, "beta_higgins_normalised": beta * model.latent_dim / float(np.prod(depth.shape[2:])),
@@ -379,7 +382,10 @@ def eval_cmd(
     torch.set_num_threads(threads)
     depth, _ = load_depth(data)
     path = vae or default_vae_path(depth.shape[2:])
-    model, _ = load_vae(path)
+    try:
+        model, _ = load_vae(path)
+    except (FileNotFoundError, ValueError) as err:
+        raise typer.BadParameter(str(err), param_hint="--vae") from None
     if tuple(depth.shape[2:]) != model.depth_shape:
         raise typer.BadParameter(f"{data} holds {depth.shape[2]}x{depth.shape[3]} images but {path} expects "
                                  f"{model.depth_shape[0]}x{model.depth_shape[1]}")
