@@ -57,6 +57,7 @@ class LearnerConfig:
     hidden: tuple[int, int] = (400, 300)
     device: str = "cpu"
     prefetch: int = 4  # sample queries in flight
+    batches_per_query: int = 4  # batches of batch_size carried by one sample query
     publish_every: int = 20  # updates between weight broadcasts
     checkpoint_interval_s: float = 300.0
     log_every: int = 100  # updates between TensorBoard points
@@ -173,6 +174,8 @@ def _validate(c: RunConfig) -> None:
          f"learner.device must be cpu or cuda, got {c.learner.device!r}"),
         (c.actor.noise in ("gaussian", "ou"), f"actor.noise must be gaussian or ou, got {c.actor.noise!r}"),
         (c.learner.prefetch >= 1, f"learner.prefetch must be >= 1, got {c.learner.prefetch}"),
+        (1 <= c.learner.batches_per_query <= 64,
+         f"learner.batches_per_query must be in [1, 64], got {c.learner.batches_per_query}"),
         (all(ch.isalnum() or ch in "-_" for ch in c.run) and c.run != "",
          f"run must be letters, digits, - or _, got {c.run!r}"),
     ]

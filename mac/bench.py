@@ -84,6 +84,7 @@ def bare_learner_updates_per_s(config: RunConfig, updates: int) -> float:
     from services.learner.ddpg import DDPG, DDPGConfig
 
     torch.set_num_threads(config.learner.torch_threads)
+    torch.set_flush_denormal(True)  # as the learner service does
     ddpg = DDPG(OBS_DIM, ACT_DIM, DDPGConfig(batch_size=64), device=config.learner.device, seed=0)
     batch = synthetic_batch(64)
     for _ in range(10):
@@ -225,7 +226,7 @@ def _sample_rate(endpoint: str, run: str, seconds: float, in_flight: int = 16) -
                 got[0] += 1
 
         def issue():
-            q.get(handler=zenoh.handlers.Callback(on_reply, done.release), payload=payload)
+            q.get(handler=zenoh.handlers.Callback(on_reply, done.release, indirect=False), payload=payload)
 
         for _ in range(in_flight):
             issue()

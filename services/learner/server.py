@@ -38,12 +38,17 @@ def checkpoint_path(config: RunConfig) -> Path:
 class PrefetchSampler:
     """Keeps `depth` sample queries in flight; decoded replies land in a queue for the update loop."""
 
-    def __init__(self, shell: ServiceShell, batch_size: int, depth: int, timeout_s: float = 2.0):
+    def __init__(self, shell: ServiceShell, batch_size: int, depth: int, batches_per_query: int = 1,
+                 timeout_s: float = 2.0):
         self.shell = shell
         self.batch_size = batch_size
         self.depth = depth
+        # One query may carry k uniform batches (k * batch_size rows drawn with replacement, split
+        # in k): the same distribution as k queries, at a k-th of the round trips.
+        self.batches_per_query = batches_per_query
         self.timeout_s = timeout_s
         self.ready: queue.Queue = queue.Queue()
+        self._pending: list[protocol.TransitionBatch] = []
         self.in_flight = 0
         self.not_ready = 0
         self._ids = itertools.count()
@@ -62,14 +67,18 @@ class PrefetchSampler:
 
     def fill(self) -> None:
         while self.in_flight < self.depth:
-            payload = protocol.encode_sample_request(self.batch_size, next(self._ids))
+            payload = protocol.encode_sample_request(self.batch_size * self.batches_per_query, next(self._ids))
             self.in_flight += 1
-            self._querier.get(handler=zenoh.handlers.Callback(self._on_reply, lambda: self.ready.put(_DONE)),
-                              payload=payload)
+            # indirect=False: run on Zenoh's thread (decode + put, never blocking) instead of a new
+            # Python thread per query.
+            handler = zenoh.handlers.Callback(self._on_reply, lambda: self.ready.put(_DONE), indirect=False)
+            self._querier.get(handler=handler, payload=payload)
 
     def next_batch(self, stop: threading.Event, idle=lambda: None) -> protocol.TransitionBatch | None:
         """The next sampled batch, or None when stopping. While the replay is not ready it backs off
         briefly and calls `idle()` (the server publishes its stats from there)."""
+        if self._pending:
+            return self._pending.pop()
         while not stop.is_set():
             self.fill()
             try:
@@ -84,7 +93,10 @@ class PrefetchSampler:
                 idle()
                 stop.wait(0.02)  # the replay asked us to wait for data
             else:
-                return item.batch
+                b, k = item.batch, self.batches_per_query
+                n = self.batch_size
+                self._pending = [b.select(slice(i * n, (i + 1) * n)) for i in range(1, min(k, len(b) // n))]
+                return b.select(slice(0, n))
         return None
 
     def close(self) -> None:
@@ -211,13 +223,15 @@ def run(config: RunConfig, connect: list[str], service_id: str = "0", resume: bo
     """Run the learner until stopped (SIGTERM/SIGINT or a shutdown on the bus)."""
     lc = config.learner
     torch.set_num_threads(lc.torch_threads)
+    # Denormal floats (tiny Adam moments late in training) slow CPU math by ~10 %: flush them to 0.
+    torch.set_flush_denormal(True)
     ddpg_config = DDPGConfig(
         actor_lr=lc.actor_lr, critic_lr=lc.critic_lr, tau=lc.tau, gamma=lc.gamma,
         critic_weight_decay=lc.critic_weight_decay, batch_size=lc.batch_size, hidden=tuple(lc.hidden),
     )
     with ServiceShell("learner", service_id, config, connect) as shell:
         ddpg = DDPG(OBS_DIM, ACT_DIM, ddpg_config, device=lc.device, seed=config.seed)
-        sampler = PrefetchSampler(shell, lc.batch_size, lc.prefetch)
+        sampler = PrefetchSampler(shell, lc.batch_size, lc.prefetch, lc.batches_per_query)
         server = LearnerServer(
             shell, ddpg, sampler, publish_every=lc.publish_every, checkpoint_file=checkpoint_path(config),
             checkpoint_interval_s=lc.checkpoint_interval_s, log_every=lc.log_every,

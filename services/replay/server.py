@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import zenoh
 
 from common import protocol
 from common.config import RunConfig
@@ -90,8 +91,12 @@ class ReplayServer:
         keys = shell.keys
         s = shell.session
         self._flow = s.declare_publisher(keys.flow)
-        self._sub = s.declare_subscriber(keys.transitions_all, self._on_transitions)
-        self._queryable = s.declare_queryable(keys.replay_sample, self._on_sample)
+        # indirect=False: the handlers run on Zenoh's own threads (they only decode, copy and reply;
+        # nothing in them blocks), saving a hop to a Python thread per message.
+        self._sub = s.declare_subscriber(keys.transitions_all, zenoh.handlers.Callback(
+            self._on_transitions, indirect=False))
+        self._queryable = s.declare_queryable(keys.replay_sample, zenoh.handlers.Callback(
+            self._on_sample, indirect=False))
 
     # Zenoh threads ---------------------------------------------------------------------------
     def _on_transitions(self, sample) -> None:

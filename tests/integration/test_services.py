@@ -10,6 +10,8 @@ from common.nets.policy import Actor, weight_shapes
 from common.protocol import ACT_DIM, OBS_DIM
 from tests.integration.conftest import StatsWatch, write_config
 
+BLOCK = zenoh.CongestionControl.BLOCK  # the flood must arrive, not be dropped on the sender's side
+
 
 def _sample(session, keys, n: int, request_id: int = 1):
     replies = list(session.get(keys.replay_sample, payload=protocol.encode_sample_request(n, request_id), timeout=5.0))
@@ -120,11 +122,11 @@ def test_bad_input_is_counted_and_dropped(tmp_path, endpoint, router, services):
             pub.put(payload)
             sent += 1
     # A message whose key and body disagree on the actor is bad too.
-    router.put(keys.transitions("a1"), protocol.encode_transitions("a0", _valid_batch(4, 7)))
+    router.put(keys.transitions("a1"), protocol.encode_transitions("a0", _valid_batch(4, 7)), congestion_control=BLOCK)
     sent += 1
     for key in (keys.weights, keys.control, keys.flow, keys.stats("actor", "9")):
         for payload in bad[:20]:
-            router.put(key, payload)
+            router.put(key, payload, congestion_control=BLOCK)
     for payload in bad[:20]:
         replies = list(router.get(keys.replay_sample, payload=payload, timeout=5.0))
         assert replies and replies[0].ok is None  # an error reply, promptly
@@ -157,12 +159,12 @@ def test_actor_survives_junk_on_weights_flow_and_control(tmp_path, endpoint, rou
     bad.append(wrong_shape)
     for key in (keys.weights, keys.flow, keys.control):
         for payload in bad:
-            router.put(key, payload)
+            router.put(key, payload, congestion_control=BLOCK)
     n_bad = 3 * len(bad)
     watch.wait(lambda w: w.get("actor", "3")["rejected"] >= n_bad, 30, "actor to count every bad message")
     steps = watch.get("actor", "3")["env_steps"]
     watch.wait(lambda w: w.get("actor", "3")["env_steps"] > steps, 30, "actor still stepping")
     assert watch.get("actor", "3")["policy_version"] == 0  # no junk was taken for weights
-    router.put(keys.weights, real_weights)  # and real weights still are
+    router.put(keys.weights, real_weights, congestion_control=BLOCK)  # and real weights still are
     watch.wait(lambda w: w.get("actor", "3")["policy_version"] == 7, 30, "actor to load real weights")
     assert services.stop(actor) == 0
