@@ -413,7 +413,7 @@ def plot(r: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(13, 4))
+    fig, axes = plt.subplots(1, 4, figsize=(17, 4))
     ratios = {"actor overhead": r["actor_overhead_ratio"], "learner": r["learner_ratio"],
               "vs SB3 steps": r["vs_sb3_steps_ratio"]}
     axes[0].bar(list(ratios), list(ratios.values()), color=["tab:blue", "tab:orange", "tab:green"])
@@ -428,10 +428,13 @@ def plot(r: dict, path: Path) -> None:
     axes[1].legend()
     axes[1].set_title("scaling on this machine")
     keys = ("replay_small", "replay_large")
-    labels = [f"{n // 1000}k" for n in r["replay_sizes"]]
-    axes[2].bar([f"ingest {x}" for x in labels], [r[k]["inserts_per_s"] / 1e3 for k in keys])
-    axes[2].bar([f"sample {x}" for x in labels], [r[k]["sampled_batches_per_s"] / 1e3 for k in keys])
-    axes[2].set_title("replay: k transitions/s in, k batches of 64/s out")
+    labels = [f"{n // 1000}k stored" for n in r["replay_sizes"]]
+    axes[2].bar(labels, [r[k]["inserts_per_s"] / 1e3 for k in keys], color="tab:purple")
+    axes[2].axhline(200, ls="--", c="gray", lw=1)
+    axes[2].set_title("replay ingest, k transitions/s (goal 200k)")
+    axes[3].bar(labels, [r[k]["sampled_batches_per_s"] for k in keys], color="tab:brown")
+    axes[3].axhline(2000, ls="--", c="gray", lw=1)
+    axes[3].set_title("replay sampling, batches of 64/s (goal 2000)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
