@@ -11,6 +11,7 @@ import pytest
 from common import bus
 from common import protocol as P
 from common.protocol import TransitionBatch
+from tests import batches
 
 pytestmark = pytest.mark.timeout(60)
 OBS, ACT = P.OBS_DIM, P.ACT_DIM
@@ -18,18 +19,7 @@ KEYS = P.Keys("itest")
 
 
 def make_batch(n: int, seed: int = 0) -> TransitionBatch:
-    rng = np.random.default_rng(seed)
-    return TransitionBatch(
-        obs=rng.standard_normal((n, OBS), dtype=np.float32),
-        action=rng.uniform(-1, 1, (n, ACT)).astype(np.float32),
-        reward=rng.standard_normal(n, dtype=np.float32),
-        next_obs=rng.standard_normal((n, OBS), dtype=np.float32),
-        terminated=rng.random(n) < 0.2,
-        truncated=rng.random(n) < 0.2,
-        policy_version=np.full(n, 3, np.int64),
-        episode_id=np.arange(n, dtype=np.int64),
-    )
-
+    return batches.make_batch(n, seed, OBS, ACT, policy_version=3)
 
 class Inbox:
     """Collects payloads from a Zenoh callback without blocking it; tests wait on ``expect``."""

@@ -13,6 +13,7 @@ from common import protocol as P
 from common.nets.policy import Actor, Critic, actor_weights_numpy, load_actor_weights, weight_shapes
 from common.protocol import TransitionBatch
 from services.learner.ddpg import DDPG, DDPGConfig
+from tests import batches
 
 OBS, ACT = 65, 5
 
@@ -26,18 +27,7 @@ def one_thread():
 
 
 def make_batch(n: int = 64, seed: int = 0) -> TransitionBatch:
-    rng = np.random.default_rng(seed)
-    return TransitionBatch(
-        obs=rng.standard_normal((n, OBS), dtype=np.float32),
-        action=rng.uniform(-1, 1, (n, ACT)).astype(np.float32),
-        reward=rng.standard_normal(n, dtype=np.float32),
-        next_obs=rng.standard_normal((n, OBS), dtype=np.float32),
-        terminated=rng.random(n) < 0.2,
-        truncated=rng.random(n) < 0.2,
-        policy_version=np.zeros(n, np.int64),
-        episode_id=np.arange(n, dtype=np.int64),
-    )
-
+    return batches.make_batch(n, seed, OBS, ACT, policy_version=0)
 
 def test_config_defaults_are_table_1_and_validated():
     c = DDPGConfig()

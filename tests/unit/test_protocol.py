@@ -11,23 +11,13 @@ import pytest
 
 from common import protocol as P
 from common.protocol import ProtocolError, TransitionBatch
+from tests import batches
 
 OBS, ACT = P.OBS_DIM, P.ACT_DIM
 
 
 def make_batch(n: int = 64, seed: int = 0, obs_dim: int = OBS, act_dim: int = ACT) -> TransitionBatch:
-    rng = np.random.default_rng(seed)
-    return TransitionBatch(
-        obs=rng.standard_normal((n, obs_dim), dtype=np.float32),
-        action=rng.uniform(-1, 1, (n, act_dim)).astype(np.float32),
-        reward=rng.standard_normal(n, dtype=np.float32),
-        next_obs=rng.standard_normal((n, obs_dim), dtype=np.float32),
-        terminated=rng.random(n) < 0.2,
-        truncated=rng.random(n) < 0.2,
-        policy_version=rng.integers(0, 1000, n),
-        episode_id=rng.integers(0, 1 << 40, n),
-    )
-
+    return batches.make_batch(n, seed, obs_dim, act_dim)
 
 def assert_batches_equal(a: TransitionBatch, b: TransitionBatch) -> None:
     for f in P.FIELD_NAMES:
