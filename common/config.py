@@ -9,7 +9,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
-from dataclasses import dataclass, field, fields, is_dataclass, replace
+from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any, get_type_hints
 
@@ -205,8 +205,3 @@ def _toml_value(v) -> str:
     if isinstance(v, tuple | list):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
     return '"' + str(v).replace("\\", "\\\\").replace('"', '\\"') + '"'
-
-
-def with_overrides(config: RunConfig, **top_level) -> RunConfig:
-    """A copy with top-level fields replaced (sections stay as they are)."""
-    return replace(config, **top_level)

@@ -146,6 +146,7 @@ def service_main(name: str, run: Callable[..., None], argv: list[str] | None = N
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(),
                         format=f"%(asctime)s %(levelname)s {name}/{args.id} %(name)s: %(message)s")
+    bus.init_zenoh_logging()  # Zenoh's own errors (RUST_LOG overrides the level)
     config = load_config(args.config)
     run(config, connect=args.connect or [config.listen], service_id=args.id, resume=args.resume)
 

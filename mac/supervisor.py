@@ -191,7 +191,7 @@ class Supervisor:
             "supervisor_pid": os.getpid(),
             "updated": time.time(),
             "services": {
-                c.name: {"pid": c.pid, "restarts": c.restarts, "last_exit": c.last_exit,
+                c.name: {"pid": c.pid, "restarts": c.restarts, "last_exit": c.last_exit, "restart_history": c.history,
                          "log": str(c.log_path) if c.log_path else None, "alive": c.name in alive}
                 for c in self.children
             },
