@@ -51,11 +51,17 @@ def supervise(config: RunConfig, config_file: Path, resume: bool, show_progress:
         signal.signal(sig, lambda *_: sup.stop_requested.set())
     sup.start()
     live = None
+    root = logging.getLogger()
+    saved_handlers = root.handlers[:]
     if show_progress:
         from rich.console import Console
         from rich.live import Live
+        from rich.logging import RichHandler
 
-        live = Live(console=Console(stderr=True), refresh_per_second=2, transient=False)
+        console = Console(stderr=True)
+        live = Live(console=console, refresh_per_second=2, transient=False)
+        # Log records go through the Live console, above the progress line, instead of over it.
+        root.handlers = [RichHandler(console=console, show_path=False)]
         live.start()
     started = time.monotonic()
     last_log = 0.0
@@ -80,6 +86,7 @@ def supervise(config: RunConfig, config_file: Path, resume: bool, show_progress:
     finally:
         if live is not None:
             live.stop()
+            root.handlers = saved_handlers
         sup.stop()
     log.info("run %s stopped: %s", config.run, progress_line(sup.totals(), config.max_steps))
     return 0
