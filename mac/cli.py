@@ -22,6 +22,7 @@ def main(
 ) -> None:
     """Train, watch and evaluate squeezable-drone policies."""
     logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.getLogger("OpenGL").setLevel(logging.WARNING)  # "no OpenGL_accelerate" is not news
 
 
 app.command("sim")(sim_cmd.sim)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import time
 from pathlib import Path
 from typing import Annotated
@@ -75,6 +76,7 @@ def status(
     if connect is None:
         state = read_state(run_dir / run)
         connect = state["listen"] if state and state.get("listen") else DEFAULT_ENDPOINT
+    logging.getLogger("common.bus").setLevel(logging.WARNING)  # keep the table (or the JSON) alone
     with bus.open_session(mode="client", connect=[connect]) as session:
         board = StatsBoard(session, run)
         deadline = time.monotonic() + wait
