@@ -236,6 +236,8 @@ class ActorServer:
             self.shell.maybe_publish_stats(self.stats)
         self.writer.flush()
         self.shell.maybe_publish_stats(self.stats, force=True)
+        # Zenoh has no flush: give the last (BLOCK) batch a moment to leave before the session closes.
+        time.sleep(0.3)
         for env in self.envs:
             env.close()
 

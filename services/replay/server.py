@@ -34,14 +34,18 @@ def snapshot_path(config: RunConfig) -> Path:
     return config.path / "replay" / SNAPSHOT_NAME
 
 
-def save_snapshot(path: Path, buffer: ReplayBuffer, limiter: RateLimiter, extra: dict) -> None:
-    """Buffer rows, buffer counters and limiter counters in one atomically replaced .npz file."""
+def snapshot_state(buffer: ReplayBuffer, limiter: RateLimiter, extra: dict) -> tuple[dict, dict]:
+    """A consistent copy of buffer rows and counters plus limiter counters (take it under the lock)."""
     state = buffer.state()
-    lim = limiter.state()
-    arrays = {k: v for k, v in state.items() if isinstance(v, np.ndarray)}
+    arrays = {k: v.copy() for k, v in state.items() if isinstance(v, np.ndarray)}
     meta = {k: v for k, v in state.items() if not isinstance(v, np.ndarray)}
-    meta.update({f"limiter_{k}": v for k, v in lim.items()})
+    meta.update({f"limiter_{k}": v for k, v in limiter.state().items()})
     meta.update(extra)
+    return arrays, meta
+
+
+def save_snapshot(path: Path, arrays: dict, meta: dict) -> None:
+    """Write a `snapshot_state` copy as one atomically replaced .npz file."""
 
     def write(tmp: Path) -> None:
         with open(tmp, "wb") as fh:
@@ -167,9 +171,10 @@ class ReplayServer:
 
     def snapshot(self) -> None:
         t0 = time.perf_counter()
-        with self.lock:
-            save_snapshot(self.snapshot_file, self.buffer, self.limiter, {"rejected": self.shell.rejected})
-            size = self.buffer.size
+        with self.lock:  # copy under the lock (fast); write outside it, so ingest never waits on the disk
+            arrays, meta = snapshot_state(self.buffer, self.limiter, {"rejected": self.shell.rejected})
+        save_snapshot(self.snapshot_file, arrays, meta)
+        size = meta["size"]
         log.info("replay snapshot: %d transitions to %s in %.2f s", size, self.snapshot_file,
                  time.perf_counter() - t0)
 
