@@ -77,7 +77,15 @@ def status(
         state = read_state(run_dir / run)
         connect = state["listen"] if state and state.get("listen") else DEFAULT_ENDPOINT
     logging.getLogger("common.bus").setLevel(logging.WARNING)  # keep the table (or the JSON) alone
-    with bus.open_session(mode="client", connect=[connect]) as session:
+    try:
+        session = bus.open_session(mode="client", connect=[connect])
+    except Exception as exc:  # zenoh raises its own error type when nothing listens there
+        state = read_state(run_dir / run)
+        hint = f" (its state file says: {state['status']})" if state else ""
+        why = str(exc).split(" at /")[0].rstrip(". ")
+        typer.echo(f"cannot reach run {run!r} at {connect}: {why}. Is it up{hint}? Start it with mac up.", err=True)
+        raise typer.Exit(1) from None
+    with session:
         board = StatsBoard(session, run)
         deadline = time.monotonic() + wait
         while time.monotonic() < deadline and not _complete(board):

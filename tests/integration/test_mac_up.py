@@ -101,3 +101,9 @@ def test_detached_run_status_kill_restart_down_resume(tmp_path, endpoint):
 def _moving(s: dict) -> bool:
     return (len(s["actors"]) == 2 and all(a.get("env_steps", 0) > 0 for a in s["actors"])
             and s["replay"].get("size", 0) > 0 and s["learner"].get("updates", 0) > 0)
+
+
+def test_status_of_a_run_that_is_not_up_is_a_clear_error(tmp_path, endpoint):
+    out = mac("status", "--run", "nothing", "--run-dir", str(tmp_path), "--connect", endpoint, "--once")
+    assert out.returncode == 1
+    assert "cannot reach run 'nothing'" in out.stderr and "Traceback" not in out.stderr
