@@ -7,6 +7,7 @@ import threading
 
 import numpy as np
 import pytest
+import zenoh
 
 from common import bus
 from common import protocol as P
@@ -16,6 +17,7 @@ from tests import batches
 pytestmark = pytest.mark.timeout(60)
 OBS, ACT = P.OBS_DIM, P.ACT_DIM
 KEYS = P.Keys("itest")
+BLOCK = zenoh.CongestionControl.BLOCK  # Zenoh puts default to DROP under congestion
 
 
 def make_batch(n: int, seed: int = 0) -> TransitionBatch:
@@ -90,7 +92,7 @@ def test_transitions_put_subscribe_round_trip(two_peers):
     bus.wait_for_subscriber(actor, key, timeout_s=5.0)
     batches = [make_batch(64, seed=i) for i in range(3)]
     for b in batches:
-        actor.put(key, P.encode_transitions("a0", b))
+        actor.put(key, P.encode_transitions("a0", b), congestion_control=BLOCK)
     got = inbox.expect(3)
     for (k, payload), sent in zip(got, batches, strict=True):
         assert KEYS.actor_of(k) == "a0"
@@ -147,7 +149,8 @@ def test_liveliness_and_stats_through_a_router(star):
     assert KEYS.service_and_id(found) == ("replay", "r0")
     stats_key = KEYS.stats("replay", "r0")
     bus.wait_for_subscriber(replay, stats_key, timeout_s=5.0)
-    replay.put(stats_key, P.encode_stats("replay", "r0", {"size": 10, "rate": 1.5, "lag": [0, 1, 2]}))
+    replay.put(stats_key, P.encode_stats("replay", "r0", {"size": 10, "rate": 1.5, "lag": [0, 1, 2]}),
+               congestion_control=BLOCK)
     [(key, payload)] = inbox.expect(1)
     assert KEYS.service_and_id(key) == ("replay", "r0")
     assert P.decode_stats(payload).fields == {"size": 10, "rate": 1.5, "lag": [0, 1, 2]}
@@ -162,8 +165,8 @@ def test_weights_and_control_through_a_router(star):
     tensors = {"w": np.arange(6, dtype=np.float32).reshape(2, 3), "b": np.ones(2, np.float32)}
     bus.wait_for_subscriber(learner, KEYS.weights, timeout_s=5.0)
     bus.wait_for_subscriber(learner, KEYS.control, timeout_s=5.0)
-    learner.put(KEYS.weights, P.encode_weights(5, tensors))
-    learner.put(KEYS.control, P.encode_control("shutdown"))
+    learner.put(KEYS.weights, P.encode_weights(5, tensors), congestion_control=BLOCK)
+    learner.put(KEYS.control, P.encode_control("shutdown"), congestion_control=BLOCK)
     got = dict(inbox.expect(2))
     version, weights = P.decode_weights(got[KEYS.weights], {"w": (2, 3), "b": (2,)})
     assert version == 5 and np.array_equal(weights["w"], tensors["w"])
