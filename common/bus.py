@@ -136,22 +136,22 @@ def _wait_matching(entity: Any, what: str, key_expr: str, timeout_s: float) -> N
         listener.undeclare()
 
 
+def _wait_declared(declare, what: str, key_expr: str, timeout_s: float) -> None:
+    entity = declare(key_expr)
+    try:
+        _wait_matching(entity, what, key_expr, timeout_s)
+    finally:
+        entity.undeclare()
+
+
 def wait_for_queryable(session: zenoh.Session, key_expr: str, timeout_s: float = 10.0) -> None:
     """Block until a queryable matching ``key_expr`` is reachable; raises TimeoutError."""
-    querier = session.declare_querier(key_expr)
-    try:
-        _wait_matching(querier, "queryable", key_expr, timeout_s)
-    finally:
-        querier.undeclare()
+    _wait_declared(session.declare_querier, "queryable", key_expr, timeout_s)
 
 
 def wait_for_subscriber(session: zenoh.Session, key_expr: str, timeout_s: float = 10.0) -> None:
     """Block until a subscriber matching ``key_expr`` is reachable; raises TimeoutError."""
-    publisher = session.declare_publisher(key_expr)
-    try:
-        _wait_matching(publisher, "subscriber", key_expr, timeout_s)
-    finally:
-        publisher.undeclare()
+    _wait_declared(session.declare_publisher, "subscriber", key_expr, timeout_s)
 
 
 def wait_for_liveliness(session: zenoh.Session, key_expr: str, timeout_s: float = 10.0) -> str:
