@@ -95,19 +95,12 @@ def zenoh_config(
     return config
 
 
-def open_session(
-    mode: str = "peer",
-    listen: Sequence[str] = (),
-    connect: Sequence[str] = (),
-    multicast: bool = False,
-    gossip: bool = True,
-    overrides: Mapping[str, Any] | None = None,
-) -> zenoh.Session:
+def open_session(mode: str = "peer", **settings: Any) -> zenoh.Session:
     """Open a session from :func:`zenoh_config` settings. Close it (or use ``with``) when done."""
-    config = zenoh_config(mode, listen, connect, multicast, gossip, overrides)
+    config = zenoh_config(mode, **settings)
     session = zenoh.open(config)
-    log.info("zenoh session %s open: mode=%s listen=%s connect=%s", session.zid(), mode, list(listen),
-             list(connect))
+    log.info("zenoh session %s open: mode=%s listen=%s connect=%s", session.zid(), mode,
+             list(settings.get("listen", ())), list(settings.get("connect", ())))
     return session
 
 

@@ -129,6 +129,16 @@ def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
             os.unlink(tmp)
 
 
+def service_command(service: str, config_file: Path | str, connect: str, service_id: str = "0",
+                    resume: bool = False) -> list[str]:
+    """The argv that starts a service process (what `service_main` parses)."""
+    import sys
+
+    cmd = [sys.executable, "-m", f"services.{service}", "--config", str(config_file), "--connect", connect,
+           "--id", service_id]
+    return cmd + ["--resume"] if resume else cmd
+
+
 def service_main(name: str, run: Callable[..., None], argv: list[str] | None = None) -> None:
     """`python -m services.<name> --config run.toml --connect tcp/127.0.0.1:7447 [--id N] [--resume]`."""
     import argparse

@@ -30,7 +30,7 @@ log = logging.getLogger("mac.bench")
 
 
 # ----------------------------------------------------------------------------- bare loops
-def _encoded_env(config: RunConfig, seed: int):
+def _encoded_env(config: RunConfig):
     import gymnasium as gym
 
     from common.nets.vae import DepthEncoder
@@ -48,14 +48,14 @@ def bare_actor_steps_per_s(config: RunConfig, steps: int) -> float:
     from common.nets.policy import Actor
 
     torch.set_num_threads(1)
-    env, encoder = _encoded_env(config, 0)
+    env, encoder = _encoded_env(config)
     actor = Actor(OBS_DIM, ACT_DIM, tuple(config.learner.hidden)).requires_grad_(False)
     rng = np.random.default_rng(0)
     obs, _ = env.reset(seed=0)
     for k in range(steps + 10):
         if k == 10:
             t0 = time.perf_counter()
-        x = np.concatenate([encoder.encode(obs["depth"][None])[0], obs["xi"]])[None]
+        x = encoder.policy_obs([obs])
         with torch.inference_mode():
             a = actor(torch.from_numpy(x)).numpy()[0]
         a = np.clip(a + rng.normal(0, 0.2, ACT_DIM), -1, 1).astype(np.float32)
@@ -280,7 +280,7 @@ def sb3_figures(config: RunConfig, steps: int, learning_starts: int) -> dict:
     from stable_baselines3.common.noise import NormalActionNoise
 
     torch.set_num_threads(1)
-    env, encoder = _encoded_env(config, 0)
+    env, encoder = _encoded_env(config)
 
     class Encoded(gym.ObservationWrapper):
         def __init__(self, env):
@@ -288,7 +288,7 @@ def sb3_figures(config: RunConfig, steps: int, learning_starts: int) -> dict:
             self.observation_space = gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32)
 
         def observation(self, obs):
-            return np.concatenate([encoder.encode(obs["depth"][None])[0], obs["xi"]]).astype(np.float32)
+            return encoder.policy_obs([obs])[0]
 
     lc = config.learner
     utd = config.replay.samples_per_insert / lc.batch_size  # updates per env step

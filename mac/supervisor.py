@@ -17,7 +17,6 @@ import logging
 import os
 import signal
 import subprocess
-import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -25,7 +24,7 @@ from pathlib import Path
 
 from common import bus, protocol
 from common.config import RunConfig
-from common.service import StatsBoard, atomic_write
+from common.service import StatsBoard, atomic_write, service_command
 
 log = logging.getLogger("mac.supervisor")
 
@@ -93,15 +92,10 @@ class Supervisor:
         logs = self.run_path / "logs"
         logs.mkdir(parents=True, exist_ok=True)
         child.log_path = logs / f"{child.service}-{child.id}.log"
-        cmd = [sys.executable, "-m", f"services.{child.service}", "--config", str(self.config_file),
-               "--connect", self.config.listen, "--id", child.id]
         # Restarted learner / replay always resume from their own last checkpoint / snapshot.
-        if self.resume or child.restarts > 0:
-            cmd.append("--resume")
-        env = dict(os.environ)
-        env.setdefault("MUJOCO_GL", "egl")
-        env.setdefault("LP_NUM_THREADS", "1")
-        env.setdefault("OMP_NUM_THREADS", "1")
+        cmd = service_command(child.service, self.config_file, self.config.listen, child.id,
+                              resume=self.resume or child.restarts > 0)
+        env = {"OMP_NUM_THREADS": "1", **os.environ}  # common.sim picks EGL and one llvmpipe thread
         with open(child.log_path, "ab") as fh:
             child.proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                           env=env, start_new_session=True)

@@ -256,24 +256,32 @@ def train_vae(depth: np.ndarray, *, epochs: int, beta: float = 0.5, per_scene: i
     return model.eval(), history
 
 
-def plot_history(history: dict, path: Path) -> None:
-    """Loss curves (train, held out) and held-out MAE per epoch, as a PNG."""
+def _pyplot():
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.5))
+    return plt
+
+
+def _save(fig, path: Path) -> None:
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=80)
+    _pyplot().close(fig)
+
+
+def plot_history(history: dict, path: Path) -> None:
+    """Loss curves (train, held out) and held-out MAE per epoch, as a PNG."""
+    fig, (a, b) = _pyplot().subplots(1, 2, figsize=(10, 3.5))
     a.plot(history["epoch"], history["train_loss"], label="train")
     a.plot(history["epoch"], history["val_loss"], label="held out")
     a.set(xlabel="epoch", ylabel="loss per pixel (BCE + beta KL / pixels)", title="VAE loss")
     a.legend()
     b.plot(history["epoch"], history["val_mae"], color="C2")
     b.set(xlabel="epoch", ylabel="MAE (depth / 10 m)", title="held-out reconstruction MAE")
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
+    _save(fig, path)
 
 
 @app.command("train")
@@ -344,15 +352,11 @@ def evaluate(model, depth: np.ndarray, batch: int = 512) -> dict:
 
 def plot_reconstructions(model, depth: np.ndarray, path: Path, count: int = 8) -> None:
     """PNG: inputs (left) beside their reconstructions (right), `count` images spread over the data."""
-    import matplotlib
     import torch
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     idx = np.linspace(0, len(depth) - 1, min(count, len(depth))).astype(int)
     recon = model.reconstruct(torch.from_numpy(depth[idx])).numpy()
-    fig, axes = plt.subplots(len(idx), 2, figsize=(6, 1.6 * len(idx)), squeeze=False)
+    fig, axes = _pyplot().subplots(len(idx), 2, figsize=(6, 1.6 * len(idx)), squeeze=False)
     for row, (x, r) in enumerate(zip(depth[idx], recon, strict=True)):
         for ax, img, title in ((axes[row, 0], x, "input"), (axes[row, 1], r, "reconstruction")):
             ax.imshow(img[0], cmap="viridis", vmin=0.0, vmax=1.0)
@@ -360,10 +364,7 @@ def plot_reconstructions(model, depth: np.ndarray, path: Path, count: int = 8) -
             ax.set_yticks([])
             if row == 0:
                 ax.set_title(title)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
+    _save(fig, path)
 
 
 @app.command("eval")

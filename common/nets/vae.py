@@ -183,6 +183,13 @@ class DepthEncoder:
             mean, _ = self._model.encode_stats(t)
             return mean.cpu().numpy()
 
+    def policy_obs(self, observations) -> np.ndarray:
+        """The policy's input for env observations (dicts with `depth` and `xi`): (n, latent_dim + 1)
+        float32 rows [mean latent, xi], the layout actors, the learner and baselines all share."""
+        depth = np.stack([o["depth"] for o in observations])
+        xi = np.stack([o["xi"] for o in observations]).astype(np.float32)
+        return np.concatenate([self.encode(depth), xi], axis=1)
+
     def _check(self, depth) -> np.ndarray:
         h, w = self.depth_shape
         if not isinstance(depth, np.ndarray):

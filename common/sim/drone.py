@@ -82,9 +82,12 @@ def rotor_positions(params: DroneParams, xi: float) -> np.ndarray:
     return hinges + params.arm_length * np.stack([np.cos(ang), np.sin(ang)], axis=1)
 
 
-def interference_factor(params: DroneParams, xi: float) -> float:
-    """Thrust multiplier (<= 1) from rotor interference when neighbouring props come close in H."""
-    pos = rotor_positions(params, xi)
+def interference_factor(params: DroneParams, rotor_xy: np.ndarray) -> float:
+    """Thrust multiplier (<= 1) from rotor interference when neighbouring props come close in H.
+
+    `rotor_xy` are the rotor positions (4, 2), measured or from `rotor_positions`.
+    """
+    pos = rotor_xy
     gap = abs(pos[0, 1] - pos[1, 1]) - 2 * params.prop_radius  # front pair, prop edge to prop edge
     if gap >= params.interference_clearance:
         return 1.0

@@ -203,6 +203,11 @@ class SqueezeDroneEnv(gym.Env):
         """Measured squeeze angle (rad)."""
         return 0.0 if self.fixed else float(self.data.qpos[self._arm_qpos])
 
+    @property
+    def xi_normalised(self) -> float:
+        """Measured squeeze angle as the observation gives it: 0 = X, 1 = H."""
+        return min(max(self.xi / self.drone.xi_max, 0.0), 1.0)
+
     def width_m(self) -> float:
         """Current lateral width (m) of the drone's collision geometry, measured from the geoms."""
         d = self.data
@@ -265,10 +270,9 @@ class SqueezeDroneEnv(gym.Env):
                 d.ctrl[self._squeeze] = self._xi_cmd
             if k % self.control_every == 0:
                 rot = d.xmat[self._body].reshape(3, 3)
-                eff = interference_factor(self.drone, self.xi)
-                thrust = self.controller.compute(
-                    command, d.qvel[0:3], rot, d.qvel[3:6], self.rotor_xy(), control_dt, eff
-                )
+                rotor_xy = self.rotor_xy()  # measured once: allocation and interference both use it
+                eff = interference_factor(self.drone, rotor_xy)
+                thrust = self.controller.compute(command, d.qvel[0:3], rot, d.qvel[3:6], rotor_xy, control_dt, eff)
                 d.ctrl[self._thrust] = thrust * eff
             mujoco.mj_step(m, d)
             if d.ncon and self._touches_drone():
@@ -294,7 +298,7 @@ class SqueezeDroneEnv(gym.Env):
         return bool(self.drone_geoms[geoms].any())
 
     def _obs(self) -> dict:
-        xi = np.array([min(max(self.xi / self.drone.xi_max, 0.0), 1.0)], dtype=np.float32)
+        xi = np.array([self.xi_normalised], dtype=np.float32)
         return {"depth": self._camera.render(self.data), "xi": xi}
 
     def _info(self, collision: bool, success: bool, out: bool, terms) -> dict:
@@ -304,7 +308,7 @@ class SqueezeDroneEnv(gym.Env):
             "gap_passed": bool(self._gap_passed),
             "collision": bool(collision),
             "out_of_bounds": bool(out),
-            "xi": min(max(self.xi / self.drone.xi_max, 0.0), 1.0),
+            "xi": self.xi_normalised,
             "xi_rad": self.xi,
             "width_m": 2.0 * self.drone.half_width(max(self.xi, 0.0)),
             "distance_to_person": float(np.linalg.norm(pos[:2] - np.array(self.scene.person_pos[:2]))),

@@ -158,12 +158,6 @@ class ActorServer:
             return
         self.insert_ok = ok
 
-    def _policy_obs(self, obs_list) -> np.ndarray:
-        depth = np.stack([o["depth"] for o in obs_list])
-        latent = self.encoder.encode(depth)
-        xi = np.stack([o["xi"] for o in obs_list]).astype(np.float32)
-        return np.concatenate([latent, xi], axis=1)
-
     def _new_episode_id(self) -> int:
         self._episode_counter += 1
         return self._episode_base + self._episode_counter
@@ -185,7 +179,7 @@ class ActorServer:
         stop = self.shell.stop
         n = len(self.envs)
         raw = [env.reset(seed=self._seed + i)[0] for i, env in enumerate(self.envs)]
-        obs = self._policy_obs(raw)
+        obs = self.encoder.policy_obs(raw)
         episode_ids = [self._new_episode_id() for _ in range(n)]
         ep_return = np.zeros(n)
         last_flush = time.monotonic()
@@ -212,7 +206,7 @@ class ActorServer:
                 o, r, term, trunc, info = env.step(actions[i])
                 ep_return[i] += r
                 new_raw.append((o, r, term, trunc, info))
-            next_obs = self._policy_obs([x[0] for x in new_raw])
+            next_obs = self.encoder.policy_obs([x[0] for x in new_raw])
             for i, (_, r, term, trunc, info) in enumerate(new_raw):
                 self.writer.add(obs[i], actions[i], r, next_obs[i], term, trunc, version, episode_ids[i])
                 if self.writer.full():
@@ -227,7 +221,7 @@ class ActorServer:
                     self.noise.reset(i)
                     episode_ids[i] = self._new_episode_id()
                     fresh, _ = self.envs[i].reset()
-                    next_obs[i] = self._policy_obs([fresh])[0]
+                    next_obs[i] = self.encoder.policy_obs([fresh])[0]
             obs = next_obs
             self.steps.add(n)
             if time.monotonic() - last_flush > self.publish_interval_s:

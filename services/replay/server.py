@@ -119,9 +119,7 @@ class ReplayServer:
             self.inserts.add(n)
             self.per_actor[actor] = self.per_actor.get(actor, 0) + n
             ok = self.limiter.can_insert(1)
-        if ok != self._insert_ok:
-            self._insert_ok = ok
-            self._flow.put(protocol.encode_flow(ok, self.buffer.size))
+        self._set_insert_ok(ok)
 
     def _on_sample(self, query) -> None:
         with query:
@@ -149,6 +147,10 @@ class ReplayServer:
                     reason = ""
                 ok = self.limiter.can_insert(1)
             query.reply(query.key_expr, protocol.encode_sample_reply(req.request_id, batch, reason))
+        self._set_insert_ok(ok)
+
+    def _set_insert_ok(self, ok: bool) -> None:
+        """Tell the actors at once when the limiter's verdict on inserts changes."""
         if ok != self._insert_ok:
             self._insert_ok = ok
             self._flow.put(protocol.encode_flow(ok, self.buffer.size))

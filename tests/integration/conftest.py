@@ -6,14 +6,13 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 
 from common import bus
-from common.service import StatsBoard
+from common.service import StatsBoard, service_command
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -60,9 +59,7 @@ class ServiceProcs:
 
     def start(self, name: str, config: Path, endpoint: str, sid: str = "0", resume: bool = False):
         log = open(self.tmp_path / f"{name}-{sid}.log", "ab")
-        cmd = [sys.executable, "-m", f"services.{name}", "--config", str(config), "--connect", endpoint, "--id", sid]
-        if resume:
-            cmd.append("--resume")
+        cmd = service_command(name, config, endpoint, sid, resume)
         env = {**os.environ, "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"}
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT, env=env)
         self.procs.append(proc)

@@ -42,9 +42,9 @@ def test_clipping_keeps_thrust_and_roll_pitch_before_yaw():
 
 
 def test_interference_only_near_h():
-    assert interference_factor(P, 0.0) == 1.0
-    assert interference_factor(P, P.xi_max) < 1.0
-    assert interference_factor(P, P.xi_max) >= 1.0 - P.interference_loss
+    assert interference_factor(P, rotor_positions(P, 0.0)) == 1.0
+    assert interference_factor(P, rotor_positions(P, P.xi_max)) < 1.0
+    assert interference_factor(P, rotor_positions(P, P.xi_max)) >= 1.0 - P.interference_loss
 
 
 def test_width_geometry_matches_paper():
