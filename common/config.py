@@ -18,10 +18,55 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 @dataclass(frozen=True)
 class EnvConfig:
-    morphology: str = "squeezable"  # "squeezable" or "fixed"
+    """The env and its task rules (reward terms, start curriculum); see `SqueezeDroneEnv`."""
+
+    morphology: str = "squeezable"  # "squeezable", "fixed" (welded at X) or "fixed-h" (welded at H)
     depth_shape: tuple[int, int] = (64, 112)
     gap_width: tuple[float, float] = (0.5, 0.5)  # (min, max) metres
     max_episode_steps: int = 1000
+    progress_weight: float = 10.0
+    success_bonus: float = 100.0
+    collision_penalty: float = 50.0
+    gap_bonus: float = 0.0
+    time_penalty: float = 0.0
+    squeeze_cost: float = 0.0
+    start_curriculum: float = 0.0  # fraction of training episodes that start before or past the wall
+
+    def env_kwargs(self, obs_mode: str = "depth") -> dict:
+        """Keyword arguments of `gymnasium.make("mac/SqueezeDrone-v0", ...)` for this section."""
+        return dict(
+            morphology=self.morphology, obs_mode=obs_mode, depth_shape=tuple(self.depth_shape),
+            gap_width=tuple(self.gap_width), max_episode_steps=self.max_episode_steps,
+            progress_weight=self.progress_weight, success_bonus=self.success_bonus,
+            collision_penalty=self.collision_penalty, gap_bonus=self.gap_bonus, time_penalty=self.time_penalty,
+            squeeze_cost=self.squeeze_cost, start_curriculum=self.start_curriculum,
+        )
+
+
+@dataclass(frozen=True)
+class TeacherConfig:
+    """The privileged teacher: TD3/DDPG on the env's state vector, no rendering, one process."""
+
+    steps: int = 150_000  # env steps, all envs together
+    n_envs: int = 8
+    warmup_steps: int = 5_000  # uniform random actions first
+    updates_per_step: float = 1.0
+    batch_size: int = 256
+    capacity: int = 500_000
+    algo: str = "td3"
+    gamma: float = 0.99
+    n_step: int = 3
+    actor_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    tau: float = 0.005
+    critic_weight_decay: float = 0.0
+    critic_layer_norm: bool = True
+    hidden: tuple[int, int] = (256, 256)
+    noise_sigma: float = 0.2
+    eval_every: int = 25_000
+    eval_episodes: int = 30
+    eval_seed: int = 900_000  # held-out scenes: never a training seed
+    torch_threads: int = 1
 
 
 @dataclass(frozen=True)
@@ -32,6 +77,7 @@ class ActorConfig:
     noise: str = "gaussian"  # "gaussian" or "ou"
     noise_sigma: float = 0.2  # in action units ([-1, 1])
     ou_theta: float = 0.15
+    n_step: int = 1  # n-step returns assembled in the actor (1: one-step, as the paper)
     torch_threads: int = 1
     vae_path: str = ""  # empty: the shipped VAE for env.depth_shape
 
@@ -81,6 +127,7 @@ class RunConfig:
     listen: str = DEFAULT_ENDPOINT  # where `mac up`'s router listens; services connect here
     stats_interval_s: float = 1.0
     env: EnvConfig = field(default_factory=EnvConfig)
+    teacher: TeacherConfig = field(default_factory=TeacherConfig)
     actor: ActorConfig = field(default_factory=ActorConfig)
     replay: ReplayConfig = field(default_factory=ReplayConfig)
     learner: LearnerConfig = field(default_factory=LearnerConfig)
@@ -96,15 +143,55 @@ class ConfigError(ValueError):
     pass
 
 
-def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> RunConfig:
-    """Defaults <- TOML file <- overrides (dotted keys such as "learner.device"), type-checked."""
+# Named recipes: dotted-key overrides applied on top of the defaults, before a file and CLI options.
+PRESETS: dict[str, dict[str, Any]] = {
+    # The paper exactly: Table 1 (DDPG) and its episode rules (1 000 steps, progress + success +
+    # collision only, every episode from the normal start).
+    "paper": {
+        "env.max_episode_steps": 1000, "env.progress_weight": 10.0, "env.success_bonus": 100.0,
+        "env.collision_penalty": 50.0, "env.gap_bonus": 0.0, "env.time_penalty": 0.0, "env.squeeze_cost": 0.0,
+        "env.start_curriculum": 0.0,
+        "teacher.algo": "ddpg", "teacher.gamma": 0.95, "teacher.n_step": 1, "teacher.actor_lr": 2.5e-4,
+        "teacher.critic_lr": 2.5e-3, "teacher.tau": 0.01, "teacher.critic_weight_decay": 1e-4,
+        "teacher.critic_layer_norm": False, "teacher.hidden": [400, 300], "teacher.batch_size": 64,
+        "teacher.updates_per_step": 0.5,
+    },
+    # The recipe MAC recommends (see the README's "Learning the task"): a time cost so that stalling
+    # is not free, a one-off bonus for getting the whole drone through the gap, a start curriculum,
+    # 400-step training episodes, TD3 with 3-step returns, gamma 0.99 and a LayerNorm critic.
+    "mac": {
+        "env.max_episode_steps": 400, "env.time_penalty": 0.1, "env.gap_bonus": 50.0, "env.start_curriculum": 0.5,
+        "teacher.algo": "td3", "teacher.gamma": 0.99, "teacher.n_step": 3, "teacher.critic_layer_norm": True,
+    },
+}
+
+
+def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None,
+                preset: str | None = None) -> RunConfig:
+    """Defaults <- preset <- TOML file <- overrides (dotted keys such as "learner.device"), type-checked."""
     data: dict[str, Any] = {}
+    if preset is not None:
+        if preset not in PRESETS:
+            raise ConfigError(f"unknown preset {preset!r}; known: {sorted(PRESETS)}")
+        _merge(data, PRESETS[preset])
     if path is not None:
         try:
-            data = tomllib.loads(Path(path).read_text())
+            from_file = tomllib.loads(Path(path).read_text())
         except (OSError, tomllib.TOMLDecodeError) as exc:
             raise ConfigError(f"cannot read config {path}: {exc}") from exc
-    for key, value in (overrides or {}).items():
+        for section, values in from_file.items():
+            if isinstance(values, dict) and isinstance(data.get(section), dict):
+                data[section].update(values)
+            else:
+                data[section] = values
+    _merge(data, overrides or {})
+    config = _build(RunConfig, data, "")
+    _validate(config)
+    return config
+
+
+def _merge(data: dict[str, Any], dotted: dict[str, Any]) -> None:
+    for key, value in dotted.items():
         if value is None:
             continue
         node = data
@@ -112,9 +199,6 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
         for p in parents:
             node = node.setdefault(p, {})
         node[leaf] = value
-    config = _build(RunConfig, data, "")
-    _validate(config)
-    return config
 
 
 def _build(cls, data: dict, prefix: str):
@@ -166,8 +250,13 @@ def _coerce(value, hint, name: str):
 
 def _validate(c: RunConfig) -> None:
     checks = [
-        (c.env.morphology in ("squeezable", "fixed"),
-         f"env.morphology must be squeezable or fixed, got {c.env.morphology!r}"),
+        (c.env.morphology in ("squeezable", "fixed", "fixed-h"),
+         f"env.morphology must be squeezable, fixed or fixed-h, got {c.env.morphology!r}"),
+        (0.0 <= c.env.start_curriculum <= 1.0, f"env.start_curriculum must be in [0, 1], got {c.env.start_curriculum}"),
+        (c.teacher.algo in ("ddpg", "td3"), f"teacher.algo must be ddpg or td3, got {c.teacher.algo!r}"),
+        (1 <= c.actor.n_step <= 32, f"actor.n_step must be in [1, 32], got {c.actor.n_step}"),
+        (1 <= c.teacher.n_step <= 32, f"teacher.n_step must be in [1, 32], got {c.teacher.n_step}"),
+        (c.teacher.n_envs >= 1, f"teacher.n_envs must be >= 1, got {c.teacher.n_envs}"),
         (c.actors >= 0, f"actors must be >= 0, got {c.actors}"),
         (c.replay.capacity > 0, f"replay.capacity must be > 0, got {c.replay.capacity}"),
         (c.learner.device in ("cpu", "cuda") or c.learner.device.startswith("cuda:"),

@@ -21,11 +21,12 @@ from typing import Any, NamedTuple
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: transitions carry n_steps (n-step returns)
 OBS_DIM = 65  # 64-d VAE latent + normalised squeeze angle xi
 ACT_DIM = 5  # vx, vy, vz, yaw rate, squeeze; each in [-1, 1]
 
 MAX_BATCH = 4096
+MAX_N_STEPS = 32  # longest n-step window a transition row may span
 MAX_NAME_LEN = 64
 MAX_WEIGHT_TENSORS = 64
 MAX_WEIGHT_ELEMENTS = 1 << 24  # total float32 elements in one weights message (64 MiB)
@@ -142,7 +143,12 @@ class Keys:
 
 @dataclass(frozen=True, eq=False)
 class TransitionBatch:
-    """n transitions, one row each. ``policy_version`` is the weights version that acted."""
+    """n transitions, one row each. ``policy_version`` is the weights version that acted.
+
+    A row may span ``n_steps`` env steps (n-step returns): ``reward`` is then the discounted sum
+    r_0 + g r_1 + ... + g^(k-1) r_(k-1) and ``next_obs`` the observation k steps later; the learner
+    bootstraps with g^k. ``terminated`` / ``truncated`` say how the window ended.
+    """
 
     obs: np.ndarray  # (n, obs_dim) float32
     action: np.ndarray  # (n, act_dim) float32
@@ -152,13 +158,17 @@ class TransitionBatch:
     truncated: np.ndarray  # (n,) bool
     policy_version: np.ndarray  # (n,) int64
     episode_id: np.ndarray  # (n,) int64
+    n_steps: np.ndarray  # (n,) uint8, >= 1
 
     def __len__(self) -> int:
         return int(self.obs.shape[0])
 
     @classmethod
     def zeros(cls, n: int, obs_dim: int = OBS_DIM, act_dim: int = ACT_DIM) -> TransitionBatch:
-        return cls(**{f: np.zeros((n, *field_tail(f, obs_dim, act_dim)), d) for f, d in FIELD_DTYPES.items()})
+        """n zero rows (one-step rows: ``n_steps`` is 1)."""
+        b = cls(**{f: np.zeros((n, *field_tail(f, obs_dim, act_dim)), d) for f, d in FIELD_DTYPES.items()})
+        b.n_steps[:] = 1
+        return b
 
     @classmethod
     def concat(cls, batches: Iterable[TransitionBatch]) -> TransitionBatch:
@@ -182,6 +192,7 @@ FIELD_DTYPES: dict[str, np.dtype] = {
     "truncated": np.dtype("|b1"),
     "policy_version": np.dtype("<i8"),
     "episode_id": np.dtype("<i8"),
+    "n_steps": np.dtype("|u1"),
 }
 # Whitelist of wire dtypes accepted per field (all map to the field's own dtype today).
 _ALLOWED_DTYPES = {f: {d.str: d} for f, d in FIELD_DTYPES.items()}
@@ -336,6 +347,10 @@ def _batch_from_wire(obj: object, obs_dim: int, act_dim: int, max_batch: int, co
         elif shape[0] != n:
             raise ProtocolError(f"{f}: expected {n} rows like the other fields, got {shape[0]}")
         arrays[f] = _array_body(f, dtype, shape, data, copy)
+    steps = arrays["n_steps"]
+    if steps.size and (int(steps.min()) < 1 or int(steps.max()) > MAX_N_STEPS):
+        lo, hi = int(steps.min()), int(steps.max())
+        raise ProtocolError(f"n_steps: expected values in [1, {MAX_N_STEPS}], got {lo}..{hi}")
     return TransitionBatch(**arrays)
 
 

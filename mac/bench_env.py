@@ -31,9 +31,9 @@ def measure_env(depth_shape: tuple[int, int], steps: int, seed: int = 0) -> dict
     d, m = env.data, env.model
     t0 = time.perf_counter()
     for _ in range(steps):
-        env._camera.render(d)
+        env.render_depth()
     render_s = (time.perf_counter() - t0) / steps
-    rot = d.xmat[env._body].reshape(3, 3)
+    rot = env.rotation
     cmd = np.array([1.0, 0.0, 0.0, 0.0])
     calls = env.n_substeps // env.control_every
     t0 = time.perf_counter()

@@ -109,7 +109,7 @@ def collect_depth(n: int, seed: int, depth_shape: tuple[int, int] = DEFAULT_DEPT
         for _ in range(MAX_TRIES):
             pos, quat, xi, region = sample_pose(rng, env)
             if _place(env, pos, quat, xi):
-                depth = env._camera.render(env.data)
+                depth = env.render_depth()
                 if np.median(depth) > 0.005:  # not pressed against a surface or inside the person
                     break
             redrawn += 1

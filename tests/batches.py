@@ -21,4 +21,5 @@ def make_batch(n: int = 64, seed: int = 0, obs_dim: int = OBS_DIM, act_dim: int 
         truncated=rng.random(n) < 0.2,
         policy_version=versions,
         episode_id=np.arange(n, dtype=np.int64) if policy_version is not None else rng.integers(0, 1 << 40, n),
+        n_steps=np.ones(n, np.uint8),
     )

@@ -11,10 +11,10 @@ from torch import nn
 FINAL_INIT = 3e-3  # DDPG (Lillicrap et al.): last layer ~ U(-3e-3, 3e-3) so early outputs stay near 0
 
 
-def _mlp(in_dim: int, hidden: Sequence[int], out_dim: int) -> nn.Sequential:
+def _mlp(in_dim: int, hidden: Sequence[int], out_dim: int, layer_norm: bool = False) -> nn.Sequential:
     layers: list[nn.Module] = []
     for h in hidden:
-        layers += [nn.Linear(in_dim, h), nn.ReLU()]
+        layers += [nn.Linear(in_dim, h), *([nn.LayerNorm(h)] if layer_norm else []), nn.ReLU()]
         in_dim = h
     last = nn.Linear(in_dim, out_dim)
     nn.init.uniform_(last.weight, -FINAL_INIT, FINAL_INIT)
@@ -45,12 +45,16 @@ class Actor(nn.Module):
 
 
 class Critic(nn.Module):
-    """(obs, action) -> Q (n, 1); the action joins at the input layer (as in SB3)."""
+    """(obs, action) -> Q (n, 1); the action joins at the input layer (as in SB3).
 
-    def __init__(self, obs_dim: int = 65, act_dim: int = 5, hidden: Sequence[int] = (400, 300)):
+    `layer_norm` puts a LayerNorm after every hidden linear layer (steadier value estimates).
+    """
+
+    def __init__(self, obs_dim: int = 65, act_dim: int = 5, hidden: Sequence[int] = (400, 300),
+                 layer_norm: bool = False):
         super().__init__()
         self.obs_dim, self.act_dim, self.hidden = obs_dim, act_dim, _check_dims(obs_dim, act_dim, hidden)
-        self.net = _mlp(obs_dim + act_dim, self.hidden, 1)
+        self.net = _mlp(obs_dim + act_dim, self.hidden, 1, layer_norm)
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         return self.net(torch.cat([obs, action], dim=1))

@@ -110,15 +110,18 @@ def _hinges(params: DroneParams) -> np.ndarray:
 DRONE_GEOM_GROUP = 3
 
 
-def drone_mjcf(params: DroneParams, fixed: bool) -> tuple[str, str, str]:
-    """MJCF fragments (worldbody, equality, actuator) for the drone; `fixed` welds the arms at X."""
+def drone_mjcf(params: DroneParams, fixed: bool, fixed_xi: float = 0.0) -> tuple[str, str, str]:
+    """MJCF fragments (worldbody, equality, actuator) for the drone.
+
+    `fixed` welds the arms at squeeze angle `fixed_xi` (0: the X configuration, `xi_max`: H).
+    """
     p = params
     bx, by, bz = p.body_half
     g = DRONE_GEOM_GROUP
     arms = []
     for i, name in enumerate(ARM_NAMES):
         hx, hy = _hinges(p)[i]
-        ang = float(arm_angles(0.0)[i])
+        ang = float(arm_angles(fixed_xi if fixed else 0.0)[i])
         axis = f"0 0 {_ARM_TURN_SIGN[i]:g}"
         joint = (
             ""

@@ -15,7 +15,24 @@ from common.sim.controller import Mixer, VelocityController
 from common.sim.drone import ARM_NAMES, ROTOR_SPIN, DroneParams, drone_mjcf, interference_factor
 from common.sim.scene import Scene, SceneBodies, SceneParams, generate_scene, scene_mjcf
 
-MORPHOLOGIES = ("squeezable", "fixed")
+MORPHOLOGIES = ("squeezable", "fixed", "fixed-h")
+OBS_MODES = ("depth", "state")
+START_MODES = ("normal", "before_wall", "after_wall")
+# Privileged state vector (obs_mode="state", `privileged_state()`); every entry is O(1).
+STATE_FIELDS = (
+    "gap_dx", "gap_dy", "gap_dz",  # gap centre relative to the drone, body-yaw frame, / 5 m
+    "person_dx", "person_dy",  # person relative to the drone, body-yaw frame, / 5 m
+    "vx", "vy", "vz",  # body-yaw-frame velocity / 2 m/s
+    "roll", "pitch", "yaw", "yaw_rate",  # rad, rad, rad, rad/s
+    "xi",  # normalised squeeze angle
+    "past_wall",  # 1 once the centre of mass is past the wall plane
+    "hall_y", "hall_z",  # position in the hallway: y / half width, z / height
+    "prev_vx", "prev_vy", "prev_vz", "prev_yaw_rate", "prev_squeeze",  # the previous action
+)
+STATE_DIM = len(STATE_FIELDS)
+STATE_BOUND = 10.0  # every state entry is clipped to [-STATE_BOUND, STATE_BOUND]
+HIT_KINDS = ("wall", "gap_edge", "obstacle", "floor", "ceiling", "side_wall")
+_GAP_EDGE_M = 0.08  # a wall contact within this distance of the gap's opening is a gap-edge hit
 
 
 class SqueezeDroneEnv(gym.Env):
@@ -41,33 +58,57 @@ class SqueezeDroneEnv(gym.Env):
     `morphology="fixed"` the arms are welded at X and the squeeze action is ignored.
 
     ## Observation space
-    `Dict(depth=Box(0, 1, (1, H, W), float32), xi=Box(0, 1, (1,), float32))`. `depth` is the
-    forward depth camera (87 x 58 degree field of view like a RealSense at 848 x 480), distance /
-    `max_depth` clipped to [0, 1]; the drone's own geoms are invisible to it. `xi` is the measured
-    squeeze angle normalised by xi_max (0 = X, 1 = H).
+    `obs_mode="depth"` (default, the paper's input): `Dict(depth=Box(0, 1, (1, H, W), float32),
+    xi=Box(0, 1, (1,), float32))`. `depth` is the forward depth camera (87 x 58 degree field of view
+    like a RealSense at 848 x 480), distance / `max_depth` clipped to [0, 1]; the drone's own geoms
+    are invisible to it. `xi` is the measured squeeze angle normalised by xi_max (0 = X, 1 = H).
+    `obs_mode="state"`: `Box(-10, 10, (STATE_DIM,), float32)`, the privileged state
+    (`STATE_FIELDS`: the gap and the person relative to the drone, velocity, attitude, xi, the
+    previous action); nothing is rendered, so a step costs well under a millisecond.
+    `privileged_state()` gives the same vector in either mode (for an asymmetric critic or a teacher).
 
     ## Rewards
-    - `reward_progress`: `progress_weight` x decrease of the route distance to the person (through
-      the gap centre until the gap is passed, then straight).
+    - `reward_progress`: `progress_weight` x decrease of the route distance to the person. The
+      route distance is a function of position only (a potential, so no loop earns anything): before
+      the wall plane it is the distance to the gap centre plus the gap-to-person distance, past the
+      wall plane the horizontal distance to the person. Both agree at the gap centre, so flying the
+      route through the gap at constant speed never earns a negative term.
     - `reward_success`: `success_bonus` on reaching the person.
     - `reward_collision`: `-collision_penalty` on any contact with the scene.
-    No term depends on xi. Each term is in `info`; they sum to the reward.
+    - `reward_gap`: `gap_bonus` once, when the whole drone is through the gap (0 in the paper).
+    - `reward_time`: `-time_penalty` every step (0 in the paper): stalling is not free.
+    - `reward_squeeze`: `-squeeze_cost` x normalised xi every step (0 by default): being squeezed
+      costs something, so *when* to squeeze becomes a decision.
+    Each term is in `info`; they sum to the reward.
+
+    ## Starting state
+    `reset(options={"start": "normal"})` (default): near the hallway's start. With
+    `start_curriculum = f`, a fraction f of resets without an explicit start begin "before_wall"
+    (0.7-3.5 m before the wall on the straight line to the gap, partway aligned with it) or
+    "after_wall" (past the wall, on the way to the person), drawn collision free. Evaluation should
+    use the normal start.
 
     ## Episode end
-    Terminates on contact with the scene (collision), on reaching the person (horizontal distance
-    below `success_radius`), or on leaving the hallway through its open ends. Truncation at 1 000
-    steps is left to `TimeLimit` (`gymnasium.make` adds it).
+    Terminates on contact with the scene (collision; `info["hit"]` names what was touched: one of
+    `HIT_KINDS`), on reaching the person (horizontal distance below `success_radius`), or on leaving
+    the hallway (`out_of_bounds`, a failure). Truncation at 1 000 steps is left to `TimeLimit`
+    (`gymnasium.make` adds it).
 
     ## Info
-    `is_success`, `gap_passed`, `collision`, `out_of_bounds`, `xi` (normalised), `xi_rad`,
-    `width_m` (current lateral width from the arm geometry; `width_m()` measures it from the collision
-    geoms), `distance_to_person`, and the `reward_*` terms.
+    `is_success`, `gap_passed` (true once every collision geom of the drone is past the wall's far
+    face), `collision`, `hit`, `out_of_bounds`, `outcome` ("success" | "collision" |
+    "out_of_bounds" | None while flying), `xi` (normalised), `xi_rad`, `width_m` (current lateral
+    width from the arm geometry; `width_m()` measures it from the collision geoms),
+    `distance_to_person`, `distance_to_wall` (wall plane minus x of the centre of mass), and the
+    `reward_*` terms.
 
     ## Arguments
-    `morphology` ("squeezable" | "fixed"), `depth_shape` (H, W; (480, 848) reproduces the paper),
-    `max_depth`, `policy_hz`, `control_hz`, `timestep`, `max_speed_xy`, `max_speed_z`,
-    `max_yaw_rate`, `progress_weight`, `success_bonus`, `collision_penalty`, `success_radius`,
-    `gap_width` / `gap_height` (a size or a (min, max) range), `interference_loss`, `drone`
+    `morphology` ("squeezable" | "fixed": welded at X | "fixed-h": welded at H), `obs_mode`
+    ("depth" | "state"), `depth_shape` (H, W; (480, 848) reproduces the paper), `max_depth`,
+    `policy_hz`, `control_hz`, `timestep`, `max_speed_xy`, `max_speed_z`, `max_yaw_rate`,
+    `progress_weight`, `success_bonus`, `collision_penalty`, `gap_bonus`, `time_penalty`,
+    `squeeze_cost`, `success_radius`, `start_curriculum`, `gap_width` / `gap_height` (a size or a
+    (min, max) range; None keeps `scene`'s), `interference_loss` (None keeps `drone`'s), `drone`
     (DroneParams), `scene` (SceneParams), `render_mode` ("rgb_array" for a chase camera).
     """
 
@@ -76,6 +117,7 @@ class SqueezeDroneEnv(gym.Env):
     def __init__(
         self,
         morphology: str = "squeezable",
+        obs_mode: str = "depth",
         depth_shape: tuple[int, int] = DEFAULT_DEPTH_SHAPE,
         max_depth: float = 10.0,
         policy_hz: float = 20.0,
@@ -87,9 +129,13 @@ class SqueezeDroneEnv(gym.Env):
         progress_weight: float = 10.0,
         success_bonus: float = 100.0,
         collision_penalty: float = 50.0,
+        gap_bonus: float = 0.0,
+        time_penalty: float = 0.0,
+        squeeze_cost: float = 0.0,
         success_radius: float = 0.8,
-        gap_width: float | tuple[float, float] = 0.5,
-        gap_height: float | tuple[float, float] = 0.5,
+        start_curriculum: float = 0.0,
+        gap_width: float | tuple[float, float] | None = None,
+        gap_height: float | tuple[float, float] | None = None,
         interference_loss: float | None = None,
         drone: DroneParams | None = None,
         scene: SceneParams | None = None,
@@ -97,15 +143,25 @@ class SqueezeDroneEnv(gym.Env):
     ):
         if morphology not in MORPHOLOGIES:
             raise ValueError(f"morphology must be one of {MORPHOLOGIES}, got {morphology!r}")
+        if obs_mode not in OBS_MODES:
+            raise ValueError(f"obs_mode must be one of {OBS_MODES}, got {obs_mode!r}")
+        if not 0.0 <= start_curriculum <= 1.0:
+            raise ValueError(f"start_curriculum must be in [0, 1], got {start_curriculum!r}")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.morphology = morphology
-        self.fixed = morphology == "fixed"
+        self.fixed = morphology != "squeezable"
+        self.obs_mode = obs_mode
         self.drone = drone or DroneParams()
         if interference_loss is not None:
             self.drone = replace(self.drone, interference_loss=float(interference_loss))
+        self.fixed_xi = self.drone.xi_max if morphology == "fixed-h" else 0.0
         sp = scene or SceneParams()
-        self.scene_params = replace(sp, gap_width=_range(gap_width), gap_height=_range(gap_height))
+        if gap_width is not None:
+            sp = replace(sp, gap_width=_range(gap_width))
+        if gap_height is not None:
+            sp = replace(sp, gap_height=_range(gap_height))
+        self.scene_params = sp
         self.depth_shape = (int(depth_shape[0]), int(depth_shape[1]))
         self.max_depth = float(max_depth)
         self.timestep = float(timestep)
@@ -115,28 +171,36 @@ class SqueezeDroneEnv(gym.Env):
         self.progress_weight = float(progress_weight)
         self.success_bonus = float(success_bonus)
         self.collision_penalty = float(collision_penalty)
+        self.gap_bonus = float(gap_bonus)
+        self.time_penalty = float(time_penalty)
+        self.squeeze_cost = float(squeeze_cost)
         self.success_radius = float(success_radius)
+        self.start_curriculum = float(start_curriculum)
         self.render_mode = render_mode
 
         self.model = mujoco.MjModel.from_xml_string(self._mjcf())
         self.data = mujoco.MjData(self.model)
         self._ids()
         self._scene_bodies = SceneBodies(self.model, self.scene_params)
-        self._camera = DepthCamera(self.model, self.depth_shape, self.max_depth)
+        self._camera = DepthCamera(self.model, self.depth_shape, self.max_depth) if obs_mode == "depth" else None
         self._chase = ChaseCamera(self.model) if render_mode == "rgb_array" else None
         mixer = Mixer(self.drone.max_thrust, ROTOR_SPIN, self.drone.yaw_coef)
         self.controller = VelocityController(self.drone.mass, self._inertia_at_rest(), mixer)
 
         h, w = self.depth_shape
-        self.observation_space = spaces.Dict(
-            depth=spaces.Box(0.0, 1.0, (1, h, w), np.float32), xi=spaces.Box(0.0, 1.0, (1,), np.float32)
-        )
+        if obs_mode == "depth":
+            self.observation_space = spaces.Dict(
+                depth=spaces.Box(0.0, 1.0, (1, h, w), np.float32), xi=spaces.Box(0.0, 1.0, (1,), np.float32)
+            )
+        else:
+            self.observation_space = spaces.Box(-STATE_BOUND, STATE_BOUND, (STATE_DIM,), np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, (5,), np.float32)
         self.scene: Scene | None = None
+        self._prev_action = np.zeros(5, np.float32)
 
     # ----------------------------------------------------------------- model
     def _mjcf(self) -> str:
-        body, equality, actuators = drone_mjcf(self.drone, fixed=self.fixed)
+        body, equality, actuators = drone_mjcf(self.drone, fixed=self.fixed, fixed_xi=self.fixed_xi)
         h, w = self.depth_shape
         return f"""
 <mujoco model="squeeze_drone">
@@ -173,6 +237,9 @@ class SqueezeDroneEnv(gym.Env):
             m, mujoco.mjtObj.mjOBJ_JOINT, "arm_fl")])
         drone_bodies = {b for b in range(m.nbody) if self._is_drone_body(b)}
         self.drone_geoms = np.array([m.geom_bodyid[g] in drone_bodies for g in range(m.ngeom)])
+        self._collision_geoms = [g for g in np.flatnonzero(self.drone_geoms) if m.geom_contype[g]]
+        self._geom_hit_kind = [_hit_kind(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or "")
+                               for g in range(m.ngeom)]
 
     def _is_drone_body(self, b: int) -> bool:
         while b > 0:
@@ -201,7 +268,63 @@ class SqueezeDroneEnv(gym.Env):
     @property
     def xi(self) -> float:
         """Measured squeeze angle (rad)."""
-        return 0.0 if self.fixed else float(self.data.qpos[self._arm_qpos])
+        return self.fixed_xi if self.fixed else float(self.data.qpos[self._arm_qpos])
+
+    @property
+    def body_id(self) -> int:
+        """MuJoCo id of the drone's root body."""
+        return self._body
+
+    @property
+    def gap_passed(self) -> bool:
+        """True once every collision geom of the drone has been past the wall's far face."""
+        return self._gap_passed
+
+    @property
+    def position(self) -> np.ndarray:
+        """Centre of the drone's root body in the world (copy)."""
+        return self.data.qpos[0:3].copy()
+
+    @property
+    def rotation(self) -> np.ndarray:
+        """Body-to-world rotation matrix (3, 3) (copy)."""
+        return self.data.xmat[self._body].reshape(3, 3).copy()
+
+    @property
+    def yaw(self) -> float:
+        rot = self.data.xmat[self._body].reshape(3, 3)
+        return float(math.atan2(rot[1, 0], rot[0, 0]))
+
+    def render_depth(self) -> np.ndarray:
+        """The depth image (1, H, W) at the current state (in "state" mode a camera is made on first use)."""
+        if self._camera is None:
+            self._camera = DepthCamera(self.model, self.depth_shape, self.max_depth)
+        return self._camera.render(self.data)
+
+    def privileged_state(self) -> np.ndarray:
+        """The `STATE_FIELDS` vector (float32) of the current state; see the class docstring."""
+        d, sp = self.data, self.scene_params
+        pos = d.qpos[0:3]
+        rot = d.xmat[self._body].reshape(3, 3)
+        yaw = math.atan2(rot[1, 0], rot[0, 0])
+        c, s_ = math.cos(yaw), math.sin(yaw)
+
+        def to_yaw(v):
+            return c * v[0] + s_ * v[1], -s_ * v[0] + c * v[1]
+
+        gap = np.asarray(self.scene.gap_center)
+        gx, gy = to_yaw(gap[:2] - pos[:2])
+        px, py = to_yaw(np.asarray(self.scene.person_pos[:2]) - pos[:2])
+        vel = d.qvel[0:3]
+        vx, vy = to_yaw(vel)
+        roll = math.atan2(rot[2, 1], rot[2, 2])
+        pitch = math.asin(max(-1.0, min(1.0, -rot[2, 0])))
+        out = np.empty(STATE_DIM, np.float32)
+        out[:16] = (gx / 5, gy / 5, (gap[2] - pos[2]) / 5, px / 5, py / 5, vx / 2, vy / 2, vel[2] / 2,
+                    roll, pitch, yaw, d.qvel[5], self.xi_normalised, float(pos[0] > sp.wall_x),
+                    pos[1] / sp.half_width, pos[2] / sp.height)
+        out[16:] = self._prev_action
+        return np.clip(out, -STATE_BOUND, STATE_BOUND, out=out)
 
     @property
     def xi_normalised(self) -> float:
@@ -226,44 +349,110 @@ class SqueezeDroneEnv(gym.Env):
         rel = d.site_xpos[self._sites] - d.subtree_com[self._body]
         return (rel @ rot)[:, :2]
 
-    def _route_distance(self, pos: np.ndarray) -> float:
+    def route_distance(self, pos: np.ndarray) -> float:
+        """Distance to the person along the route (through the gap centre); a function of position only."""
         person = np.array(self.scene.person_pos[:2])
         gap = np.array(self.scene.gap_center)
-        if self._gap_passed:
+        if pos[0] > self.scene_params.wall_x:
             return float(np.linalg.norm(pos[:2] - person))
         to_gap = float(np.linalg.norm(pos - gap))
         return to_gap + float(np.linalg.norm(gap[:2] - person))
 
+    def _drone_rear_x(self) -> float:
+        """Smallest world x reached by any collision geom of the drone."""
+        d = self.data
+        axis = np.array([1.0, 0.0, 0.0])
+        lo = np.inf
+        for g in self._collision_geoms:
+            reach = _support(self.model.geom_type[g], self.model.geom_size[g], d.geom_xmat[g].reshape(3, 3), axis)
+            lo = min(lo, float(d.geom_xpos[g][0]) - reach)
+        return lo
+
     # ----------------------------------------------------------------- gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
+        start = (options or {}).get("start")
+        if start is None:
+            start = "normal"
+            if self.start_curriculum > 0 and self.np_random.random() < self.start_curriculum:
+                start = "before_wall" if self.np_random.random() < 0.5 else "after_wall"
+        if start not in START_MODES:
+            raise ValueError(f"options['start'] must be one of {START_MODES}, got {start!r}")
         self.scene = generate_scene(self.np_random, self.scene_params)
         mujoco.mj_resetData(self.model, self.data)
         self._scene_bodies.apply(self.model, self.data, self.scene)
-        self.data.qpos[0:3] = self.scene.start_pos
-        yaw = self.scene.start_yaw
-        self.data.qpos[3:7] = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
-        hover = self.drone.mass * 9.81 / 4
-        self.data.act[:] = 0.0
-        self.data.act[: len(self._thrust)] = hover  # motors spinning at hover
-        self.data.ctrl[self._thrust] = hover
-        mujoco.mj_forward(self.model, self.data)
+        self.start_mode = start
+        xi0 = 0.0
+        for _ in range(50):  # curriculum starts: redraw until the drone touches nothing
+            pos, yaw, xi0 = self._start_pose(start)
+            self._place(pos, yaw, xi0)
+            if not (self.data.ncon and self._touches_drone()):
+                break
+        else:
+            start = self.start_mode = "normal"
+            pos, yaw, xi0 = self._start_pose(start)
+            self._place(pos, yaw, xi0)
         self.controller.reset()
-        self._xi_cmd = 0.0
-        self._gap_passed = False
-        self._prev_dist = self._route_distance(self.data.qpos[0:3].copy())
-        return self._obs(), self._info(collision=False, success=False, out=False, terms=(0.0, 0.0, 0.0))
+        self._xi_cmd = xi0
+        self._prev_action = np.zeros(5, np.float32)
+        self._gap_passed = self._drone_rear_x() > self.scene_params.wall_x + self.scene_params.wall_half_thickness
+        self._prev_dist = self.route_distance(self.data.qpos[0:3].copy())
+        return self._obs(), self._info(False, None, False, False, (0.0,) * 6)
+
+    def _start_pose(self, start: str) -> tuple[np.ndarray, float, float]:
+        """(position, yaw, xi) of a start state of kind `start` (see "Starting state")."""
+        sc, sp, rng = self.scene, self.scene_params, self.np_random
+        if start == "normal":
+            return np.array(sc.start_pos), sc.start_yaw, 0.0
+        xi = 0.0 if self.fixed else float(rng.uniform(0.0, self.drone.xi_max))
+        gap = np.asarray(sc.gap_center)
+        if start == "before_wall":
+            dist = float(rng.uniform(0.7, 3.5))
+            a, b = np.asarray(sc.start_pos), gap
+            t = (gap[0] - dist - a[0]) / max(b[0] - a[0], 1e-6)
+            on_route = a + min(max(t, 0.0), 1.0) * (b - a)
+            align = float(rng.uniform(0.0, 1.0))  # 1: exactly on the gap's axis
+            pos = on_route.copy()
+            pos[1:] = align * gap[1:] + (1 - align) * on_route[1:]
+            pos[1:] += rng.uniform(-0.05, 0.05, 2)
+            pos[0] = gap[0] - dist
+        else:
+            person = np.array([sc.person_pos[0], sc.person_pos[1], sp.start_z])
+            lo = sp.wall_x + 0.5
+            x = float(rng.uniform(lo, max(lo, person[0] - 1.5)))
+            t = (x - gap[0]) / max(person[0] - gap[0], 1e-6)
+            pos = gap + t * (person - gap) + np.array([0.0, *rng.uniform(-0.1, 0.1, 2)])
+        yaw = float(rng.uniform(-0.2, 0.2))
+        return pos, yaw, xi
+
+    def _place(self, pos, yaw: float, xi: float) -> None:
+        d = self.data
+        d.qpos[0:3] = pos
+        d.qpos[3:7] = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+        d.qvel[:] = 0.0
+        if not self.fixed:
+            adr = self._arm_qpos
+            n_arms = len(ARM_NAMES)
+            d.qpos[adr: adr + n_arms] = xi  # the four hinges are consecutive after the free joint
+            d.ctrl[self._squeeze] = xi
+        hover = self.drone.mass * 9.81 / 4
+        d.act[:] = 0.0
+        d.act[: len(self._thrust)] = hover  # motors spinning at hover
+        d.ctrl[self._thrust] = hover
+        mujoco.mj_forward(self.model, d)
 
     def step(self, action):
         if self.scene is None:
             raise RuntimeError("call reset() before step()")
         a = np.clip(np.asarray(action, dtype=np.float64).reshape(5), -1.0, 1.0)
+        self._prev_action = a.astype(np.float32)
         command = a[:4] * self.act_scale
-        xi_target = 0.0 if self.fixed else (a[4] + 1.0) * 0.5 * self.drone.xi_max
+        xi_target = self.fixed_xi if self.fixed else (a[4] + 1.0) * 0.5 * self.drone.xi_max
         m, d = self.model, self.data
         max_dxi = self.drone.servo_speed * self.timestep
         control_dt = self.timestep * self.control_every
         collision = False
+        hit = None
         for k in range(self.n_substeps):
             if not self.fixed:
                 self._xi_cmd += float(np.clip(xi_target - self._xi_cmd, -max_dxi, max_dxi))
@@ -277,37 +466,76 @@ class SqueezeDroneEnv(gym.Env):
             mujoco.mj_step(m, d)
             if d.ncon and self._touches_drone():
                 collision = True
+                hit = self._hit()
                 break
         pos = d.qpos[0:3].copy()
         sp = self.scene_params
-        if not self._gap_passed and pos[0] > sp.wall_x + sp.wall_half_thickness + 0.25 and not collision:
-            self._gap_passed = True
-        dist = self._route_distance(pos)
+        just_passed = False
+        if not self._gap_passed and not collision and self._drone_rear_x() > sp.wall_x + sp.wall_half_thickness:
+            self._gap_passed = just_passed = True
+        dist = self.route_distance(pos)
         progress = self.progress_weight * (self._prev_dist - dist)
         self._prev_dist = dist
         person = np.array(self.scene.person_pos[:2])
         success = (not collision) and float(np.linalg.norm(pos[:2] - person)) < self.success_radius
-        out = bool(pos[0] < -0.5 or pos[0] > sp.length + 0.5 or pos[2] > sp.height + 0.5 or pos[2] < -0.5)
-        terms = (progress, self.success_bonus if success else 0.0, -self.collision_penalty if collision else 0.0)
+        out = bool(pos[0] < -0.5 or pos[0] > sp.length + 0.5 or pos[2] > sp.height + 0.5 or pos[2] < -0.5
+                   or abs(pos[1]) > sp.half_width + 0.5)
+        terms = (
+            progress,
+            self.success_bonus if success else 0.0,
+            -self.collision_penalty if collision else 0.0,
+            self.gap_bonus if just_passed else 0.0,
+            -self.time_penalty,
+            -self.squeeze_cost * self.xi_normalised,
+        )
         reward = float(sum(terms))
         terminated = bool(collision or success or out)
-        return self._obs(), reward, terminated, False, self._info(collision, success, out, terms)
+        return self._obs(), reward, terminated, False, self._info(collision, hit, success, out, terms)
 
     def _touches_drone(self) -> bool:
         geoms = self.data.contact.geom[: self.data.ncon]
         return bool(self.drone_geoms[geoms].any())
 
-    def _obs(self) -> dict:
+    def _hit(self) -> str:
+        """What the drone touched (one of HIT_KINDS), from the first contact that involves it."""
+        d = self.data
+        for i in range(d.ncon):
+            g1, g2 = (int(g) for g in d.contact.geom[i])
+            other = g2 if self.drone_geoms[g1] else g1 if self.drone_geoms[g2] else -1
+            if other < 0:
+                continue
+            kind = self._geom_hit_kind[other]
+            if kind == "wall" and self._near_gap_opening(d.contact.pos[i]):
+                return "gap_edge"
+            return kind
+        return "obstacle"
+
+    def _near_gap_opening(self, point: np.ndarray) -> bool:
+        gx, gy, gz = self.scene.gap_center
+        gw, gh = self.scene.gap_size
+        # distance from the point (projected on the wall plane) to the opening's rectangle boundary
+        dy, dz = abs(float(point[1]) - gy) - gw / 2, abs(float(point[2]) - gz) - gh / 2
+        outside = math.hypot(max(dy, 0.0), max(dz, 0.0))
+        inside = -max(dy, dz) if dy < 0 and dz < 0 else 0.0
+        return max(outside, inside) < _GAP_EDGE_M
+
+    def _obs(self):
+        if self.obs_mode == "state":
+            return self.privileged_state()
         xi = np.array([self.xi_normalised], dtype=np.float32)
         return {"depth": self._camera.render(self.data), "xi": xi}
 
-    def _info(self, collision: bool, success: bool, out: bool, terms) -> dict:
+    def _info(self, collision: bool, hit: str | None, success: bool, out: bool, terms) -> dict:
         pos = self.data.qpos[0:3]
+        outcome = "success" if success else "collision" if collision else "out_of_bounds" if out else None
         return {
             "is_success": bool(success),
             "gap_passed": bool(self._gap_passed),
             "collision": bool(collision),
+            "hit": hit,
             "out_of_bounds": bool(out),
+            "outcome": outcome,
+            "distance_to_wall": float(self.scene_params.wall_x - pos[0]),
             "xi": self.xi_normalised,
             "xi_rad": self.xi,
             "width_m": 2.0 * self.drone.half_width(max(self.xi, 0.0)),
@@ -315,6 +543,9 @@ class SqueezeDroneEnv(gym.Env):
             "reward_progress": float(terms[0]),
             "reward_success": float(terms[1]),
             "reward_collision": float(terms[2]),
+            "reward_gap": float(terms[3]),
+            "reward_time": float(terms[4]),
+            "reward_squeeze": float(terms[5]),
         }
 
     def render(self):
@@ -327,6 +558,16 @@ class SqueezeDroneEnv(gym.Env):
             if cam is not None:
                 cam.close()
         self._chase = None
+
+
+def _hit_kind(geom_name: str) -> str:
+    if geom_name.startswith("gapwall_"):
+        return "wall"
+    if geom_name in ("wall_left", "wall_right"):
+        return "side_wall"
+    if geom_name in ("floor", "ceiling"):
+        return geom_name
+    return "obstacle"
 
 
 def _range(v) -> tuple[float, float]:

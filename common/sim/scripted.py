@@ -24,11 +24,11 @@ class ScriptedPilot:
         e = self.env
         d = e.data
         pos = d.qpos[0:3]
-        rot = d.xmat[e._body].reshape(3, 3)
+        rot = e.rotation
         yaw = float(np.arctan2(rot[1, 0], rot[0, 0]))
         gap = np.array(e.scene.gap_center)
         wall_dx = gap[0] - pos[0]
-        if not e._gap_passed and wall_dx > -0.4:
+        if not e.gap_passed and wall_dx > -0.4:
             target = gap.copy()
             lateral = np.array([target[1] - pos[1], target[2] - pos[2]])
             misaligned = float(np.abs(lateral).max())

@@ -16,7 +16,6 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections import deque
 
 import gymnasium as gym
 import numpy as np
@@ -25,10 +24,11 @@ import zenoh
 
 from common import protocol
 from common.config import RunConfig
-from common.nets.policy import Actor, load_actor_weights
+from common.nets.policy import Actor
 from common.nets.vae import DepthEncoder
-from common.protocol import ACT_DIM, OBS_DIM, TransitionBatch
+from common.protocol import ACT_DIM, FIELD_NAMES, OBS_DIM, TransitionBatch
 from common.service import RateMeter, ServiceShell
+from services.actor.core import ActorCore, Noise
 
 log = logging.getLogger(__name__)
 
@@ -71,22 +71,6 @@ class WeightsClient:
         return latest
 
 
-class Noise:
-    def __init__(self, kind: str, sigma: float, theta: float, n_envs: int, rng: np.random.Generator):
-        self.kind, self.sigma, self.theta, self.rng = kind, sigma, theta, rng
-        self.state = np.zeros((n_envs, ACT_DIM), np.float32)
-
-    def sample(self, i: int) -> np.ndarray:
-        eps = self.rng.normal(0.0, self.sigma, ACT_DIM).astype(np.float32)
-        if self.kind == "gaussian":
-            return eps
-        self.state[i] += -self.theta * self.state[i] + eps
-        return self.state[i]
-
-    def reset(self, i: int) -> None:
-        self.state[i] = 0.0
-
-
 class TransitionWriter:
     """Preallocated rows; `flush` puts them as one message (BLOCK: transitions are never dropped)."""
 
@@ -100,11 +84,10 @@ class TransitionWriter:
             shell.keys.transitions(actor_id), congestion_control=zenoh.CongestionControl.BLOCK
         )
 
-    def add(self, obs, action, reward, next_obs, terminated, truncated, version, episode_id) -> None:
-        b, i = self.buf, self.n
-        b.obs[i], b.action[i], b.reward[i], b.next_obs[i] = obs, action, reward, next_obs
-        b.terminated[i], b.truncated[i], b.policy_version[i], b.episode_id[i] = (
-            terminated, truncated, version, episode_id)
+    def add_row(self, batch: TransitionBatch, j: int) -> None:
+        """Copy row j of `batch` into the next free row."""
+        for f in FIELD_NAMES:
+            getattr(self.buf, f)[self.n] = getattr(batch, f)[j]
         self.n += 1
 
     def full(self) -> bool:
@@ -120,34 +103,30 @@ class TransitionWriter:
 
 
 class ActorServer:
+    """The shell around `ActorCore`: weights from the bus, back-pressure, publishing, stats."""
+
     def __init__(self, shell: ServiceShell, actor_index: int, config: RunConfig):
         ac, ec = config.actor, config.env
         self.shell = shell
         self.index = actor_index
-        self.rng = np.random.default_rng([config.seed, actor_index])
-        kwargs = dict(morphology=ec.morphology, depth_shape=tuple(ec.depth_shape), gap_width=tuple(ec.gap_width))
-        self.envs = [gym.make("mac/SqueezeDrone-v0", max_episode_steps=ec.max_episode_steps, **kwargs)
-                     for _ in range(ac.envs_per_actor)]
+        rng = np.random.default_rng([config.seed, actor_index])
+        envs = [gym.make("mac/SqueezeDrone-v0", **ec.env_kwargs()) for _ in range(ac.envs_per_actor)]
         self.encoder = DepthEncoder.load(ac.vae_path or None)
         if tuple(self.encoder.depth_shape) != tuple(ec.depth_shape):
             raise ValueError(f"the VAE encodes depth {self.encoder.depth_shape}, the env renders {ec.depth_shape}: "
                              "train a VAE for this depth shape (mac vae train) or use the default shape")
-        self.actor = Actor(OBS_DIM, ACT_DIM, tuple(config.learner.hidden))
-        self.actor.requires_grad_(False)
-        self.weights = WeightsClient(shell, {k: tuple(v.shape) for k, v in self.actor.state_dict().items()})
-        self.noise = Noise(ac.noise, ac.noise_sigma, ac.ou_theta, len(self.envs), self.rng)
+        actor = Actor(OBS_DIM, ACT_DIM, tuple(config.learner.hidden))
+        self.weights = WeightsClient(shell, {k: tuple(v.shape) for k, v in actor.state_dict().items()})
+        episode_base = (actor_index << 40) | ((int(time.time()) & 0xFFFF) << 24)
+        self.core = ActorCore(envs, self.encoder.policy_obs, actor,
+                              Noise(ac.noise, ac.noise_sigma, ac.ou_theta, len(envs), rng), rng,
+                              n_step=ac.n_step, gamma=config.learner.gamma, episode_base=episode_base)
         self.writer = TransitionWriter(shell, shell.id, ac.publish_batch)
         self.publish_interval_s = ac.publish_interval_s
         self.insert_ok = True
         self._flow_sub = shell.session.declare_subscriber(shell.keys.flow, self._on_flow)
         self.steps = RateMeter()
-        self.episodes = 0
-        self.returns: deque = deque(maxlen=20)
-        self.successes: deque = deque(maxlen=20)
-        self.gap_passes: deque = deque(maxlen=20)
         self.throttled_s = 0.0
-        self._episode_base = (actor_index << 40) | ((int(time.time()) & 0xFFFF) << 24)
-        self._episode_counter = 0
         self._seed = config.seed * 10_000 + actor_index * 100
 
     def _on_flow(self, sample) -> None:
@@ -158,35 +137,23 @@ class ActorServer:
             return
         self.insert_ok = ok
 
-    def _new_episode_id(self) -> int:
-        self._episode_counter += 1
-        return self._episode_base + self._episode_counter
-
     def stats(self) -> dict:
         return {
-            "env_steps": self.steps.total,
+            **self.core.stats(),
             "steps_per_s": self.steps.tick(),
-            "episodes": self.episodes,
-            "mean_return": float(np.mean(self.returns)) if self.returns else None,
-            "success_rate": float(np.mean(self.successes)) if self.successes else None,
-            "gap_pass_rate": float(np.mean(self.gap_passes)) if self.gap_passes else None,
-            "policy_version": self.weights.version,
             "published": self.writer.published,
             "throttled_s": self.throttled_s,
         }
 
     def serve(self) -> None:
         stop = self.shell.stop
-        n = len(self.envs)
-        raw = [env.reset(seed=self._seed + i)[0] for i, env in enumerate(self.envs)]
-        obs = self.encoder.policy_obs(raw)
-        episode_ids = [self._new_episode_id() for _ in range(n)]
-        ep_return = np.zeros(n)
+        core = self.core
+        core.reset([self._seed + i for i in range(len(core.envs))])
         last_flush = time.monotonic()
         while not stop.is_set():
             update = self.weights.take()
             if update is not None:
-                load_actor_weights(self.actor, update[1])
+                core.load_weights(*update)
                 log.debug("actor %s: weights version %d", self.shell.id, update[0])
             if not self.insert_ok:
                 t0 = time.perf_counter()
@@ -194,36 +161,13 @@ class ActorServer:
                 self.throttled_s += time.perf_counter() - t0
                 self.shell.maybe_publish_stats(self.stats)
                 continue
-            version = self.weights.version
-            if version == 0:
-                actions = self.rng.uniform(-1, 1, (n, ACT_DIM)).astype(np.float32)
-            else:
-                with torch.inference_mode():
-                    actions = self.actor(torch.from_numpy(obs)).numpy()
-                actions = np.clip(actions + np.stack([self.noise.sample(i) for i in range(n)]), -1, 1)
-            new_raw = []
-            for i, env in enumerate(self.envs):
-                o, r, term, trunc, info = env.step(actions[i])
-                ep_return[i] += r
-                new_raw.append((o, r, term, trunc, info))
-            next_obs = self.encoder.policy_obs([x[0] for x in new_raw])
-            for i, (_, r, term, trunc, info) in enumerate(new_raw):
-                self.writer.add(obs[i], actions[i], r, next_obs[i], term, trunc, version, episode_ids[i])
+            batch = core.step()
+            self.steps.add(len(core.envs))
+            for i in range(len(batch)):
+                self.writer.add_row(batch, i)
                 if self.writer.full():
                     self.writer.flush()
                     last_flush = time.monotonic()
-                if term or trunc:
-                    self.episodes += 1
-                    self.returns.append(ep_return[i])
-                    self.successes.append(float(info["is_success"]))
-                    self.gap_passes.append(float(info["gap_passed"]))
-                    ep_return[i] = 0.0
-                    self.noise.reset(i)
-                    episode_ids[i] = self._new_episode_id()
-                    fresh, _ = self.envs[i].reset()
-                    next_obs[i] = self.encoder.policy_obs([fresh])[0]
-            obs = next_obs
-            self.steps.add(n)
             if time.monotonic() - last_flush > self.publish_interval_s:
                 self.writer.flush()
                 last_flush = time.monotonic()
@@ -232,8 +176,7 @@ class ActorServer:
         self.shell.maybe_publish_stats(self.stats, force=True)
         # Zenoh has no flush: give the last (BLOCK) batch a moment to leave before the session closes.
         time.sleep(0.3)
-        for env in self.envs:
-            env.close()
+        core.close()
 
 
 def run(config: RunConfig, connect: list[str], service_id: str = "0", resume: bool = False) -> None:

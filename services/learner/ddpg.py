@@ -1,4 +1,9 @@
-"""Pure DDPG core (Lillicrap et al. 2016; hyperparameters from the MAC paper, Table 1). No I/O.
+"""Pure DDPG / TD3 core (Lillicrap et al. 2016; Fujimoto et al. 2018). No I/O.
+
+Defaults are DDPG with the MAC paper's Table 1. `algo="td3"` adds twin critics (the smaller
+target), target policy smoothing (clipped Gaussian noise on the target action) and delayed actor
+and target updates. Rows with `n_steps` = k bootstrap with gamma^k (n-step returns); rows without
+that field are one-step.
 
 Calling loop::
 
@@ -22,6 +27,7 @@ import torch
 from common.nets.policy import Actor, Critic, actor_weights_numpy
 
 ADAM_IMPLS = ("fused", "foreach", "for-loop")
+ALGOS = ("ddpg", "td3")
 
 
 @dataclass(frozen=True)
@@ -38,8 +44,19 @@ class DDPGConfig:
     # "fused" | "foreach" | "for-loop". On CPU, 1 thread, 400-300 nets: fused ~300 updates/s,
     # foreach ~250, for-loop ~240 (CPU foreach kernels loop per tensor; fused is one kernel).
     adam_impl: str = "fused"
+    algo: str = "ddpg"  # "ddpg" | "td3"
+    policy_noise: float = 0.2  # TD3 target smoothing noise (action units)
+    noise_clip: float = 0.5
+    policy_delay: int = 2  # TD3: critic updates per actor / target update
+    critic_layer_norm: bool = False
 
     def __post_init__(self) -> None:
+        if self.algo not in ALGOS:
+            raise ValueError(f"algo: expected one of {ALGOS}, got {self.algo!r}")
+        if self.policy_delay < 1:
+            raise ValueError(f"policy_delay: expected >= 1, got {self.policy_delay}")
+        if self.policy_noise < 0 or self.noise_clip < 0:
+            raise ValueError(f"policy_noise and noise_clip: expected >= 0, got {self.policy_noise}, {self.noise_clip}")
         for name in ("actor_lr", "critic_lr"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
@@ -94,16 +111,23 @@ class DDPG:
             if seed is not None:
                 torch.manual_seed(seed)
             self.actor = Actor(obs_dim, act_dim, config.hidden).to(self.device)
-            self.critic = Critic(obs_dim, act_dim, config.hidden).to(self.device)
+            self.critic = Critic(obs_dim, act_dim, config.hidden, config.critic_layer_norm).to(self.device)
+            self.twin = config.algo == "td3"
+            self.critic2 = (Critic(obs_dim, act_dim, config.hidden, config.critic_layer_norm).to(self.device)
+                            if self.twin else None)
+            self._noise_gen = torch.Generator(device=self.device)
+            self._noise_gen.manual_seed(0 if seed is None else int(seed) + 1)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.critic2_target = copy.deepcopy(self.critic2).requires_grad_(False) if self.twin else None
         self._actor_params = list(self.actor.parameters())
-        self._online = self._actor_params + list(self.critic.parameters())
-        self._targets = list(self.actor_target.parameters()) + list(self.critic_target.parameters())
+        critics = [self.critic] + ([self.critic2] if self.twin else [])
+        critic_targets = [self.critic_target] + ([self.critic2_target] if self.twin else [])
+        self._critic_params = [p for c in critics for p in c.parameters()]
+        self._online = self._actor_params + self._critic_params
+        self._targets = list(self.actor_target.parameters()) + [p for c in critic_targets for p in c.parameters()]
         self.actor_opt = _adam(self._actor_params, config.actor_lr, 0.0, config.adam_impl)
-        self.critic_opt = _adam(
-            self.critic.parameters(), config.critic_lr, config.critic_weight_decay, config.adam_impl
-        )
+        self.critic_opt = _adam(self._critic_params, config.critic_lr, config.critic_weight_decay, config.adam_impl)
         self.updates = 0
 
     # ------------------------------------------------------------------------------------ update
@@ -123,38 +147,62 @@ class DDPG:
         reward = self._tensor(batch.reward, "reward", (n,))
         next_obs = self._tensor(batch.next_obs, "next_obs", (n, self.obs_dim))
         terminated = self._tensor(batch.terminated, "terminated", (n,))
-        return obs, action, reward, next_obs, terminated
+        steps = getattr(batch, "n_steps", None)
+        if steps is None:
+            discount = torch.full((n,), self.config.gamma, device=self.device)
+        else:
+            k = self._tensor(np.asarray(steps), "n_steps", (n,))
+            discount = torch.pow(torch.tensor(self.config.gamma, device=self.device), k)
+        return obs, action, reward, next_obs, terminated, discount
 
-    def _target_q(self, reward: torch.Tensor, terminated: torch.Tensor, next_obs: torch.Tensor):
+    def _target_q(self, reward: torch.Tensor, terminated: torch.Tensor, next_obs: torch.Tensor,
+                  discount: torch.Tensor):
         # Bootstrap through truncation (time limit) but not through termination (crash, goal).
         with torch.no_grad():
-            q_next = self.critic_target(next_obs, self.actor_target(next_obs))
+            next_action = self.actor_target(next_obs)
+            if self.twin:
+                c = self.config
+                eps = torch.randn(next_action.shape, generator=self._noise_gen, device=self.device)
+                eps = (eps * c.policy_noise).clamp(-c.noise_clip, c.noise_clip)
+                next_action = (next_action + eps).clamp(-1.0, 1.0)
+                q_next = torch.minimum(self.critic_target(next_obs, next_action),
+                                       self.critic2_target(next_obs, next_action))
+            else:
+                q_next = self.critic_target(next_obs, next_action)
             not_done = 1.0 - terminated.to(torch.float32).unsqueeze(1)
-            return reward.unsqueeze(1) + self.config.gamma * not_done * q_next
+            return reward.unsqueeze(1) + discount.unsqueeze(1) * not_done * q_next
 
     def target_q(self, batch: Batch) -> np.ndarray:
-        """The critic's regression target r + gamma * (1 - terminated) * Q'(s', pi'(s')), shape (n, 1)."""
-        _, _, reward, next_obs, terminated = self._tensors(batch)
-        return self._target_q(reward, terminated, next_obs).cpu().numpy()
+        """The critic's regression target r + gamma^k * (1 - terminated) * Q'(s', a'), shape (n, 1).
+
+        DDPG: Q' = the target critic, a' = pi'(s'). TD3: Q' = the smaller target critic and a' =
+        pi'(s') plus clipped noise (drawn from the core's own generator).
+        """
+        _, _, reward, next_obs, terminated, discount = self._tensors(batch)
+        return self._target_q(reward, terminated, next_obs, discount).cpu().numpy()
 
     def update(self, batch: Batch) -> dict[str, float]:
-        """One critic step, one actor step, one Polyak step. Returns namespaced scalar metrics."""
-        obs, action, reward, next_obs, terminated = self._tensors(batch)
-        target = self._target_q(reward, terminated, next_obs)
+        """One critic step; an actor step and a Polyak step (every `policy_delay` updates for TD3)."""
+        obs, action, reward, next_obs, terminated, discount = self._tensors(batch)
+        target = self._target_q(reward, terminated, next_obs, discount)
 
         q = self.critic(obs, action)
         td = q - target
         critic_loss = td.square().mean()
+        if self.twin:
+            critic_loss = critic_loss + (self.critic2(obs, action) - target).square().mean()
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_opt.step()
 
-        actor_loss = -self.critic(obs, self.actor(obs)).mean()
-        self.actor_opt.zero_grad(set_to_none=True)
-        actor_loss.backward(inputs=self._actor_params)  # no wasted critic weight gradients
-        self.actor_opt.step()
-
-        self.soft_update()
+        if not self.twin or self.updates % self.config.policy_delay == 0:
+            actor_loss = -self.critic(obs, self.actor(obs)).mean()
+            self.actor_opt.zero_grad(set_to_none=True)
+            actor_loss.backward(inputs=self._actor_params)  # no wasted critic weight gradients
+            self.actor_opt.step()
+            self.soft_update()
+            self._last_actor_loss = actor_loss.detach()
+        actor_loss = getattr(self, "_last_actor_loss", torch.zeros((), device=self.device))
         self.updates += 1
         with torch.no_grad():  # one device sync for all metrics
             stacked = [critic_loss, actor_loss, q.mean(), target.mean(), td.abs().mean()]
@@ -189,6 +237,8 @@ class DDPG:
             "critic_target": self.critic_target.state_dict(),
             "actor_opt": self.actor_opt.state_dict(),
             "critic_opt": self.critic_opt.state_dict(),
+            **({"critic2": self.critic2.state_dict(), "critic2_target": self.critic2_target.state_dict()}
+               if self.twin else {}),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -197,7 +247,10 @@ class DDPG:
         want = (self.obs_dim, self.act_dim, self.config.hidden)
         if got != want:
             raise ValueError(f"DDPG state: expected (obs_dim, act_dim, hidden) = {want}, got {got}")
-        for name in ("actor", "critic", "actor_target", "critic_target", "actor_opt", "critic_opt"):
+        names = ["actor", "critic", "actor_target", "critic_target", "actor_opt", "critic_opt"]
+        if self.twin:
+            names += ["critic2", "critic2_target"]
+        for name in names:
             getattr(self, name).load_state_dict(state[name])
         self.updates = int(state["updates"])
 

@@ -19,10 +19,10 @@ import numpy as np
 import zenoh
 
 from common import protocol
+from common.buffer import ReplayBuffer
 from common.config import RunConfig
 from common.protocol import ACT_DIM, OBS_DIM
 from common.service import RateMeter, ServiceShell, atomic_write
-from services.replay.buffer import ReplayBuffer
 from services.replay.rate_limiter import RateLimiter
 
 log = logging.getLogger(__name__)

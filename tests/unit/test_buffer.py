@@ -7,8 +7,8 @@ import io
 import numpy as np
 import pytest
 
+from common.buffer import ReplayBuffer
 from common.protocol import FIELD_NAMES, TransitionBatch
-from services.replay.buffer import ReplayBuffer
 
 OBS, ACT = 6, 2
 
@@ -25,6 +25,7 @@ def numbered(start: int, n: int) -> TransitionBatch:
         truncated=ids % 5 == 0,
         policy_version=ids // 10,
         episode_id=ids,
+        n_steps=(ids % 3 + 1).astype(np.uint8),
     )
 
 

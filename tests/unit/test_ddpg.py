@@ -171,3 +171,51 @@ def test_actor_weights_travel_and_load():
         load_actor_weights(Actor(OBS + 1, ACT), got)
     with pytest.raises(ValueError, match="missing"):
         load_actor_weights(remote, {k: v for k, v in got.items() if k != "net.0.bias"})
+
+
+def test_n_step_rows_bootstrap_with_gamma_to_the_k():
+    ddpg = DDPG(OBS, ACT, DDPGConfig(gamma=0.9), seed=0)
+    b = make_batch(3)
+    batch = TransitionBatch(**{**vars(b), "reward": np.zeros(3, np.float32), "terminated": np.zeros(3, bool),
+                               "n_steps": np.array([1, 2, 3], np.uint8)})
+    with torch.no_grad():
+        s2 = torch.from_numpy(batch.next_obs)
+        q_next = ddpg.critic_target(s2, ddpg.actor_target(s2)).squeeze(1).numpy()
+    np.testing.assert_allclose(ddpg.target_q(batch)[:, 0], q_next * 0.9 ** np.array([1, 2, 3]), rtol=1e-5)
+
+
+def test_td3_target_is_the_smaller_twin_with_clipped_smoothing():
+    cfg = DDPGConfig(gamma=0.5, algo="td3", policy_noise=0.2, noise_clip=0.5)
+    ddpg = DDPG(OBS, ACT, cfg, seed=0)
+    with torch.no_grad():  # two target critics that differ by a known constant
+        ddpg.critic_target.net[-1].bias.fill_(3.0)
+        ddpg.critic2_target.net[-1].bias.fill_(-2.0)
+    b = make_batch(5)
+    batch = TransitionBatch(**{**vars(b), "reward": np.ones(5, np.float32), "terminated": np.zeros(5, bool)})
+    gen_state = ddpg._noise_gen.get_state()
+    got = ddpg.target_q(batch)[:, 0]
+    ddpg._noise_gen.set_state(gen_state)
+    with torch.no_grad():  # the same computation by hand, with the same noise draw
+        s2 = torch.from_numpy(batch.next_obs)
+        a2 = ddpg.actor_target(s2)
+        eps = (torch.randn(a2.shape, generator=ddpg._noise_gen) * 0.2).clamp(-0.5, 0.5)
+        a2 = (a2 + eps).clamp(-1, 1)
+        q1 = ddpg.critic_target(s2, a2).squeeze(1)
+        q2 = ddpg.critic2_target(s2, a2).squeeze(1)
+    np.testing.assert_allclose(got, 1 + 0.5 * torch.minimum(q1, q2).numpy(), rtol=1e-5)
+    assert (q2 < q1).all()  # the min really picked the second critic here
+
+
+def test_td3_delays_actor_and_target_updates():
+    ddpg = DDPG(OBS, ACT, DDPGConfig(algo="td3", policy_delay=2), seed=0)
+    b = make_batch(16)
+    actor0 = [p.clone() for p in ddpg.actor.parameters()]
+    ddpg.update(b)  # update 0: actor steps
+    actor1 = [p.clone() for p in ddpg.actor.parameters()]
+    assert any(not torch.equal(x, y) for x, y in zip(actor0, actor1, strict=True))
+    ddpg.update(b)  # update 1: critics only
+    assert all(torch.equal(x, y) for x, y in zip(actor1, ddpg.actor.parameters(), strict=True))
+    state = ddpg.state_dict()
+    other = DDPG(OBS, ACT, DDPGConfig(algo="td3", policy_delay=2), seed=1)
+    other.load_state_dict(state)
+    assert torch.equal(other.critic2.net[0].weight, ddpg.critic2.net[0].weight)

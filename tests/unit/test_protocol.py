@@ -190,7 +190,9 @@ def _with_field(msg: dict, field: str, **changes) -> bytes:
 @pytest.mark.parametrize(
     ("mutate", "match"),
     [
-        (lambda m: repack({**m, "v": 2}), "schema version"),
+        (lambda m: repack({**m, "v": P.SCHEMA_VERSION + 1}), "schema version"),
+        (lambda m: _with_field(m, "n_steps", data=b"\x01\x00\x01\x01"), "n_steps"),
+        (lambda m: _with_field(m, "n_steps", data=b"\x01\x40\x01\x01"), "n_steps"),
         (lambda m: repack({**m, "v": True}), "schema version"),
         (lambda m: repack({k: v for k, v in m.items() if k != "v"}), "schema version"),
         (lambda m: repack({**m, "kind": "weights"}), "kind"),

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from services.replay.buffer import ReplayBuffer
+from common.buffer import ReplayBuffer
 from services.replay.rate_limiter import RateLimiter
 from services.replay.server import load_snapshot, save_snapshot, snapshot_state
 from tests.batches import make_batch

@@ -1,0 +1,114 @@
+"""Held-out evaluation of a deterministic policy on the normal start, batched over envs. Pure: no I/O.
+
+    result = evaluate(act, make_env, episodes=30, seed=12345, n_envs=8)
+    result.summary()  # {"episodes", "success_rate", "success_ci95", "gap_pass_rate", ...}
+
+`act(obs_list) -> (n, 5) actions` sees the raw observations of the envs still flying;
+`make_env()` builds one env (with its TimeLimit). Episode i always uses scene seed `seed + i`,
+so a result does not depend on `n_envs`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.sim.env import HIT_KINDS
+
+
+@dataclass
+class Episode:
+    seed: int
+    ret: float
+    steps: int
+    outcome: str  # "success" | "collision" | "out_of_bounds" | "timeout"
+    gap_passed: bool
+    hit: str | None
+    xi_at_wall: float | None  # normalised xi when the centre of mass crossed the wall plane
+    trace: list[tuple[float, float]] = field(default_factory=list)  # (distance to wall, xi) per step
+
+
+@dataclass
+class EvalResult:
+    episodes: list[Episode]
+
+    def summary(self) -> dict:
+        n = len(self.episodes)
+        eps = self.episodes
+        succ = sum(e.outcome == "success" for e in eps)
+        lo, hi = wilson_interval(succ, n)
+        xi_wall = [e.xi_at_wall for e in eps if e.xi_at_wall is not None]
+        return {
+            "episodes": n,
+            "success_rate": succ / n if n else 0.0,
+            "success_ci95": [lo, hi],
+            "gap_pass_rate": sum(e.gap_passed for e in eps) / n if n else 0.0,
+            "collision_rate": sum(e.outcome == "collision" for e in eps) / n if n else 0.0,
+            "out_of_bounds_rate": sum(e.outcome == "out_of_bounds" for e in eps) / n if n else 0.0,
+            "timeout_rate": sum(e.outcome == "timeout" for e in eps) / n if n else 0.0,
+            "collisions_by_kind": {k: sum(e.hit == k for e in eps) for k in HIT_KINDS},
+            "mean_return": float(np.mean([e.ret for e in eps])) if n else 0.0,
+            "mean_steps": float(np.mean([e.steps for e in eps])) if n else 0.0,
+            "mean_xi_at_wall": float(np.mean(xi_wall)) if xi_wall else None,
+        }
+
+
+def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95 % Wilson score interval for a success rate k / n."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = k / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def evaluate(act: Callable[[list], np.ndarray], make_env: Callable[[], object], episodes: int, seed: int,
+             n_envs: int = 8, keep_trace: bool = False) -> EvalResult:
+    """Run `episodes` episodes (normal start, scene seeds seed .. seed + episodes - 1)."""
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    envs = [make_env() for _ in range(min(n_envs, episodes))]
+    next_ep = 0
+    slots: list[dict | None] = [None] * len(envs)
+    obs: list = [None] * len(envs)
+    done: list[Episode] = []
+
+    def start(i: int) -> None:
+        nonlocal next_ep
+        if next_ep >= episodes:
+            slots[i] = None
+            return
+        s = seed + next_ep
+        next_ep += 1
+        obs[i], _ = envs[i].reset(seed=s, options={"start": "normal"})
+        slots[i] = {"seed": s, "ret": 0.0, "steps": 0, "xi_at_wall": None, "trace": []}
+
+    for i in range(len(envs)):
+        start(i)
+    while any(s is not None for s in slots):
+        live = [i for i, s in enumerate(slots) if s is not None]
+        actions = act([obs[i] for i in live])
+        for j, i in enumerate(live):
+            o, r, term, trunc, info = envs[i].step(actions[j])
+            s = slots[i]
+            s["ret"] += r
+            s["steps"] += 1
+            if keep_trace:
+                s["trace"].append((info["distance_to_wall"], info["xi"]))
+            if s["xi_at_wall"] is None and info["distance_to_wall"] <= 0.0:
+                s["xi_at_wall"] = info["xi"]
+            obs[i] = o
+            if term or trunc:
+                outcome = info["outcome"] or "timeout"
+                done.append(Episode(s["seed"], s["ret"], s["steps"], outcome, info["gap_passed"], info["hit"],
+                                    s["xi_at_wall"], s["trace"]))
+                start(i)
+    for env in envs:
+        env.close()
+    done.sort(key=lambda e: e.seed)
+    return EvalResult(done)

@@ -1,0 +1,123 @@
+"""`mac eval`: a policy file's deterministic actor on held-out scenes, normal start; a table or --json."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import typer
+
+log = logging.getLogger("mac.eval")
+
+
+def eval_cmd(
+    policy: Annotated[str, typer.Option(help="A policy file (mac teacher writes them), or 'scripted' for the "
+                                             "privileged scripted pilot (the ceiling, not a learned policy).")],
+    morphology: Annotated[str | None, typer.Option(
+        help="squeezable, fixed or fixed-h; default: the one the policy was trained on.")] = None,
+    episodes: Annotated[int, typer.Option("--episodes", "-n", help="Episodes; scene k uses seed + k.", min=1)] = 30,
+    seed: Annotated[int, typer.Option(help="Seed of the first held-out scene (keep it out of training).")] = 900_000,
+    gap_width: Annotated[float, typer.Option(help="Gap width in metres (the paper: 0.50).")] = 0.5,
+    max_steps: Annotated[int, typer.Option(help="Time limit per episode, in policy steps.", min=1)] = 1000,
+    envs: Annotated[int, typer.Option(help="Envs stepped together (batched inference).", min=1)] = 8,
+    video: Annotated[Path | None, typer.Option(help="Write a chase-camera mp4/gif of the first episode.")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")] = False,
+) -> None:
+    """Evaluate a policy: success, gap passage, collisions by kind, timeouts, return, xi at the wall."""
+    from common.evaluate import evaluate
+    from common.nets.policy_file import PolicyFileError, load_policy
+
+    summary_extra: dict = {}
+    if policy == "scripted":
+        morph = morphology or "squeezable"
+        obs_mode = "state"
+        summary_extra["policy"] = "scripted (privileged pilot)"
+    else:
+        try:
+            pol = load_policy(policy)
+        except PolicyFileError as exc:
+            raise typer.BadParameter(str(exc), param_hint="--policy") from exc
+        morph = morphology or pol.env.get("morphology", "squeezable")
+        obs_mode = pol.obs_mode
+        kwargs = {"morphology": morph, "obs_mode": obs_mode}
+        try:
+            pol.check_env(kwargs)
+        except PolicyFileError as exc:
+            raise typer.BadParameter(str(exc), param_hint="--morphology") from exc
+        summary_extra["policy"] = str(policy)
+    make = _env_factory(morph, obs_mode, gap_width, max_steps)
+    if policy == "scripted":
+        result = _evaluate_scripted(make, episodes, seed, morph)
+    else:
+        result = evaluate(pol.act, make, episodes, seed, n_envs=envs)
+    summary = {**result.summary(), "morphology": morph, "seed": seed, **summary_extra}
+    if video is not None:
+        _video(video, policy, morph, obs_mode, gap_width, max_steps, seed, pol if policy != "scripted" else None)
+        summary["video"] = str(video)
+    if as_json:
+        typer.echo(json.dumps(summary))
+        return
+    lo, hi = summary["success_ci95"]
+    typer.echo(f"{summary['policy']} on {morph}, {episodes} held-out scenes from seed {seed}")
+    typer.echo(f"  success        {summary['success_rate']:.2f}  (95 % interval {lo:.2f}-{hi:.2f})")
+    typer.echo(f"  gap passed     {summary['gap_pass_rate']:.2f}")
+    typer.echo(f"  collisions     {summary['collision_rate']:.2f}  {summary['collisions_by_kind']}")
+    typer.echo(f"  left hallway   {summary['out_of_bounds_rate']:.2f}")
+    typer.echo(f"  timeouts       {summary['timeout_rate']:.2f}")
+    typer.echo(f"  mean return    {summary['mean_return']:.1f}")
+    xi = summary["mean_xi_at_wall"]
+    typer.echo(f"  xi at the wall {'-' if xi is None else f'{xi:.2f}'}")
+
+
+def _env_factory(morphology: str, obs_mode: str, gap_width: float, max_steps: int, render: bool = False):
+    import gymnasium as gym
+
+    def make():
+        return gym.make("mac/SqueezeDrone-v0", morphology=morphology, obs_mode=obs_mode, gap_width=gap_width,
+                        max_episode_steps=max_steps, render_mode="rgb_array" if render else None)
+    return make
+
+
+def _evaluate_scripted(make, episodes: int, seed: int, morphology: str):
+    from common.evaluate import evaluate
+    from common.sim.scripted import ScriptedPilot
+
+    envs: list = []
+
+    def make_tracked():
+        e = make()
+        envs.append(e)
+        return e
+
+    def act(_obs):  # one env at a time, so the pilot reads that env's own state
+        return np.stack([ScriptedPilot(envs[0].unwrapped, squeeze=morphology == "squeezable").act()])
+
+    return evaluate(act, make_tracked, episodes, seed, n_envs=1)
+
+
+def _video(path: Path, policy, morphology, obs_mode, gap_width, max_steps, seed, pol) -> None:
+    import imageio.v2 as imageio
+
+    from common.sim.scripted import ScriptedPilot
+
+    env = _env_factory(morphology, obs_mode, gap_width, max_steps, render=True)()
+    obs, _ = env.reset(seed=seed, options={"start": "normal"})
+    pilot = ScriptedPilot(env.unwrapped, squeeze=morphology == "squeezable") if pol is None else None
+    frames = [env.render()]
+    for _ in range(max_steps):
+        a = pilot.act() if pilot is not None else pol.act([obs])[0]
+        obs, _, term, trunc, _ = env.step(a)
+        frames.append(env.render())
+        if term or trunc:
+            break
+    env.close()
+    frames = frames[::2]
+    if path.suffix == ".gif":
+        frames = [f[::2, ::2] for f in frames]
+        imageio.mimwrite(path, frames, duration=0.1, loop=0)
+    else:
+        imageio.mimwrite(path, frames, fps=10)
+    log.info("wrote %s (%d frames)", path, len(frames))
