@@ -1,0 +1,105 @@
+"""mac teacher (tiny budget) writes a policy file; mac eval --json reads it; evaluation is
+deterministic for a seed; policy files refuse a mismatched env and files that would run code."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from common.config import EnvConfig, TeacherConfig
+from common.evaluate import evaluate, wilson_interval
+from common.nets.policy_file import PolicyFileError, load_policy
+from services.learner.teacher import TeacherTrainer, make_state_env
+
+EVAL_KEYS = {"episodes", "success_rate", "success_ci95", "gap_pass_rate", "collision_rate", "timeout_rate",
+             "mean_return", "mean_xi_at_wall", "collisions_by_kind", "out_of_bounds_rate"}
+
+
+def _mac(*args, timeout=300):
+    env = {**os.environ, "MUJOCO_GL": "egl"}
+    return subprocess.run([sys.executable, "-m", "mac.cli", "--log-level", "WARNING", *args], capture_output=True,
+                          text=True, timeout=timeout, env=env)
+
+
+@pytest.fixture(scope="module")
+def teacher_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("teacher")
+    r = _mac("teacher", "--out", str(out), "--steps", "1200", "--seed", "3")
+    assert r.returncode == 0, r.stderr[-2000:]
+    return out
+
+
+def test_teacher_writes_policy_evals_and_curve(teacher_dir):
+    for name in ("teacher.pt", "evals.json", "curve.png", "config.toml"):
+        assert (teacher_dir / name).stat().st_size > 0, name
+    evals = json.loads((teacher_dir / "evals.json").read_text())
+    assert evals[-1]["steps"] >= 1200 and EVAL_KEYS <= set(evals[-1]["eval"])
+    pol = load_policy(teacher_dir / "teacher.pt")
+    assert pol.obs_mode == "state" and pol.env["morphology"] == "squeezable"
+
+
+def test_mac_eval_json_fields_and_determinism(teacher_dir):
+    args = ("eval", "--policy", str(teacher_dir / "teacher.pt"), "--episodes", "4", "--seed", "77",
+            "--max-steps", "60", "--json")
+    a, b = _mac(*args), _mac(*args)
+    assert a.returncode == 0, a.stderr[-2000:]
+    ra, rb = json.loads(a.stdout), json.loads(b.stdout)
+    assert EVAL_KEYS <= set(ra) and ra["episodes"] == 4
+    assert ra == rb  # same policy, same seed: the same result
+    assert 0.0 <= ra["success_ci95"][0] <= ra["success_rate"] <= ra["success_ci95"][1] <= 1.0
+
+
+def test_mac_eval_refuses_a_policy_for_another_env(teacher_dir):
+    r = _mac("eval", "--policy", str(teacher_dir / "teacher.pt"), "--morphology", "fixed", "--episodes", "1")
+    assert r.returncode != 0 and "trained for another env" in r.stderr
+
+
+def test_evaluate_does_not_depend_on_batching(teacher_dir):
+    pol = load_policy(teacher_dir / "teacher.pt")
+
+    def make():
+        return make_state_env(EnvConfig(max_episode_steps=50))
+    one = evaluate(pol.act, make, 5, seed=10, n_envs=1).summary()
+    many = evaluate(pol.act, make, 5, seed=10, n_envs=5).summary()
+    # batched matmuls round differently in the last bits: outcomes equal, returns to 1e-6
+    assert one.pop("mean_return") == pytest.approx(many.pop("mean_return"), abs=1e-6)
+    assert one == many
+
+
+def test_policy_file_that_would_run_code_is_refused(tmp_path):
+    class Evil:
+        def __reduce__(self):
+            return (os.system, ("touch " + str(tmp_path / "pwned"),))
+
+    path = tmp_path / "evil.pt"
+    torch.save({"format": "mac-policy", "payload": Evil()}, path)
+    with pytest.raises(PolicyFileError, match="cannot read"):
+        load_policy(path)
+    assert not (tmp_path / "pwned").exists()
+    (tmp_path / "junk.pt").write_bytes(b"not a policy")
+    with pytest.raises(PolicyFileError):
+        load_policy(tmp_path / "junk.pt")
+
+
+def test_teacher_rows_pair_each_obs_with_its_own_action():
+    """n-step rows in the teacher's buffer start at the obs the action was taken in."""
+    tr = TeacherTrainer(EnvConfig(max_episode_steps=30), TeacherConfig(steps=64, n_envs=2, warmup_steps=1000,
+                                                                       n_step=3, eval_every=10**9))
+    tr.train()
+    st = tr.buffer.state()
+    obs, act = st["obs"], st["action"]
+    # the state vector ends with the previous action: the row after an obs (same env, same episode)
+    # carries this row's action there, unless that next row began an episode
+    prev = obs[:, -5:]
+    matches = sum(np.allclose(prev[j], act[i]) for i in range(len(act)) for j in range(i + 1, min(i + 3, len(act))))
+    assert matches >= len(act) * 0.8
+
+
+def test_wilson_interval():
+    assert wilson_interval(0, 30)[0] == 0.0 and 0.1 < wilson_interval(0, 30)[1] < 0.13
+    lo, hi = wilson_interval(24, 30)
+    assert 0.6 < lo < 0.8 < hi < 0.92
