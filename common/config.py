@@ -101,6 +101,11 @@ class LearnerConfig:
     critic_weight_decay: float = 1e-4
     batch_size: int = 64
     hidden: tuple[int, int] = (400, 300)
+    algo: str = "ddpg"  # "ddpg" (the paper) or "td3" (twin critics, target smoothing, delayed actor)
+    policy_noise: float = 0.2  # TD3 target smoothing noise
+    noise_clip: float = 0.5
+    policy_delay: int = 2
+    critic_layer_norm: bool = False
     device: str = "cpu"
     prefetch: int = 4  # sample queries in flight
     batches_per_query: int = 4  # batches of batch_size carried by one sample query
@@ -162,6 +167,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "mac": {
         "env.max_episode_steps": 400, "env.time_penalty": 0.1, "env.gap_bonus": 50.0, "env.start_curriculum": 0.5,
         "teacher.algo": "td3", "teacher.gamma": 0.99, "teacher.n_step": 3, "teacher.critic_layer_norm": True,
+        "learner.algo": "td3", "learner.gamma": 0.99, "learner.critic_layer_norm": True, "actor.n_step": 3,
     },
 }
 
@@ -253,6 +259,7 @@ def _validate(c: RunConfig) -> None:
         (c.env.morphology in ("squeezable", "fixed", "fixed-h"),
          f"env.morphology must be squeezable, fixed or fixed-h, got {c.env.morphology!r}"),
         (0.0 <= c.env.start_curriculum <= 1.0, f"env.start_curriculum must be in [0, 1], got {c.env.start_curriculum}"),
+        (c.learner.algo in ("ddpg", "td3"), f"learner.algo must be ddpg or td3, got {c.learner.algo!r}"),
         (c.teacher.algo in ("ddpg", "td3"), f"teacher.algo must be ddpg or td3, got {c.teacher.algo!r}"),
         (1 <= c.actor.n_step <= 32, f"actor.n_step must be in [1, 32], got {c.actor.n_step}"),
         (1 <= c.teacher.n_step <= 32, f"teacher.n_step must be in [1, 32], got {c.teacher.n_step}"),

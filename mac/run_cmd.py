@@ -30,16 +30,17 @@ def progress_line(t: dict, max_steps: int) -> str:
             f"success {_fmt(t['success_rate'], '.0%')}  restarts {t['restarts']}")
 
 
-def resolve_config(config_file: Path | None, resume: bool, overrides: dict) -> RunConfig:
-    """Defaults <- --config FILE (or, on --resume, the run's saved config) <- CLI overrides."""
+def resolve_config(config_file: Path | None, resume: bool, overrides: dict, preset: str | None = None) -> RunConfig:
+    """Defaults <- --preset <- --config FILE (or, on --resume, the run's saved config) <- CLI overrides."""
     base = config_file
     if resume and base is None:
         probe = load_config(None, overrides)
         saved = probe.path / "config.toml"
         if saved.exists():
             base = saved
+            preset = None  # the saved config already holds the preset's values
     try:
-        return load_config(base, overrides)
+        return load_config(base, overrides, preset=preset)
     except ConfigError as exc:
         raise typer.BadParameter(str(exc)) from exc
 
@@ -96,11 +97,13 @@ def up(
     actors: Annotated[int, typer.Option(help="Number of actor processes.", min=0)] = 4,
     run: Annotated[str | None, typer.Option(help="Run name: Zenoh keys live under mac/<run>/.")] = None,
     run_dir: Annotated[Path | None, typer.Option(help="Folder that holds runs (default: ./runs).")] = None,
-    morphology: Annotated[str | None, typer.Option(help="squeezable or fixed.")] = None,
+    morphology: Annotated[str | None, typer.Option(help="squeezable, fixed (X) or fixed-h (H).")] = None,
     max_steps: Annotated[int | None, typer.Option(help="Stop after this many env steps in all (0: never).")] = None,
     seed: Annotated[int | None, typer.Option(help="Seed of envs, nets and sampling.")] = None,
     listen: Annotated[str | None, typer.Option(help="Router endpoint (default tcp/127.0.0.1:7447).")] = None,
     config: Annotated[Path | None, typer.Option(help="TOML config file; CLI options override it.")] = None,
+    preset: Annotated[str | None, typer.Option(help="Recipe under the config file: paper (Table 1, the paper's "
+                                                    "episode rules) or mac (the recommended recipe).")] = None,
     device: Annotated[str | None, typer.Option(help="Learner device: cpu or cuda.")] = None,
     resume: Annotated[bool, typer.Option(help="Continue the run: checkpoint, replay snapshot, counters.")] = False,
     detach: Annotated[bool, typer.Option(help="Return once every service is alive; stop with mac down.")] = False,
@@ -109,7 +112,7 @@ def up(
     overrides = {"actors": actors, "run": run, "run_dir": str(run_dir) if run_dir else None,
                  "env.morphology": morphology, "max_steps": max_steps, "seed": seed, "listen": listen,
                  "learner.device": device}
-    cfg = resolve_config(config, resume, overrides)
+    cfg = resolve_config(config, resume, overrides, preset)
     state = read_state(cfg.path)
     if state and state.get("status") in ("starting", "running", "stopping") and _pid_alive(state["supervisor_pid"]):
         raise typer.BadParameter(f"run {cfg.run!r} is already up (supervisor pid {state['supervisor_pid']}); "

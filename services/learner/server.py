@@ -228,6 +228,8 @@ def run(config: RunConfig, connect: list[str], service_id: str = "0", resume: bo
     ddpg_config = DDPGConfig(
         actor_lr=lc.actor_lr, critic_lr=lc.critic_lr, tau=lc.tau, gamma=lc.gamma,
         critic_weight_decay=lc.critic_weight_decay, batch_size=lc.batch_size, hidden=tuple(lc.hidden),
+        algo=lc.algo, policy_noise=lc.policy_noise, noise_clip=lc.noise_clip, policy_delay=lc.policy_delay,
+        critic_layer_norm=lc.critic_layer_norm,
     )
     with ServiceShell("learner", service_id, config, connect) as shell:
         ddpg = DDPG(OBS_DIM, ACT_DIM, ddpg_config, device=lc.device, seed=config.seed)
