@@ -254,26 +254,83 @@ def _coerce(value, hint, name: str):
         raise ConfigError(f"{name}: expected {hint.__name__}, got {value!r}") from exc
 
 
+def required_error_buffer(samples_per_insert: float, insert_batch: int, sample_batch: int) -> float:
+    """Smallest rate-limiter error_buffer under which batched inserts of `insert_batch` and samples
+    of `sample_batch` items can never both be refused (the limiter would stall for good)."""
+    return max(1.0, samples_per_insert, (insert_batch * samples_per_insert + sample_batch) / 2.0)
+
+
 def _validate(c: RunConfig) -> None:
+    """Every rule in one place: ranges per field and the rules that tie fields together."""
+    from common.protocol import MAX_BATCH, MAX_N_STEPS
+
+    def rng(name: str, value, lo=None, hi=None):
+        ok = (lo is None or value >= lo) and (hi is None or value <= hi)
+        span = f"[{'-inf' if lo is None else lo}, {'inf' if hi is None else hi}]"
+        return ok, f"{name} = {value!r} is out of range; allowed: {span}"
+
+    def choice(name: str, value, allowed):
+        return value in allowed, f"{name} = {value!r} is not allowed; one of {list(allowed)}"
+
+    e, a, r, lr, t, sv = c.env, c.actor, c.replay, c.learner, c.teacher, c.supervisor
+    request = lr.batch_size * lr.batches_per_query
+    need_eb = required_error_buffer(r.samples_per_insert, a.publish_batch, request)
     checks = [
-        (c.env.morphology in ("squeezable", "fixed", "fixed-h"),
-         f"env.morphology must be squeezable, fixed or fixed-h, got {c.env.morphology!r}"),
-        (0.0 <= c.env.start_curriculum <= 1.0, f"env.start_curriculum must be in [0, 1], got {c.env.start_curriculum}"),
-        (c.learner.algo in ("ddpg", "td3"), f"learner.algo must be ddpg or td3, got {c.learner.algo!r}"),
-        (c.teacher.algo in ("ddpg", "td3"), f"teacher.algo must be ddpg or td3, got {c.teacher.algo!r}"),
-        (1 <= c.actor.n_step <= 32, f"actor.n_step must be in [1, 32], got {c.actor.n_step}"),
-        (1 <= c.teacher.n_step <= 32, f"teacher.n_step must be in [1, 32], got {c.teacher.n_step}"),
-        (c.teacher.n_envs >= 1, f"teacher.n_envs must be >= 1, got {c.teacher.n_envs}"),
-        (c.actors >= 0, f"actors must be >= 0, got {c.actors}"),
-        (c.replay.capacity > 0, f"replay.capacity must be > 0, got {c.replay.capacity}"),
-        (c.learner.device in ("cpu", "cuda") or c.learner.device.startswith("cuda:"),
-         f"learner.device must be cpu or cuda, got {c.learner.device!r}"),
-        (c.actor.noise in ("gaussian", "ou"), f"actor.noise must be gaussian or ou, got {c.actor.noise!r}"),
-        (c.learner.prefetch >= 1, f"learner.prefetch must be >= 1, got {c.learner.prefetch}"),
-        (1 <= c.learner.batches_per_query <= 64,
-         f"learner.batches_per_query must be in [1, 64], got {c.learner.batches_per_query}"),
-        (all(ch.isalnum() or ch in "-_" for ch in c.run) and c.run != "",
-         f"run must be letters, digits, - or _, got {c.run!r}"),
+        choice("env.morphology", e.morphology, ("squeezable", "fixed", "fixed-h")),
+        (min(e.depth_shape) >= 16 and all(v % 16 == 0 for v in e.depth_shape),
+         f"env.depth_shape = {list(e.depth_shape)} must be positive multiples of 16 (the encoder's stride)"),
+        (0.05 <= e.gap_width[0] <= e.gap_width[1], f"env.gap_width = {list(e.gap_width)} needs 0.05 <= min <= max"),
+        rng("env.max_episode_steps", e.max_episode_steps, 1),
+        rng("env.start_curriculum", e.start_curriculum, 0.0, 1.0),
+        rng("env.collision_penalty", e.collision_penalty, 0.0),
+        rng("env.time_penalty", e.time_penalty, 0.0),
+        rng("env.squeeze_cost", e.squeeze_cost, 0.0),
+        rng("actors", c.actors, 0),
+        rng("stats_interval_s", c.stats_interval_s, 0.05),
+        rng("actor.envs_per_actor", a.envs_per_actor, 1, 256),
+        rng("actor.publish_batch", a.publish_batch, 1, MAX_BATCH),
+        rng("actor.publish_interval_s", a.publish_interval_s, 0.01),
+        choice("actor.noise", a.noise, ("gaussian", "ou")),
+        rng("actor.noise_sigma", a.noise_sigma, 0.0),
+        rng("actor.n_step", a.n_step, 1, MAX_N_STEPS),
+        rng("actor.torch_threads", a.torch_threads, 1),
+        rng("replay.capacity", r.capacity, 1),
+        rng("replay.min_size_to_sample", r.min_size_to_sample, 1, r.capacity),
+        rng("replay.samples_per_insert", r.samples_per_insert, 1e-6),
+        rng("replay.max_sample_batch", r.max_sample_batch, 1, MAX_BATCH),
+        rng("replay.snapshot_interval_s", r.snapshot_interval_s, 1.0),
+        (r.error_buffer >= need_eb,
+         f"replay.error_buffer = {r.error_buffer} is too small: the limiter needs >= {need_eb} for "
+         f"samples_per_insert {r.samples_per_insert}, actor.publish_batch {a.publish_batch} and sample requests "
+         f"of {request} (learner.batch_size x learner.batches_per_query), or it stalls for good"),
+        (request <= r.max_sample_batch,
+         f"learner.batch_size x learner.batches_per_query = {request} exceeds replay.max_sample_batch = "
+         f"{r.max_sample_batch} (at most {MAX_BATCH}, the protocol's limit)"),
+        choice("learner.algo", lr.algo, ("ddpg", "td3")),
+        rng("learner.gamma", lr.gamma, 0.0, 1.0),
+        (0.0 < lr.tau <= 1.0, f"learner.tau = {lr.tau} is out of range; allowed: (0, 1]"),
+        rng("learner.batch_size", lr.batch_size, 1, MAX_BATCH),
+        rng("learner.prefetch", lr.prefetch, 1, 64),
+        rng("learner.batches_per_query", lr.batches_per_query, 1, 64),
+        rng("learner.publish_every", lr.publish_every, 1),
+        rng("learner.policy_delay", lr.policy_delay, 1),
+        rng("learner.checkpoint_interval_s", lr.checkpoint_interval_s, 1.0),
+        rng("learner.log_every", lr.log_every, 1),
+        (lr.device in ("cpu", "cuda") or lr.device.startswith("cuda:"),
+         f"learner.device = {lr.device!r} is not allowed; cpu, cuda or cuda:N"),
+        (min(lr.hidden) >= 1, f"learner.hidden = {list(lr.hidden)} must be positive layer sizes"),
+        choice("teacher.algo", t.algo, ("ddpg", "td3")),
+        rng("teacher.n_step", t.n_step, 1, MAX_N_STEPS),
+        rng("teacher.n_envs", t.n_envs, 1, 256),
+        rng("teacher.steps", t.steps, 1),
+        rng("teacher.gamma", t.gamma, 0.0, 1.0),
+        rng("teacher.batch_size", t.batch_size, 1),
+        rng("teacher.eval_episodes", t.eval_episodes, 1),
+        rng("teacher.eval_every", t.eval_every, 1),
+        rng("supervisor.restart_backoff_s", sv.restart_backoff_s, 0.0),
+        rng("supervisor.stop_timeout_s", sv.stop_timeout_s, 1.0),
+        (all(ch.isalnum() or ch in "-_" for ch in c.run) and 0 < len(c.run) <= 64,
+         f"run = {c.run!r} must be 1-64 letters, digits, - or _"),
     ]
     for ok, message in checks:
         if not ok:

@@ -19,6 +19,8 @@ import math
 import numbers
 from typing import Any
 
+from common.config import required_error_buffer
+
 _SETTINGS = ("samples_per_insert", "min_size_to_sample", "error_buffer")
 
 
@@ -56,7 +58,7 @@ class RateLimiter:
     def required_error_buffer(samples_per_insert: float, insert_batch: int, sample_batch: int) -> float:
         """Smallest error_buffer under which batched inserts of ``insert_batch`` and samples of
         ``sample_batch`` items can never both be refused."""
-        return max(1.0, samples_per_insert, (insert_batch * samples_per_insert + sample_batch) / 2.0)
+        return required_error_buffer(samples_per_insert, insert_batch, sample_batch)
 
     @property
     def diff(self) -> float:

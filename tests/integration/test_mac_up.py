@@ -107,3 +107,19 @@ def test_status_of_a_run_that_is_not_up_is_a_clear_error(tmp_path, endpoint):
     out = mac("status", "--run", "nothing", "--run-dir", str(tmp_path), "--connect", endpoint, "--once")
     assert out.returncode == 1
     assert "cannot reach run 'nothing'" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_mac_up_with_an_inconsistent_config_starts_nothing_and_names_the_field(tmp_path):
+    import subprocess
+    import sys
+    import time
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[replay]\nerror_buffer = 5.0\n")
+    t0 = time.monotonic()
+    r = subprocess.run([sys.executable, "-m", "mac.cli", "up", "--config", str(bad), "--run", "badcfg",
+                        "--run-dir", str(tmp_path / "runs"), "--actors", "1"], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode != 0 and "replay.error_buffer" in r.stderr
+    assert time.monotonic() - t0 < 30
+    assert not (tmp_path / "runs" / "badcfg").exists()  # no run folder, so no process was started

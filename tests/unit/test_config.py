@@ -30,7 +30,13 @@ def test_toml_then_overrides_and_round_trip(tmp_path):
     ("[learner]\nbatch_size = 1.5\n", "learner.batch_size"),
     ("[env]\nmorphology = \"wobbly\"\n", "morphology"),
     ("[learner]\ndevice = \"tpu\"\n", "device"),
-    ("run = \"a b\"\n", "run must be"),
+    ("run = \"a b\"\n", "run = 'a b' must be"),
+    ("[learner]\npublish_every = 0\n", r"learner.publish_every = 0 is out of range; allowed: \[1, inf\]"),
+    ("[replay]\nerror_buffer = 10.0\n", "replay.error_buffer = 10.0 is too small: the limiter needs >= "),
+    ("[learner]\nbatches_per_query = 64\nbatch_size = 128\n", "exceeds replay.max_sample_batch = 4096"),
+    ("[replay]\nmax_sample_batch = 5000\n", "replay.max_sample_batch = 5000 is out of range"),
+    ("[actor]\npublish_interval_s = 0.0\n", "actor.publish_interval_s"),
+    ("[env]\ndepth_shape = [60, 112]\n", "multiples of 16"),
     ("[replay\n", "cannot read config"),
 ])
 def test_bad_configs_say_what_is_wrong(tmp_path, text, match):
