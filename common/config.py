@@ -30,6 +30,8 @@ class EnvConfig:
     gap_bonus: float = 0.0
     time_penalty: float = 0.0
     squeeze_cost: float = 0.0
+    heading_penalty: float = 0.0
+    lateral_weight: float = 1.0  # > 1: funnel-shaped approach to the gap (see SqueezeDroneEnv)
     start_curriculum: float = 0.0  # fraction of training episodes that start before or past the wall
 
     def env_kwargs(self, obs_mode: str = "depth") -> dict:
@@ -39,7 +41,8 @@ class EnvConfig:
             gap_width=tuple(self.gap_width), max_episode_steps=self.max_episode_steps,
             progress_weight=self.progress_weight, success_bonus=self.success_bonus,
             collision_penalty=self.collision_penalty, gap_bonus=self.gap_bonus, time_penalty=self.time_penalty,
-            squeeze_cost=self.squeeze_cost, start_curriculum=self.start_curriculum,
+            squeeze_cost=self.squeeze_cost, heading_penalty=self.heading_penalty, lateral_weight=self.lateral_weight,
+            start_curriculum=self.start_curriculum,
         )
 
 
@@ -155,7 +158,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "paper": {
         "env.max_episode_steps": 1000, "env.progress_weight": 10.0, "env.success_bonus": 100.0,
         "env.collision_penalty": 50.0, "env.gap_bonus": 0.0, "env.time_penalty": 0.0, "env.squeeze_cost": 0.0,
-        "env.start_curriculum": 0.0,
+        "env.heading_penalty": 0.0, "env.lateral_weight": 1.0, "env.start_curriculum": 0.0,
         "teacher.algo": "ddpg", "teacher.gamma": 0.95, "teacher.n_step": 1, "teacher.actor_lr": 2.5e-4,
         "teacher.critic_lr": 2.5e-3, "teacher.tau": 0.01, "teacher.critic_weight_decay": 1e-4,
         "teacher.critic_layer_norm": False, "teacher.hidden": [400, 300], "teacher.batch_size": 64,
@@ -285,6 +288,8 @@ def _validate(c: RunConfig) -> None:
         rng("env.collision_penalty", e.collision_penalty, 0.0),
         rng("env.time_penalty", e.time_penalty, 0.0),
         rng("env.squeeze_cost", e.squeeze_cost, 0.0),
+        rng("env.heading_penalty", e.heading_penalty, 0.0),
+        rng("env.lateral_weight", e.lateral_weight, 1.0),
         rng("actors", c.actors, 0),
         rng("stats_interval_s", c.stats_interval_s, 0.05),
         rng("actor.envs_per_actor", a.envs_per_actor, 1, 256),

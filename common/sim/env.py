@@ -79,6 +79,11 @@ class SqueezeDroneEnv(gym.Env):
     - `reward_time`: `-time_penalty` every step (0 in the paper): stalling is not free.
     - `reward_squeeze`: `-squeeze_cost` x normalised xi every step (0 by default): being squeezed
       costs something, so *when* to squeeze becomes a decision.
+    - `reward_heading`: `-heading_penalty` x |yaw| every step (0 in the paper): keep facing down
+      the hallway (the depth camera looks forward).
+    `lateral_weight` k >= 1 (1 in the paper's rules) shapes the approach as a funnel: before the
+    wall the distance to the gap centre is sqrt(dx^2 + k^2 (dy^2 + dz^2)), so lining up with the
+    gap pays k times more than closing in, and the two branches still agree at the gap centre.
     Each term is in `info`; they sum to the reward.
 
     ## Starting state
@@ -107,9 +112,10 @@ class SqueezeDroneEnv(gym.Env):
     ("depth" | "state"), `depth_shape` (H, W; (480, 848) reproduces the paper), `max_depth`,
     `policy_hz`, `control_hz`, `timestep`, `max_speed_xy`, `max_speed_z`, `max_yaw_rate`,
     `progress_weight`, `success_bonus`, `collision_penalty`, `gap_bonus`, `time_penalty`,
-    `squeeze_cost`, `success_radius`, `start_curriculum`, `gap_width` / `gap_height` (a size or a
-    (min, max) range; None keeps `scene`'s), `interference_loss` (None keeps `drone`'s), `drone`
-    (DroneParams), `scene` (SceneParams), `render_mode` ("rgb_array" for a chase camera).
+    `squeeze_cost`, `heading_penalty`, `lateral_weight`, `success_radius`, `start_curriculum`,
+    `gap_width` / `gap_height` (a size or a (min, max) range; None keeps `scene`'s),
+    `interference_loss` (None keeps `drone`'s), `drone` (DroneParams), `scene` (SceneParams),
+    `render_mode` ("rgb_array" for a chase camera).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
@@ -132,6 +138,8 @@ class SqueezeDroneEnv(gym.Env):
         gap_bonus: float = 0.0,
         time_penalty: float = 0.0,
         squeeze_cost: float = 0.0,
+        lateral_weight: float = 1.0,
+        heading_penalty: float = 0.0,
         success_radius: float = 0.8,
         start_curriculum: float = 0.0,
         gap_width: float | tuple[float, float] | None = None,
@@ -174,6 +182,10 @@ class SqueezeDroneEnv(gym.Env):
         self.gap_bonus = float(gap_bonus)
         self.time_penalty = float(time_penalty)
         self.squeeze_cost = float(squeeze_cost)
+        if lateral_weight < 1.0:
+            raise ValueError(f"lateral_weight must be >= 1, got {lateral_weight!r}")
+        self.lateral_weight = float(lateral_weight)
+        self.heading_penalty = float(heading_penalty)
         self.success_radius = float(success_radius)
         self.start_curriculum = float(start_curriculum)
         self.render_mode = render_mode
@@ -355,7 +367,9 @@ class SqueezeDroneEnv(gym.Env):
         gap = np.array(self.scene.gap_center)
         if pos[0] > self.scene_params.wall_x:
             return float(np.linalg.norm(pos[:2] - person))
-        to_gap = float(np.linalg.norm(pos - gap))
+        rel = pos - gap
+        k = self.lateral_weight  # > 1: a funnel, lateral offset from the gap's axis counts k times
+        to_gap = math.sqrt(rel[0] ** 2 + k * k * (rel[1] ** 2 + rel[2] ** 2))
         return to_gap + float(np.linalg.norm(gap[:2] - person))
 
     def _drone_rear_x(self) -> float:
@@ -397,7 +411,7 @@ class SqueezeDroneEnv(gym.Env):
         self._prev_action = np.zeros(5, np.float32)
         self._gap_passed = self._drone_rear_x() > self.scene_params.wall_x + self.scene_params.wall_half_thickness
         self._prev_dist = self.route_distance(self.data.qpos[0:3].copy())
-        return self._obs(), self._info(False, None, False, False, (0.0,) * 6)
+        return self._obs(), self._info(False, None, False, False, (0.0,) * 7)
 
     def _start_pose(self, start: str) -> tuple[np.ndarray, float, float]:
         """(position, yaw, xi) of a start state of kind `start` (see "Starting state")."""
@@ -487,6 +501,7 @@ class SqueezeDroneEnv(gym.Env):
             self.gap_bonus if just_passed else 0.0,
             -self.time_penalty,
             -self.squeeze_cost * self.xi_normalised,
+            -self.heading_penalty * abs(self.yaw),
         )
         reward = float(sum(terms))
         terminated = bool(collision or success or out)
@@ -546,6 +561,7 @@ class SqueezeDroneEnv(gym.Env):
             "reward_gap": float(terms[3]),
             "reward_time": float(terms[4]),
             "reward_squeeze": float(terms[5]),
+            "reward_heading": float(terms[6]),
         }
 
     def render(self):

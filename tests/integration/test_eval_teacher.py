@@ -28,7 +28,10 @@ def _mac(*args, timeout=300):
 @pytest.fixture(scope="module")
 def teacher_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("teacher")
-    r = _mac("teacher", "--out", str(out), "--steps", "1200", "--seed", "3")
+    cfg = out / "tiny.toml"
+    cfg.write_text("[env]\nmax_episode_steps = 60\n[teacher]\nn_envs = 4\nwarmup_steps = 400\n"
+                   "batch_size = 32\neval_episodes = 4\neval_every = 1200\n")
+    r = _mac("teacher", "--out", str(out), "--steps", "1200", "--seed", "3", "--config", str(cfg))
     assert r.returncode == 0, r.stderr[-2000:]
     return out
 
@@ -103,3 +106,18 @@ def test_wilson_interval():
     assert wilson_interval(0, 30)[0] == 0.0 and 0.1 < wilson_interval(0, 30)[1] < 0.13
     lo, hi = wilson_interval(24, 30)
     assert 0.6 < lo < 0.8 < hi < 0.92
+
+
+def test_distill_writes_a_depth_student_that_mac_eval_accepts(teacher_dir, tmp_path):
+    out = tmp_path / "student"
+    r = _mac("distill", "--teacher", str(teacher_dir / "teacher.pt"), "--out", str(out), "--rounds", "2",
+             "--steps-per-round", "48", "--eval-episodes", "2", "--max-steps", "20")
+    assert r.returncode == 0, r.stderr[-2000:]
+    hist = json.loads((out / "distill.json").read_text())
+    assert [h["round"] for h in hist] == [0, 1] and hist[0]["teacher_share"] == 1.0
+    assert hist[1]["data"] > hist[0]["data"] >= 48  # DAgger aggregates
+    student = load_policy(out / "student.pt")
+    assert student.obs_mode == "depth" and student.actor.obs_dim == 65
+    ev = _mac("eval", "--policy", str(out / "student.pt"), "--episodes", "2", "--max-steps", "20", "--json")
+    assert ev.returncode == 0, ev.stderr[-2000:]
+    assert json.loads(ev.stdout)["episodes"] == 2

@@ -22,8 +22,9 @@ def _drive_through_gap(env: SqueezeDroneEnv, speed: float = 1.0):
             return
 
 
-def test_progress_is_never_negative_when_flying_the_route_through_the_gap():
-    env = SqueezeDroneEnv(obs_mode="state")
+@pytest.mark.parametrize("lateral_weight", [1.0, 3.0])
+def test_progress_is_never_negative_when_flying_the_route_through_the_gap(lateral_weight):
+    env = SqueezeDroneEnv(obs_mode="state", lateral_weight=lateral_weight)
     pos = np.array(env.reset(seed=3) and env.scene.start_pos)
     gap = np.array(env.scene.gap_center)
     person = np.array([*env.scene.person_pos[:2], gap[2]])
@@ -57,7 +58,7 @@ def test_gap_passed_only_once_the_whole_drone_is_through():
 
 
 def test_gap_bonus_is_paid_once_and_terms_sum():
-    env = SqueezeDroneEnv(obs_mode="state", gap_bonus=30.0, time_penalty=0.2, squeeze_cost=0.1)
+    env = SqueezeDroneEnv(obs_mode="state", gap_bonus=30.0, time_penalty=0.2, squeeze_cost=0.1, heading_penalty=0.5)
     env.reset(seed=11)
     paid, total_terms, total = 0, 0.0, 0.0
     pilot = ScriptedPilot(env)
@@ -66,6 +67,7 @@ def test_gap_bonus_is_paid_once_and_terms_sum():
         paid += info["reward_gap"] == 30.0
         assert info["reward_time"] == -0.2
         assert info["reward_squeeze"] == pytest.approx(-0.1 * info["xi"])
+        assert info["reward_heading"] == pytest.approx(-0.5 * abs(env.yaw))
         total += r
         total_terms += sum(v for k, v in info.items() if k.startswith("reward_"))
         if term or trunc:
@@ -177,3 +179,14 @@ def test_caller_scene_params_are_kept():
     assert env2.scene_params.gap_width == (0.4, 0.4)
     env.close()
     env2.close()
+
+
+def test_funnel_pays_more_for_lining_up_than_for_closing_in():
+    env = SqueezeDroneEnv(obs_mode="state", lateral_weight=3.0)
+    env.reset(seed=4)
+    g = np.array(env.scene.gap_center)
+    p = g + np.array([-2.0, 0.5, 0.0])
+    closer = env.route_distance(p) - env.route_distance(p + [0.1, 0, 0])
+    aligned = env.route_distance(p) - env.route_distance(p + [0, -0.1, 0])
+    assert aligned > 3 * closer > 0
+    env.close()
