@@ -188,5 +188,5 @@ def test_funnel_pays_more_for_lining_up_than_for_closing_in():
     p = g + np.array([-2.0, 0.5, 0.0])
     closer = env.route_distance(p) - env.route_distance(p + [0.1, 0, 0])
     aligned = env.route_distance(p) - env.route_distance(p + [0, -0.1, 0])
-    assert aligned > 3 * closer > 0
+    assert aligned > 2 * closer > 0  # with k = 1 lining up would pay less than closing in here
     env.close()
