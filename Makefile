@@ -1,4 +1,5 @@
 # The two commands of the README: `make up` (train) and `make test` (lint + tests).
+# `make compose-test`: the deploy/ compose stack for real on Podman (deploy/compose-test.sh; root, a few minutes).
 SHELL := /bin/bash
 VENV ?= .venv
 PY := $(VENV)/bin/python
@@ -6,7 +7,7 @@ PIP := $(VENV)/bin/pip
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: up test
+.PHONY: up test compose-test
 
 $(VENV)/bin/activate:
 	python3 -m venv $(VENV)
@@ -25,3 +26,6 @@ up: $(VENV)/.installed-test
 test: $(VENV)/.installed-test
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/pytest -q
+
+compose-test: $(VENV)/.installed-test
+	VENV=$(VENV) deploy/compose-test.sh

@@ -28,8 +28,8 @@ image_exists() {
     if [ "$ENGINE" = podman ]; then podman image exists "$1"; else docker image inspect "$1" >/dev/null 2>&1; fi
 }
 
-# runc refuses podman's default rlimits on some hosts ("error setting rlimit type 7"): set them explicitly.
-ULIMITS=(--ulimit nofile=20000:20000 --ulimit nproc=8192:8192)
+# runc with explicit rlimits (see deploy/podman/containers.conf), unless CONTAINERS_CONF says otherwise.
+[ "$ENGINE" = podman ] && . deploy/podman/env.sh
 
 debian_mirror() {
     if [ -n "${DEBIAN_MIRROR:-}" ]; then echo "$DEBIAN_MIRROR"; return; fi
@@ -79,8 +79,8 @@ fi
 log "building $MAC_BASE from $DEBIAN_RAW (python3, venv, EGL/Mesa, tini)"
 build_args=(-f deploy/Dockerfile.base --build-arg "DEBIAN=$DEBIAN_RAW" -t "$MAC_BASE")
 if [ "$ENGINE" = podman ]; then
-    # apt reaches the mirror through the host's network; the RUN steps need explicit rlimits (see above).
-    podman build --network host "${ULIMITS[@]}" "${build_args[@]}" deploy
+    # apt reaches the mirror through the host's network.
+    podman build --network host "${build_args[@]}" deploy
 else
     docker build --network host "${build_args[@]}" deploy
 fi

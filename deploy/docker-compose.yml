@@ -1,20 +1,24 @@
-# MAC on one Docker host: a Zenoh router, the replay, the learner and N actors (a star: every service is a
-# Zenoh client of the router). From this folder:
+# MAC on one Docker (or Podman) host: a Zenoh router, the replay, the learner and N actors (a star: every service
+# is a Zenoh client of the router). From this folder:
 #
 #   docker compose up -d --build --scale actor=4      # or Debian's docker-compose 1.29, same arguments
 #   docker compose exec learner mac status --connect tcp/router:7447 --run compose --once
 #   docker compose stop                                # actors, then learner (checkpoint), then replay (snapshot)
 #
-# Services always start with --resume: after a restart or `up` again, the learner continues from its checkpoint
-# and the replay from its snapshot, both in the `runs` volume. Actors on other hosts connect to port 7447 of this
-# host (see deploy/README.md). Run settings: config/mac.toml; router settings: zenoh/router.json5.
+# Podman (podman-compose) and hosts without a registry: deploy/README.md. Services always start with --resume:
+# after a restart or `up` again, the learner continues from its checkpoint and the replay from its snapshot, both
+# in the `runs` volume. The router's port is published on 127.0.0.1 only unless MAC_PUBLISH_ADDR opens it (actors
+# on other hosts: deploy/README.md). Run settings: config/mac.toml; router settings: zenoh/router.json5.
 
 x-mac-service: &mac-service
-  image: mac-squeeze:latest
+  image: ${MAC_IMAGE:-mac-squeeze:latest}
   build:
     context: ..
     dockerfile: deploy/Dockerfile
-  init: true
+    args:
+      # python:3.11-slim from a registry, or the Debian-built localhost/mac-base:bookworm (deploy/build-base.sh).
+      BASE: ${MAC_BASE:-python:3.11-slim}
+  # No `init: true`: the image's entrypoint is tini, PID 1, which forwards SIGTERM to the service.
   restart: unless-stopped
   environment:
     MUJOCO_GL: egl
@@ -31,8 +35,9 @@ services:
     volumes:
       - ./zenoh:/etc/zenoh:ro
     ports:
-      # Published for actors on other hosts; MAC_ROUTER_PUBLISH=127.0.0.1:7447 keeps it on this host only.
-      - "${MAC_ROUTER_PUBLISH:-7447}:7447/tcp"
+      # On this host's loopback only. For actors on other hosts open it on one interface explicitly, e.g.
+      # MAC_PUBLISH_ADDR=10.0.0.5 (or 0.0.0.0 for all); MAC_PUBLISH_PORT picks the host port.
+      - "${MAC_PUBLISH_ADDR:-127.0.0.1}:${MAC_PUBLISH_PORT:-7447}:7447/tcp"
 
   replay:
     <<: *mac-service
@@ -58,7 +63,7 @@ services:
     # No container_name and no published port: `--scale actor=N` starts N of these, each with its own id.
     <<: *mac-service
     # Setting the entrypoint drops the image's CMD: extra actor arguments go in `command:`.
-    entrypoint: ["sh", "/opt/mac/deploy/actor-entrypoint.sh"]
+    entrypoint: ["tini", "--", "sh", "/opt/mac/deploy/actor-entrypoint.sh"]
     environment:
       MUJOCO_GL: egl
       OMP_NUM_THREADS: "1"

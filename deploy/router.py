@@ -6,6 +6,7 @@ services are started by hand or by another orchestrator::
     python deploy/router.py                                        # tcp/127.0.0.1:7447, loopback only
     python deploy/router.py --config deploy/zenoh/router.json5     # the compose router's settings
     python deploy/router.py --config deploy/zenoh/router.json5 --listen tcp/10.0.0.5:7447
+    python deploy/router.py -c deploy/zenoh/router.json5           # zenohd's own flag: the compose router's command
 
 Multicast scouting is always off (clients are given the router's endpoint). Runs until SIGTERM or
 SIGINT, then closes the session and exits 0.
@@ -50,7 +51,8 @@ def router_config(config_file: str | None, listen: list[str]) -> zenoh.Config:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python deploy/router.py", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--config", help="Zenoh router config (JSON5), e.g. deploy/zenoh/router.json5.")
+    parser.add_argument("-c", "--config",
+                        help="Zenoh router config (JSON5), e.g. deploy/zenoh/router.json5 (-c as for zenohd).")
     parser.add_argument("--listen", action="append", default=[],
                         help=f"Endpoint to listen on (repeatable); replaces the config's. Default: {DEFAULT_ENDPOINT} "
                              "without --config.")

@@ -48,7 +48,9 @@ def _compose_tools() -> list[list[str]]:
 
 def _compose_env() -> dict:
     # The file's defaults, not whatever the caller's shell sets.
-    return {k: v for k, v in os.environ.items() if k not in ("ZENOH_IMAGE", "MAC_ROUTER_PUBLISH", "RUST_LOG")}
+    return {k: v for k, v in os.environ.items()
+            if k not in ("ZENOH_IMAGE", "MAC_PUBLISH_ADDR", "MAC_PUBLISH_PORT", "MAC_IMAGE", "MAC_BASE", "MAC_ACTORS",
+                         "RUST_LOG")}
 
 
 def _compose(tool: list[str], files: list[str], *args: str) -> str:
@@ -102,8 +104,17 @@ def _port_open(endpoint: str) -> bool:
 
 
 # ----------------------------------------------------------------------------------------- compose file
-@pytest.mark.parametrize("files", [["docker-compose.yml"], ["docker-compose.yml", "docker-compose.pyrouter.yml"]],
-                         ids=["zenohd-router", "python-router"])
+def _published(port) -> tuple[str, int]:
+    """(host address, container port) of one `ports:` entry, short (`ip:host:container/tcp`) or long form."""
+    if isinstance(port, dict):
+        return port.get("host_ip", ""), int(port["target"])
+    parts = str(port).split("/")[0].split(":")
+    return (parts[0] if len(parts) == 3 else ""), int(parts[-1])
+
+
+@pytest.mark.parametrize("files", [["docker-compose.yml"], ["docker-compose.yml", "docker-compose.pyrouter.yml"],
+                                   ["docker-compose.yml", "docker-compose.pyrouter.yml", "docker-compose.podman.yml"]],
+                         ids=["zenohd-router", "python-router", "podman"])
 def test_compose_file_validates_and_wires_the_star(files):
     tools = _compose_tools()
     if not tools:
@@ -124,12 +135,16 @@ def test_compose_file_validates_and_wires_the_star(files):
         router = services["router"]
         assert _mounts(router).get("/etc/zenoh") == str(DEPLOY / "zenoh")
         assert "/etc/zenoh/router.json5" in router["command"]
-        assert any(int(p["target"] if isinstance(p, dict) else str(p).split(":")[-1].split("/")[0]) == 7447
-                   for p in router.get("ports", [])), router.get("ports")
+        published = [_published(p) for p in router.get("ports", [])]
+        # Published, but on this host's loopback unless MAC_PUBLISH_ADDR opens it.
+        assert published == [("127.0.0.1", 7447)], router.get("ports")
         if files == ["docker-compose.yml"]:
             assert router["image"].startswith("eclipse/zenoh")
         else:
-            assert router["command"][:2] == ["python", "deploy/router.py"]
+            # The project image's tini, then router.py, which takes zenohd's `-c FILE` (the base file's command).
+            assert router["entrypoint"][-2:] == ["python", "deploy/router.py"], router["entrypoint"]
+            assert router["command"] == ["-c", "/etc/zenoh/router.json5"]
+            assert not router.get("init"), "tini is the image's PID 1 already"
 
         for name in ("replay", "learner"):
             svc = services[name]
@@ -144,10 +159,15 @@ def test_compose_file_validates_and_wires_the_star(files):
             assert not mounts[run_config.run_dir].startswith("/"), "the run dir is a named volume"
             assert Path(svc["build"]["context"]).resolve() == ROOT
             assert (ROOT / svc["build"]["dockerfile"]).is_file()
+            assert svc["build"]["args"]["BASE"] == "python:3.11-slim"  # a registry's base unless MAC_BASE says
+            assert not svc.get("init"), "tini is the image's PID 1: no second init"
 
         actor = services["actor"]
         assert "container_name" not in actor and not actor.get("ports"), "a fixed name or port blocks --scale"
         assert actor["entrypoint"][-1].endswith("deploy/actor-entrypoint.sh")
+        assert actor["entrypoint"][:2] == ["tini", "--"], "PID 1 forwards SIGTERM to the actor"
+        if "docker-compose.podman.yml" in files:
+            assert int(actor["deploy"]["replicas"]) == 2  # podman-compose 1.0.3 ignores --scale
         assert actor["environment"]["MAC_CONNECT"] == ROUTER_ENDPOINT
         assert actor["environment"]["MAC_CONFIG"] == "/etc/mac/mac.toml"
         assert _mounts(actor).get("/etc/mac") == str(DEPLOY / "config")

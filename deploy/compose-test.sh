@@ -1,0 +1,197 @@
+#!/usr/bin/env bash
+# `make compose-test`: the compose stack for real, on Podman (no Docker engine or registry needed).
+#
+#  1. installs podman, podman-compose and debootstrap with apt when missing (run as root);
+#  2. builds the local base localhost/mac-base:bookworm from Debian packages once (deploy/build-base.sh; skipped
+#     when it exists) and the project image on top (podman's layer cache: seconds when nothing changed);
+#  3. brings the stack up (Python router, replay, learner, MAC_ACTORS=2 actors) with the router published on a free
+#     127.0.0.1 port, and waits until `mac status` (from this host, over that port) shows every service moving;
+#  4. stops it (`podman-compose stop`: SIGTERM through tini -> final checkpoint and replay snapshot in the volume),
+#     checks the exit codes and the files, starts it again and checks that the learner resumed its update count;
+#  5. removes every container, network and volume it made, also on failure (images stay, as the build cache).
+#
+# `deploy/compose-test.sh --can-run` only answers whether podman can run a container here (installing podman when
+# missing and possible): exit 0, or exit 1 with the reason on stderr. .ci/run and tests/integration/test_compose.py
+# use it to skip plainly.
+#
+# Environment: MAC_ACTORS (2), MAC_BASE (localhost/mac-base:bookworm; python:3.11-slim where a registry is
+# reachable), MAC_IMAGE (localhost/mac-squeeze:compose-test), MAC_COMPOSE_PROJECT (mac-compose-test),
+# MAC_COMPOSE_TIMEOUT (seconds to wait for the stack to move, 300), MAC_COMPOSE_MEASURE=SECONDS: also measure env
+# steps/s and updates/s of the stack, then of `mac up --actors MAC_ACTORS` with the same config and window.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+ROOT=$PWD
+START=$SECONDS
+
+ACTORS=${MAC_ACTORS:-2}
+MAC_BASE=${MAC_BASE:-localhost/mac-base:bookworm}
+IMAGE=${MAC_IMAGE:-localhost/mac-squeeze:compose-test}
+PROJECT=${MAC_COMPOSE_PROJECT:-mac-compose-test}
+TIMEOUT=${MAC_COMPOSE_TIMEOUT:-300}
+MEASURE=${MAC_COMPOSE_MEASURE:-0}
+RUN=compose  # `run` in deploy/config/mac.toml
+VENV=${VENV:-.venv}
+PY=$VENV/bin/python
+LOGS=$(mktemp -d /tmp/mac-compose-test.XXXXXX)  # build, up, stop logs and status JSON; kept for a look afterwards
+FILES=(-f docker-compose.yml -f docker-compose.pyrouter.yml -f docker-compose.podman.yml)
+
+log() { printf 'compose-test [%4ds]: %s\n' "$((SECONDS - START))" "$*" >&2; }
+die() { log "FAILED: $*"; exit 1; }
+
+# ------------------------------------------------------------------------------------------- 1. the tools
+apt_install() {
+    [ "$(id -u)" = 0 ] || { log "needs $* (apt-get install -y $*, as root)"; return 1; }
+    command -v apt-get >/dev/null || { log "needs $* and there is no apt-get here"; return 1; }
+    log "installing $*"
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "$@" >/dev/null
+}
+
+can_run() {  # podman runs a container: a rootfs of /usr/bin/true and its libraries, no image or registry needed
+    command -v podman >/dev/null || apt_install podman || return 1
+    [ "$(id -u)" = 0 ] || { log "rootless podman is not set up by this script: run it as root"; return 1; }
+    . deploy/podman/env.sh
+    local dir f out
+    dir=$(mktemp -d /tmp/mac-podman-probe.XXXXXX)
+    for f in /usr/bin/true $(ldd /usr/bin/true | grep -o '/[^ ]*'); do
+        mkdir -p "$dir$(dirname "$f")" && cp -L "$f" "$dir$f"
+    done
+    out=$(podman run --rm --network none --rootfs "$dir" /usr/bin/true 2>&1) || {
+        rm -rf "$dir"; log "podman cannot run a container here: ${out:0:300}"; return 1; }
+    rm -rf "$dir"
+}
+if [ "${1:-}" = "--can-run" ]; then
+    can_run || exit 1
+    log "podman can run containers here"
+    exit 0
+fi
+
+[ -x "$PY" ] || die "$PY is missing: run make test (or make .venv/.installed-test) first"
+missing=()
+command -v podman >/dev/null || missing+=(podman)
+command -v podman-compose >/dev/null || missing+=(podman-compose)
+if [[ $MAC_BASE == localhost/mac-base:* ]] && ! command -v debootstrap >/dev/null; then missing+=(debootstrap); fi
+if [ ${#missing[@]} -gt 0 ]; then apt_install "${missing[@]}" || die "cannot install ${missing[*]}"; fi
+. deploy/podman/env.sh  # runc with explicit rlimits where the host needs it (deploy/podman/containers.conf)
+log "podman $(podman version --format '{{.Client.Version}}'), podman-compose, CONTAINERS_CONF=${CONTAINERS_CONF:-}"
+
+compose() { (cd deploy && MAC_IMAGE=$IMAGE MAC_BASE=$MAC_BASE MAC_ACTORS=$ACTORS MAC_PUBLISH_ADDR=127.0.0.1 \
+    MAC_PUBLISH_PORT=$PORT podman-compose -p "$PROJECT" "${FILES[@]}" "$@"); }
+
+containers() { podman ps -a --format '{{.Names}}' --filter "label=io.podman.compose.project=$PROJECT"; }
+
+cleanup() {
+    local rc=$?
+    set +e
+    if [ $rc -ne 0 ] && [ -n "$(containers)" ]; then
+        for c in $(containers); do
+            echo "----- podman logs --tail 40 $c" >&2
+            podman logs --tail 40 "$c" >&2
+        done
+    fi
+    log "removing the containers, network and volume of project $PROJECT"
+    for c in $(containers); do podman rm -f -t 0 "$c" >/dev/null; done
+    podman volume rm -f "${PROJECT}_runs" >/dev/null 2>&1
+    podman network rm -f "${PROJECT}_default" >/dev/null 2>&1
+    [ -n "$(containers)" ] && log "WARNING: containers left: $(containers)"
+    if [ $rc -eq 0 ]; then log "PASSED in $((SECONDS - START)) s"; else log "FAILED (exit $rc)"; fi
+    exit $rc
+}
+PORT=0
+# A stack left over by an interrupted run would hold the names: clear it first.
+for c in $(containers); do podman rm -f -t 0 "$c" >/dev/null; done
+podman volume rm -f "${PROJECT}_runs" >/dev/null 2>&1 || true
+trap cleanup EXIT
+trap 'exit 130' INT TERM
+
+# ------------------------------------------------------------------------------------------- 2. the images
+if [[ $MAC_BASE == localhost/mac-base:* ]]; then
+    MAC_BASE=$MAC_BASE deploy/build-base.sh
+fi
+# The build stage takes torch 2.13.0 (CPU) from pip's find-links folder on this host, and the CA bundle pip
+# trusts here (for a TLS-inspecting egress proxy): deploy/local/README.md. Nothing of it reaches the final image.
+mkdir -p deploy/local
+if ! ls deploy/local/torch-2.13.0*.whl >/dev/null 2>&1; then
+    for dir in ${PIP_FIND_LINKS:-} $("$VENV/bin/pip" config list 2>/dev/null | sed -n "s/^[^=]*find-links='\(.*\)'$/\1/p"); do
+        dir=${dir#file://}
+        wheel=$(ls "$dir"/torch-2.13.0*cp311*linux*x86_64.whl 2>/dev/null | head -n 1) || true
+        if [ -n "$wheel" ]; then
+            ln -f "$wheel" deploy/local/ 2>/dev/null || cp "$wheel" deploy/local/
+            log "torch wheel for the build: $wheel"
+            break
+        fi
+    done
+fi
+ca=${PIP_CERT:-$("$VENV/bin/pip" config get global.cert 2>/dev/null || true)}
+if [ -n "$ca" ] && [ -f "$ca" ] && ! cmp -s "$ca" deploy/local/ca-certificates.crt; then
+    cp "$ca" deploy/local/ca-certificates.crt
+    log "CA bundle for pip in the build: $ca"
+fi
+t=$SECONDS
+log "building $IMAGE on $MAC_BASE"
+podman build --network host -f deploy/Dockerfile --build-arg "BASE=$MAC_BASE" -t "$IMAGE" . >$LOGS/build.log 2>&1 \
+    || { tail -40 $LOGS/build.log >&2; die "image build failed (log: $LOGS/build.log)"; }
+log "image built in $((SECONDS - t)) s"
+
+# ------------------------------------------------------------------------------------------- 3. up, moving
+PORT=$("$PY" -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
+ENDPOINT=tcp/127.0.0.1:$PORT
+log "up: router, replay, learner, $ACTORS actors; router published on 127.0.0.1:$PORT"
+compose up -d --no-build >$LOGS/up.log 2>&1 || { cat $LOGS/up.log >&2; die "podman-compose up"; }
+t=$SECONDS
+"$PY" deploy/compose_check.py wait --connect "$ENDPOINT" --run "$RUN" --actors "$ACTORS" --timeout "$TIMEOUT" \
+    >$LOGS/status.json || die "the stack did not move"
+log "every service moving after $((SECONDS - t)) s: $(head -c 400 $LOGS/status.json)"
+n_actors=$(podman ps --format '{{.Names}}' --filter "label=io.podman.compose.project=$PROJECT" \
+    --filter "label=com.docker.compose.service=actor" | wc -l)
+[ "$n_actors" = "$ACTORS" ] || die "$n_actors actor containers running, expected $ACTORS"
+
+if [ "$MEASURE" != 0 ]; then
+    sleep 20  # past the start-up transient, as for mac up below
+    "$PY" deploy/compose_check.py rates --connect "$ENDPOINT" --run "$RUN" --window "$MEASURE" \
+        >$LOGS/rates.json || die "measuring the stack"
+    log "compose rates: $(cat $LOGS/rates.json)"
+fi
+
+# ------------------------------------------------------------------------------------------- 4. stop, resume
+log "stop (SIGTERM through tini, 60 s grace each)"
+compose stop -t 60 >$LOGS/stop.log 2>&1 || { cat $LOGS/stop.log >&2; die "podman-compose stop"; }
+for c in $(containers); do
+    state=$(podman inspect --format '{{.State.Status}} {{.State.ExitCode}}' "$c")
+    [ "$state" = "exited 0" ] || die "$c after stop: $state (expected a clean exit 0)"
+done
+learner=${PROJECT}_learner_1
+replay=${PROJECT}_replay_1
+before=$(podman logs "$learner" 2>&1 | sed -n 's/.*learner checkpoint: \([0-9]*\) updates.*/\1/p' | tail -n 1)
+[ -n "$before" ] || die "no final checkpoint in the learner's log"
+snap=$(podman logs "$replay" 2>&1 | grep 'replay snapshot:' | tail -n 1)
+[ -n "$snap" ] || die "no final snapshot in the replay's log"
+podman run --rm -v "${PROJECT}_runs:/runs:ro" --entrypoint ls "$IMAGE" \
+    "/runs/$RUN/learner/checkpoint.pt" "/runs/$RUN/replay/replay.npz" >/dev/null \
+    || die "checkpoint or snapshot missing from the volume ${PROJECT}_runs"
+log "stopped cleanly: final checkpoint at $before updates; ${snap#*replay snapshot: }"
+
+log "start again"
+compose start >$LOGS/start.log 2>&1 || { cat $LOGS/start.log >&2; die "podman-compose start"; }
+t=$SECONDS
+"$PY" deploy/compose_check.py wait --connect "$ENDPOINT" --run "$RUN" --actors "$ACTORS" --timeout "$TIMEOUT" \
+    --min-updates "$before" >$LOGS/status.json || die "the restarted stack did not resume and move"
+after=$("$PY" -c 'import json, sys; s = json.load(open(sys.argv[1])); print(s["learner"]["updates"])' \
+    $LOGS/status.json)
+resumed=$(podman logs "$learner" 2>&1 | grep 'learner resumed from' | tail -n 1)
+[ -n "$resumed" ] || die "the learner's log does not say it resumed"
+[ "$after" -ge "$before" ] || die "learner updates after restart ($after) < before the stop ($before)"
+log "resumed after $((SECONDS - t)) s: ${resumed#*learner }; now $after updates (>= $before)"
+
+if [ "$MEASURE" != 0 ]; then
+    compose stop -t 60 >/dev/null 2>&1 || true
+    log "measuring mac up --actors $ACTORS (same config, 20 s warm-up, $MEASURE s window)"
+    "$PY" deploy/compose_check.py mac-up --config deploy/config/mac.toml --actors "$ACTORS" --warmup 20 \
+        --window "$MEASURE" >$LOGS/mac-up-rates.json || die "measuring mac up"
+    log "mac up rates: $(cat $LOGS/mac-up-rates.json)"
+    "$PY" - $LOGS/rates.json $LOGS/mac-up-rates.json <<'EOF'
+import json, sys
+c, m = (json.load(open(p)) for p in sys.argv[1:3])
+for k in ("env_steps_per_s", "updates_per_s"):
+    print(f"compose/mac up {k}: {c[k]} / {m[k]} = {c[k] / m[k]:.2f}" if m[k] else f"{k}: mac up gave 0")
+EOF
+fi
