@@ -7,7 +7,18 @@ import logging
 import typer
 
 import common.sim  # noqa: F401  (selects EGL before anything imports mujoco)
-from mac import bench, bench_env, distill_cmd, eval_cmd, run_cmd, sim_cmd, status_cmd, teacher_cmd, vae_cmd
+from mac import (
+    bench,
+    bench_env,
+    distill_cmd,
+    eval_cmd,
+    experiment_cmd,
+    run_cmd,
+    sim_cmd,
+    status_cmd,
+    teacher_cmd,
+    vae_cmd,
+)
 
 app = typer.Typer(
     help="MAC: morphology-aware control of a squeezable quadrotor, trained by distributed DDPG.",
@@ -29,6 +40,7 @@ app.command("sim")(sim_cmd.sim)
 app.command("eval")(eval_cmd.eval_cmd)
 app.command("teacher")(teacher_cmd.teacher)
 app.command("distill")(distill_cmd.distill)
+app.command("experiment")(experiment_cmd.experiment)
 app.command("bench")(bench.bench)
 app.command("bench-env")(bench_env.bench_env)
 app.command("up")(run_cmd.up)

@@ -57,6 +57,8 @@ class TeacherTrainer:
         self.episodes = 0
         self.recent: deque = deque(maxlen=100)  # (return, success, gap_passed, outcome)
         self.evals: list[dict] = []
+        self.curve: list[dict] = []  # training-episode statistics every `curve_every` env steps
+        self.curve_every = 2_000
 
     def policy_env_settings(self) -> dict:
         e = self.envs[0].unwrapped
@@ -85,6 +87,7 @@ class TeacherTrainer:
         update_debt = 0.0
         t0 = time.monotonic()
         next_eval = c.eval_every
+        next_curve = self.curve_every
         rows: list = []
         metrics: dict = {}
         while self.steps < c.steps:
@@ -111,6 +114,9 @@ class TeacherTrainer:
                 while update_debt >= 1.0:
                     metrics = self.ddpg.update(self.buffer.sample(c.batch_size, self.rng))
                     update_debt -= 1.0
+            if self.steps >= next_curve:
+                next_curve += self.curve_every
+                self.curve.append({"steps": self.steps, "episodes": self.episodes, **self.train_stats()})
             if self.steps >= next_eval or self.steps >= c.steps:
                 next_eval += c.eval_every
                 ev = {"steps": self.steps, "episodes": self.episodes, "wall_s": time.monotonic() - t0,
@@ -138,4 +144,5 @@ class TeacherTrainer:
         save_policy(self.out / "teacher.pt", self.ddpg.actor.cpu(), "state", self.policy_env_settings(),
                     {"steps": self.steps, "seed": self.seed})
         (self.out / "evals.json").write_text(json.dumps(self.evals, indent=1))
+        (self.out / "curve.json").write_text(json.dumps(self.curve))
 

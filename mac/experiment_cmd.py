@@ -1,0 +1,56 @@
+"""`mac experiment`: the paper's experiment (fixed vs squeezable, plus fixed-h) over seeds; resumable."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+log = logging.getLogger("mac.experiment")
+BODY_NAMES = ("squeezable", "fixed", "fixed-h")  # services.learner.experiment.BODIES, without importing torch
+
+
+def experiment(
+    name: Annotated[str, typer.Argument(help="Experiment name: results go to --out (default results/NAME).")],
+    preset: Annotated[str, typer.Option(help="mac (the recommended recipe) or paper (Table 1 and its rules).")] = "mac",
+    seeds: Annotated[int, typer.Option(help="Seeds per body.", min=1)] = 3,
+    bodies: Annotated[str, typer.Option(help="Comma-separated: squeezable, fixed, fixed-h.")] = ",".join(BODY_NAMES),
+    teacher_steps: Annotated[int | None, typer.Option("--steps", "--teacher-steps",
+                                                      help="Teacher env steps per run (default: the preset's).",
+                                                      min=1)] = None,
+    distill_rounds: Annotated[int, typer.Option(help="DAgger rounds per run.", min=1)] = 5,
+    distill_steps: Annotated[int, typer.Option(help="Env steps per DAgger round.", min=8)] = 20_000,
+    eval_episodes: Annotated[int, typer.Option(help="Held-out scenes per evaluation.", min=1)] = 30,
+    eval_seed: Annotated[int, typer.Option(help="First held-out scene's seed (never used in training).")] = 900_000,
+    eval_max_steps: Annotated[int, typer.Option(help="Time limit of a held-out episode.", min=1)] = 1000,
+    config: Annotated[Path | None, typer.Option(help="TOML config over the preset ([env], [teacher], ...).")] = None,
+    out: Annotated[Path | None, typer.Option(help="Results folder (default results/NAME).")] = None,
+) -> None:
+    """Train teacher and student for every body x seed, evaluate on held-out scenes, write the report.
+
+    Finished runs are kept; an interrupted run is redone from scratch, so it can be carried out in parts.
+    """
+    from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+    from common.config import ConfigError, load_config
+    from services.learner.experiment import BODIES, ExperimentPlan, run_experiment
+
+    body_list = tuple(b.strip() for b in bodies.split(",") if b.strip())
+    bad = [b for b in body_list if b not in BODIES]
+    if bad or not body_list:
+        raise typer.BadParameter(f"unknown bodies {bad}; choose from {list(BODIES)}", param_hint="--bodies")
+    try:
+        cfg = load_config(config, {}, preset=preset)
+    except ConfigError as exc:
+        raise typer.BadParameter(str(exc)) from exc
+    plan = ExperimentPlan(name, preset, body_list, seeds, teacher_steps or cfg.teacher.steps, distill_rounds,
+                          distill_steps, eval_episodes, eval_seed, eval_max_steps)
+    folder = out or Path("results") / name
+    with Progress(SpinnerColumn(), TextColumn("[bold]experiment[/] {task.description}"), TimeElapsedColumn()) as bar:
+        task = bar.add_task("starting", total=None)
+        summary = run_experiment(cfg, plan, folder, lambda msg: bar.update(task, description=msg))
+    typer.echo(json.dumps({"out": str(folder), "student": {b: a["success_rate"] for b, a in summary["student"].items()},
+                           "teacher": {b: a["success_rate"] for b, a in summary["teacher"].items()}}))

@@ -1,0 +1,320 @@
+"""`mac experiment`: every body x seed through teacher (TD3 on privileged state) -> student (DAgger,
+the paper's vision actor), held-out evaluation, aggregation, plots, a report. Resumable.
+
+Layout of `out` (results/NAME)::
+
+    runs/<body>-s<seed>/teacher/   teacher.pt, evals.json, curve.json      (TeacherTrainer)
+    runs/<body>-s<seed>/student/   student.pt, distill.json                 (Distiller)
+    runs/<body>-s<seed>/done.json  the run's final figures; present = never redone
+    summary.json, report.md, *.png, squeeze.gif, <body>.pt (best seed's student)
+
+A run without done.json is removed and redone from scratch, so an interrupted experiment restarts
+cleanly; finished runs are kept. Evaluation uses scenes from `eval_seed`, which no training uses.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import shutil
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from common.config import RunConfig, to_toml
+from common.evaluate import evaluate, wilson_interval
+from common.nets.policy_file import load_policy
+from services.learner.distill import Distiller
+from services.learner.teacher import TeacherTrainer
+
+log = logging.getLogger(__name__)
+BODIES = ("squeezable", "fixed", "fixed-h")
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentPlan:
+    name: str
+    preset: str
+    bodies: tuple[str, ...]
+    seeds: int
+    teacher_steps: int
+    distill_rounds: int
+    distill_steps: int
+    eval_episodes: int
+    eval_seed: int
+    eval_max_steps: int = 1000  # time limit of a held-out episode (the paper's episode length)
+
+    def run_names(self) -> list[tuple[str, int]]:
+        return [(b, s) for b in self.bodies for s in range(self.seeds)]
+
+
+def run_one(cfg: RunConfig, plan: ExperimentPlan, body: str, seed: int, folder: Path,
+            progress: Callable[[str], None] = lambda _m: None) -> dict:
+    """Teacher, then student, for one body and seed; writes folder/done.json and returns it."""
+    t0 = time.monotonic()
+    env = dataclasses.replace(cfg.env, morphology=body)
+    teacher_cfg = dataclasses.replace(cfg.teacher, steps=plan.teacher_steps, eval_episodes=plan.eval_episodes,
+                                      eval_seed=plan.eval_seed)
+    trainer = TeacherTrainer(env, teacher_cfg, seed=seed, out=folder / "teacher")
+    trainer.train(lambda done, st: progress(f"{body} s{seed} teacher {done:,}/{plan.teacher_steps:,} "
+                                            f"train success {st['train_success']:.2f}"))
+    teacher_wall = time.monotonic() - t0
+    teacher = load_policy(folder / "teacher" / "teacher.pt")
+    d = Distiller(teacher, {"morphology": body, "max_episode_steps": env.max_episode_steps}, seed=seed,
+                  out=folder / "student", eval_episodes=plan.eval_episodes, eval_seed=plan.eval_seed,
+                  vae_path=cfg.actor.vae_path or None)
+    d.run(plan.distill_rounds, plan.distill_steps,
+          lambda r, rec: progress(f"{body} s{seed} student round {r}/{plan.distill_rounds} "
+                                  f"success {rec['eval']['success_rate']:.2f}"))
+    # the final figures at the evaluation time limit of the paper's episodes (1 000 steps)
+    student_eval = evaluate_policy(folder / "student" / "student.pt", body, plan)
+    teacher_eval = evaluate_policy(folder / "teacher" / "teacher.pt", body, plan)
+    done = {
+        "body": body, "seed": seed, "preset": plan.preset,
+        "teacher_steps": trainer.steps, "student_env_steps": d.env_steps,
+        "teacher_wall_s": teacher_wall, "wall_s": time.monotonic() - t0,
+        "teacher": teacher_eval, "student": student_eval,
+        "teacher_evals": [{"steps": e["steps"], **e["eval"]} for e in trainer.evals],
+        "student_rounds": [{"round": h["round"], "env_steps": h["env_steps"], **h["eval"]} for h in d.history],
+    }
+    (folder / "done.json").write_text(json.dumps(done, indent=1))
+    return done
+
+
+def evaluate_policy(path: Path, body: str, plan: ExperimentPlan, keep_trace: bool = False):
+    import gymnasium as gym
+
+    pol = load_policy(path)
+
+    def make():
+        return gym.make("mac/SqueezeDrone-v0", morphology=body, obs_mode=pol.obs_mode,
+                        max_episode_steps=plan.eval_max_steps)
+    result = evaluate(pol.act, make, plan.eval_episodes, plan.eval_seed, n_envs=8, keep_trace=keep_trace)
+    return result if keep_trace else result.summary()
+
+
+def run_experiment(cfg: RunConfig, plan: ExperimentPlan, out: Path, progress: Callable[[str], None]) -> dict:
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.toml").write_text(to_toml(cfg))
+    (out / "plan.json").write_text(json.dumps(dataclasses.asdict(plan), indent=1))
+    t0 = time.monotonic()
+    results = []
+    for body, seed in plan.run_names():
+        folder = out / "runs" / f"{body}-s{seed}"
+        done_file = folder / "done.json"
+        if done_file.exists():
+            log.info("%s s%d: done before, kept", body, seed)
+            results.append(json.loads(done_file.read_text()))
+            continue
+        if folder.exists():
+            log.info("%s s%d: unfinished, redone from scratch", body, seed)
+            shutil.rmtree(folder)
+        results.append(run_one(cfg, plan, body, seed, folder, progress))
+        write_outputs(cfg, plan, out, results, time.monotonic() - t0)
+    return write_outputs(cfg, plan, out, results, time.monotonic() - t0)
+
+
+def aggregate(runs: list[dict], who: str) -> dict:
+    """Per body: success (pooled episodes and over seeds), gap passes, collisions by kind, return."""
+    out = {}
+    for body in sorted({r["body"] for r in runs}):
+        rs = [r[who] for r in runs if r["body"] == body]
+        n = sum(r["episodes"] for r in rs)
+        k = sum(round(r["success_rate"] * r["episodes"]) for r in rs)
+        per_seed = [r["success_rate"] for r in rs]
+        kinds: dict[str, int] = {}
+        for r in rs:
+            for kind, v in r["collisions_by_kind"].items():
+                kinds[kind] = kinds.get(kind, 0) + v
+        out[body] = {
+            "seeds": len(rs), "episodes": n, "success_rate": k / n if n else 0.0,
+            "success_ci95": list(wilson_interval(k, n)),
+            "success_per_seed": per_seed, "success_std_over_seeds": float(np.std(per_seed)) if rs else 0.0,
+            "gap_pass_rate": float(np.mean([r["gap_pass_rate"] for r in rs])),
+            "collision_rate": float(np.mean([r["collision_rate"] for r in rs])),
+            "timeout_rate": float(np.mean([r["timeout_rate"] for r in rs])),
+            "collisions_by_kind": kinds,
+            "mean_return": float(np.mean([r["mean_return"] for r in rs])),
+        }
+    return out
+
+
+def write_outputs(cfg: RunConfig, plan: ExperimentPlan, out: Path, runs: list[dict], wall_s: float) -> dict:
+    summary = {
+        "plan": dataclasses.asdict(plan), "wall_s_this_part": wall_s,
+        "settings": json.loads(json.dumps(dataclasses.asdict(cfg))),
+        "runs": [{k: v for k, v in r.items() if k not in ("teacher_evals", "student_rounds")} for r in runs],
+        "teacher": aggregate(runs, "teacher"), "student": aggregate(runs, "student"),
+    }
+    best = {}
+    for body in {r["body"] for r in runs}:
+        cands = [r for r in runs if r["body"] == body]
+        b = max(cands, key=lambda r: (r["student"]["success_rate"], r["student"]["mean_return"]))
+        src = out / "runs" / f"{body}-s{b['seed']}" / "student" / "student.pt"
+        shutil.copyfile(src, out / f"{body}.pt")
+        best[body] = b["seed"]
+    summary["best_seed"] = best
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    plots = make_plots(out, plan, runs)
+    if "squeezable" in best:
+        try:
+            make_gif(out / "squeezable.pt", "squeezable", plan, out / "squeeze.gif")
+        except Exception as exc:  # noqa: BLE001 - a missing GIF must not lose the experiment's figures
+            log.warning("no GIF: %s", exc)
+    write_report(out, plan, summary, plots)
+    return summary
+
+
+def make_plots(out: Path, plan: ExperimentPlan, runs: list[dict]) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = []
+    colors = {"squeezable": "tab:blue", "fixed": "tab:red", "fixed-h": "tab:green"}
+    bodies = sorted({r["body"] for r in runs}, key=BODIES.index)
+
+    def curves(body):
+        out_ = []
+        for r in runs:
+            if r["body"] != body:
+                continue
+            f = out / "runs" / f"{body}-s{r['seed']}" / "teacher" / "curve.json"
+            if f.exists():
+                out_.append(json.loads(f.read_text()))
+        return out_
+
+    # Fig. 4b counterpart: training-episode return, mean +- std over seeds
+    for key, fname, ylabel in (("train_return", "return.png", "episode return (training, last 100)"),
+                               ("train_success", "train_success.png", "success rate (training, last 100)")):
+        fig, ax = plt.subplots(figsize=(6.4, 3.8))
+        for body in bodies:
+            cs = [c for c in curves(body) if c]
+            if not cs:
+                continue
+            n = min(len(c) for c in cs)
+            x = np.array([p["steps"] for p in cs[0][:n]])
+            y = np.array([[p[key] for p in c[:n]] for c in cs])
+            m, s = y.mean(0), y.std(0)
+            ax.plot(x, m, color=colors[body], label=f"{body} ({len(cs)} seeds)")
+            ax.fill_between(x, m - s, m + s, color=colors[body], alpha=0.2)
+        ax.set_xlabel("teacher env steps")
+        ax.set_ylabel(ylabel)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend()
+        fig.tight_layout()
+        fig.savefig(out / fname, dpi=100)
+        plt.close(fig)
+        names.append(fname)
+    # held-out success at each evaluation point (teacher) and after each DAgger round (student)
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(9, 3.6))
+    for body in bodies:
+        for r in runs:
+            if r["body"] != body:
+                continue
+            a1.plot([e["steps"] for e in r["teacher_evals"]], [e["success_rate"] for e in r["teacher_evals"]],
+                    marker="o", color=colors[body], alpha=0.7, label=body if r["seed"] == 0 else None)
+            a2.plot([e["round"] for e in r["student_rounds"]], [e["success_rate"] for e in r["student_rounds"]],
+                    marker="o", color=colors[body], alpha=0.7, label=body if r["seed"] == 0 else None)
+    a1.set_title("teacher: held-out success")
+    a1.set_xlabel("env steps")
+    a2.set_title("student: held-out success")
+    a2.set_xlabel("DAgger round")
+    for a in (a1, a2):
+        a.set_ylim(-0.02, 1.02)
+        if a.get_legend_handles_labels()[0]:
+            a.legend()
+    fig.tight_layout()
+    fig.savefig(out / "heldout_success.png", dpi=100)
+    plt.close(fig)
+    names.append("heldout_success.png")
+    # where does the squeezable policy squeeze?
+    if (out / "squeezable.pt").exists():
+        res = evaluate_policy(out / "squeezable.pt", "squeezable",
+                              dataclasses.replace(plan, eval_episodes=min(plan.eval_episodes, 10)), keep_trace=True)
+        fig, ax = plt.subplots(figsize=(6.4, 3.6))
+        for e in res.episodes:
+            d, xi = zip(*e.trace, strict=True) if e.trace else ((), ())
+            ax.plot(d, xi, alpha=0.6, color="tab:green" if e.outcome == "success" else "tab:gray")
+        ax.axvline(0.0, color="k", lw=0.8)
+        ax.invert_xaxis()
+        ax.set_xlabel("distance to the wall plane (m); green: success")
+        ax.set_ylabel("xi (0 = X, 1 = H)")
+        ax.set_title("squeezable student: squeeze against distance to the wall")
+        fig.tight_layout()
+        fig.savefig(out / "xi_vs_distance.png", dpi=100)
+        plt.close(fig)
+        names.append("xi_vs_distance.png")
+    return names
+
+
+def make_gif(policy_path: Path, body: str, plan: ExperimentPlan, path: Path) -> None:
+    import gymnasium as gym
+    import imageio.v2 as imageio
+
+    pol = load_policy(policy_path)
+    max_steps = min(plan.eval_max_steps, 400)
+    env = gym.make("mac/SqueezeDrone-v0", morphology=body, obs_mode=pol.obs_mode, render_mode="rgb_array",
+                   max_episode_steps=max_steps)
+    best_frames: list = []
+    for k in range(min(plan.eval_episodes, 5)):  # the first held-out scene it passes, else the first one
+        obs, _ = env.reset(seed=plan.eval_seed + k, options={"start": "normal"})
+        frames = [env.render()]
+        for _ in range(max_steps):
+            obs, _, term, trunc, info = env.step(pol.act([obs])[0])
+            frames.append(env.render())
+            if term or trunc:
+                break
+        if not best_frames or info["gap_passed"]:
+            best_frames = frames
+        if info["gap_passed"]:
+            break
+    env.close()
+    small = [f[::3, ::3] for f in best_frames[::3]]
+    imageio.mimwrite(path, small, duration=0.15, loop=0)
+
+
+def write_report(out: Path, plan: ExperimentPlan, summary: dict, plots: list[str]) -> None:
+    lines = [f"# Experiment `{plan.name}`", "",
+             f"Preset `{plan.preset}`; bodies {', '.join(plan.bodies)}; {plan.seeds} seed(s) each; teacher "
+             f"{plan.teacher_steps:,} env steps, student {plan.distill_rounds} DAgger rounds x "
+             f"{plan.distill_steps:,} env steps; held-out evaluation: {plan.eval_episodes} scenes from seed "
+             f"{plan.eval_seed} (never used in training), normal start, 0.50 m gap, {plan.eval_max_steps}-step limit, "
+             "deterministic actor.", "",
+             "## Per run", "",
+             "| body | seed | teacher steps | teacher success | student success | student gap passes | "
+             "collisions (student) | wall time |", "|---|---|---|---|---|---|---|---|"]
+    for r in summary["runs"]:
+        kinds = ", ".join(f"{k} {v}" for k, v in r["student"]["collisions_by_kind"].items() if v) or "none"
+        lines.append(f"| {r['body']} | {r['seed']} | {r['teacher_steps']:,} | {r['teacher']['success_rate']:.2f} | "
+                     f"{r['student']['success_rate']:.2f} | {r['student']['gap_pass_rate']:.2f} | {kinds} | "
+                     f"{r['wall_s'] / 60:.1f} min |")
+    lines += ["", "## Aggregated (success pooled over seeds, 95 % Wilson interval)", "",
+              "| body | who | success | 95 % interval | gap passes | collisions | mean return |",
+              "|---|---|---|---|---|---|---|"]
+    for who in ("teacher", "student"):
+        for body, a in summary[who].items():
+            lo, hi = a["success_ci95"]
+            lines.append(f"| {body} | {who} | {a['success_rate']:.2f} | {lo:.2f}-{hi:.2f} | {a['gap_pass_rate']:.2f} | "
+                         f"{a['collision_rate']:.2f} | {a['mean_return']:.1f} |")
+    lines += ["", "## Plots", ""] + [f"![{p}]({p})" for p in plots]
+    if (out / "squeeze.gif").exists():
+        lines += ["", "![the squeezable student on a held-out scene](squeeze.gif)"]
+    lines += ["", "## How it was produced", "",
+              f"`mac experiment {plan.name} --preset {plan.preset} --seeds {plan.seeds} --bodies "
+              f"{','.join(plan.bodies)} --teacher-steps {plan.teacher_steps}` (settings in `config.toml` and "
+              "`summary.json`). Each run: a TD3 teacher on the env's privileged state (no rendering), then DAgger "
+              "into the paper's vision actor ([VAE latent, xi] -> action), both evaluated on the same held-out "
+              "scenes.", "",
+              "## Deviations from the paper", "",
+              "- MuJoCo instead of Isaac Sim; a 64 x 112 depth image instead of 480 x 848 (the VAE is ours).",
+              "- The student is trained by imitation of a privileged RL teacher (DAgger), not by DDPG on depth; "
+              "the teacher learns when to squeeze by itself (no scripted pilot is used for training).",
+              "- Task rules of the preset (see `config.toml`): time cost, gap bonus, funnel shaping, heading cost, "
+              "start curriculum, 400-step training episodes; the `paper` preset keeps the paper's rules.",
+              "- Training ran through one process per run, not the distributed actor/replay/learner service."]
+    (out / "report.md").write_text("\n".join(lines) + "\n")
