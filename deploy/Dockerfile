@@ -53,7 +53,8 @@ RUN set -eu; pkgs="libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 libglvnd0 libgl
     fi
 
 # The services run as an unprivileged user; /runs (the compose volume) starts out owned by it.
-RUN useradd --system --uid 10001 --user-group --create-home --home-dir /home/mac --shell /usr/sbin/nologin mac \
+RUN groupadd --system --gid 10001 mac \
+    && useradd --system --uid 10001 --gid mac --create-home --home-dir /home/mac --shell /usr/sbin/nologin mac \
     && install -d -o mac -g mac /runs
 
 COPY --from=deps /opt/venv /opt/venv

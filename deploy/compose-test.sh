@@ -14,7 +14,8 @@
 # missing and possible): exit 0, or exit 1 with the reason on stderr. .ci/run and tests/integration/test_compose.py
 # use it to skip plainly.
 #
-# Environment: MAC_ACTORS (2), MAC_BASE (localhost/mac-base:bookworm; python:3.11-slim where a registry is
+# Environment: MAC_COMPOSE_TOOL (podman-compose, or docker-compose: Debian's docker-compose 1.29 talking to a
+# `podman system service` socket this script starts and stops), MAC_ACTORS (2), MAC_BASE (localhost/mac-base:bookworm; python:3.11-slim where a registry is
 # reachable), MAC_IMAGE (localhost/mac-squeeze:compose-test), MAC_COMPOSE_PROJECT (mac-compose-test),
 # MAC_COMPOSE_TIMEOUT (seconds to wait for the stack to move, 300), MAC_COMPOSE_MEASURE=SECONDS: also measure env
 # steps/s and updates/s of the stack, then of `mac up --actors MAC_ACTORS` with the same config and window.
@@ -33,7 +34,12 @@ RUN=compose  # `run` in deploy/config/mac.toml
 VENV=${VENV:-.venv}
 PY=$VENV/bin/python
 LOGS=$(mktemp -d /tmp/mac-compose-test.XXXXXX)  # build, up, stop logs and status JSON; kept for a look afterwards
-FILES=(-f docker-compose.yml -f docker-compose.pyrouter.yml -f docker-compose.podman.yml)
+TOOL=${MAC_COMPOSE_TOOL:-podman-compose}
+case "$TOOL" in
+    podman-compose) FILES=(-f docker-compose.yml -f docker-compose.pyrouter.yml -f docker-compose.podman.yml) ;;
+    docker-compose) FILES=(-f docker-compose.yml -f docker-compose.pyrouter.yml) ;;
+    *) echo "compose-test: MAC_COMPOSE_TOOL must be podman-compose or docker-compose, not '$TOOL'" >&2; exit 2 ;;
+esac
 
 log() { printf 'compose-test [%4ds]: %s\n' "$((SECONDS - START))" "$*" >&2; }
 die() { log "FAILED: $*"; exit 1; }
@@ -68,16 +74,17 @@ fi
 [ -x "$PY" ] || die "$PY is missing: run make test (or make .venv/.installed-test) first"
 missing=()
 command -v podman >/dev/null || missing+=(podman)
-command -v podman-compose >/dev/null || missing+=(podman-compose)
+command -v "$TOOL" >/dev/null || missing+=("$TOOL")
 if [[ $MAC_BASE == localhost/mac-base:* ]] && ! command -v debootstrap >/dev/null; then missing+=(debootstrap); fi
 if [ ${#missing[@]} -gt 0 ]; then apt_install "${missing[@]}" || die "cannot install ${missing[*]}"; fi
 . deploy/podman/env.sh  # runc with explicit rlimits where the host needs it (deploy/podman/containers.conf)
-log "podman $(podman version --format '{{.Client.Version}}'), podman-compose, CONTAINERS_CONF=${CONTAINERS_CONF:-}"
+log "podman $(podman version --format '{{.Client.Version}}'), $TOOL, CONTAINERS_CONF=${CONTAINERS_CONF:-}"
 
 compose() { (cd deploy && MAC_IMAGE=$IMAGE MAC_BASE=$MAC_BASE MAC_ACTORS=$ACTORS MAC_PUBLISH_ADDR=127.0.0.1 \
-    MAC_PUBLISH_PORT=$PORT podman-compose -p "$PROJECT" "${FILES[@]}" "$@"); }
+    MAC_PUBLISH_PORT=$PORT "$TOOL" -p "$PROJECT" "${FILES[@]}" "$@"); }
 
-containers() { podman ps -a --format '{{.Names}}' --filter "label=io.podman.compose.project=$PROJECT"; }
+# Both tools label their containers with the project (podman-compose adds Docker's label too).
+containers() { podman ps -a --format '{{.Names}}' --filter "label=com.docker.compose.project=$PROJECT"; }
 
 cleanup() {
     local rc=$?
@@ -93,15 +100,26 @@ cleanup() {
     podman volume rm -f "${PROJECT}_runs" >/dev/null 2>&1
     podman network rm -f "${PROJECT}_default" >/dev/null 2>&1
     [ -n "$(containers)" ] && log "WARNING: containers left: $(containers)"
+    [ -n "$SERVICE_PID" ] && kill "$SERVICE_PID" 2>/dev/null && wait "$SERVICE_PID" 2>/dev/null
     if [ $rc -eq 0 ]; then log "PASSED in $((SECONDS - START)) s"; else log "FAILED (exit $rc)"; fi
     exit $rc
 }
 PORT=0
+SERVICE_PID=
 # A stack left over by an interrupted run would hold the names: clear it first.
-for c in $(containers); do podman rm -f -t 0 "$c" >/dev/null; done
+for c in $(containers); do podman rm -f -t 0 "$c" >/dev/null || true; done
 podman volume rm -f "${PROJECT}_runs" >/dev/null 2>&1 || true
 trap cleanup EXIT
 trap 'exit 130' INT TERM
+if [ "$TOOL" = docker-compose ]; then
+    # Docker's API on a unix socket (nothing listens on the network), for this script's lifetime only.
+    export DOCKER_HOST=unix://$LOGS/podman.sock
+    podman system service --time=0 "$DOCKER_HOST" >"$LOGS/podman-service.log" 2>&1 &
+    SERVICE_PID=$!
+    for _ in $(seq 50); do [ -S "$LOGS/podman.sock" ] && break; sleep 0.2; done
+    [ -S "$LOGS/podman.sock" ] || die "podman system service did not start"
+fi
+
 
 # ------------------------------------------------------------------------------------------- 2. the images
 if [[ $MAC_BASE == localhost/mac-base:* ]]; then
@@ -136,12 +154,13 @@ log "image built in $((SECONDS - t)) s"
 PORT=$("$PY" -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
 ENDPOINT=tcp/127.0.0.1:$PORT
 log "up: router, replay, learner, $ACTORS actors; router published on 127.0.0.1:$PORT"
-compose up -d --no-build >$LOGS/up.log 2>&1 || { cat $LOGS/up.log >&2; die "podman-compose up"; }
+if [ "$TOOL" = docker-compose ]; then up_args=(--scale "actor=$ACTORS"); else up_args=(); fi
+compose up -d --no-build "${up_args[@]}" >$LOGS/up.log 2>&1 || { cat $LOGS/up.log >&2; die "podman-compose up"; }
 t=$SECONDS
 "$PY" deploy/compose_check.py wait --connect "$ENDPOINT" --run "$RUN" --actors "$ACTORS" --timeout "$TIMEOUT" \
     >$LOGS/status.json || die "the stack did not move"
 log "every service moving after $((SECONDS - t)) s: $(head -c 400 $LOGS/status.json)"
-n_actors=$(podman ps --format '{{.Names}}' --filter "label=io.podman.compose.project=$PROJECT" \
+n_actors=$(podman ps --format '{{.Names}}' --filter "label=com.docker.compose.project=$PROJECT" \
     --filter "label=com.docker.compose.service=actor" | wc -l)
 [ "$n_actors" = "$ACTORS" ] || die "$n_actors actor containers running, expected $ACTORS"
 
@@ -153,8 +172,10 @@ if [ "$MEASURE" != 0 ]; then
 fi
 
 # ------------------------------------------------------------------------------------------- 4. stop, resume
-log "stop (SIGTERM through tini, 60 s grace each)"
-compose stop -t 60 >$LOGS/stop.log 2>&1 || { cat $LOGS/stop.log >&2; die "podman-compose stop"; }
+# docker-compose gives each service its stop_grace_period; podman-compose 1.0.3 ignores it: 60 s for all.
+if [ "$TOOL" = docker-compose ]; then stop_args=(); else stop_args=(-t 60); fi
+log "stop (SIGTERM through tini, then the grace period)"
+compose stop "${stop_args[@]}" >$LOGS/stop.log 2>&1 || { cat $LOGS/stop.log >&2; die "podman-compose stop"; }
 for c in $(containers); do
     state=$(podman inspect --format '{{.State.Status}} {{.State.ExitCode}}' "$c")
     [ "$state" = "exited 0" ] || die "$c after stop: $state (expected a clean exit 0)"
@@ -183,7 +204,7 @@ resumed=$(podman logs "$learner" 2>&1 | grep 'learner resumed from' | tail -n 1)
 log "resumed after $((SECONDS - t)) s: ${resumed#*learner }; now $after updates (>= $before)"
 
 if [ "$MEASURE" != 0 ]; then
-    compose stop -t 60 >/dev/null 2>&1 || true
+    compose stop "${stop_args[@]}" >/dev/null 2>&1 || true
     log "measuring mac up --actors $ACTORS (same config, 20 s warm-up, $MEASURE s window)"
     "$PY" deploy/compose_check.py mac-up --config deploy/config/mac.toml --actors "$ACTORS" --warmup 20 \
         --window "$MEASURE" >$LOGS/mac-up-rates.json || die "measuring mac up"

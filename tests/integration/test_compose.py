@@ -40,3 +40,29 @@ def test_compose_stack_trains_stops_and_resumes():
     assert "every service moving" in out.stderr
     assert "stopped cleanly" in out.stderr and "resumed after" in out.stderr
     assert "PASSED" in out.stderr
+
+
+# ------------------------------------------------------------------------------ static checks (every make test)
+def test_dockerfile_takes_a_base_runs_unprivileged_under_tini():
+    text = (ROOT / "deploy" / "Dockerfile").read_text()
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+    assert lines[0] == "ARG BASE=python:3.11-slim", "a user with a registry gets the official base"
+    assert [ln for ln in lines if ln.startswith("FROM")] == ["FROM ${BASE} AS deps", "FROM ${BASE}"]
+    assert [ln for ln in lines if ln.startswith("USER")] == ["USER mac"], "the services never run as root"
+    assert 'ENTRYPOINT ["tini", "--"]' in lines, "PID 1 forwards SIGTERM"
+    assert "python -m common.gym_plugin" in text
+    assert "torch==2.13.0" in text and "download.pytorch.org/whl/cpu" in text  # never the CUDA build
+    # deploy/local (a torch wheel, a CA bundle) feeds the build stage only.
+    final = lines[lines.index("FROM ${BASE}"):]
+    assert not any(ln.startswith(("COPY deploy/local", "COPY deploy deploy", "COPY . ")) for ln in final), final
+
+
+def test_scripts_parse_and_know_their_settings():
+    for script in ("compose-test.sh", "build-base.sh", "podman/env.sh"):
+        out = subprocess.run(["bash", "-n", str(ROOT / "deploy" / script)], capture_output=True, text=True)
+        assert out.returncode == 0, (script, out.stderr)
+    conf = (ROOT / "deploy" / "podman" / "containers.conf").read_text()
+    assert 'runtime = "runc"' in conf and "nofile=" in conf and "nproc=" in conf
+    assert "compose-test:" in (ROOT / "Makefile").read_text()
+    ci = (ROOT / ".ci" / "run").read_text()
+    assert "make compose-test" in ci and "SKIPPED" in ci
