@@ -67,6 +67,17 @@ def bare_actor_steps_per_s(config: RunConfig, steps: int) -> float:
     return rate
 
 
+def decode_us_per_batch(rows: int = 64, calls: int = 500) -> float:
+    """Microseconds to decode one transition message of `rows` rows (validation and CRC included)."""
+    payload = protocol.encode_transitions("a0", synthetic_batch(rows))
+    for _ in range(50):
+        protocol.decode_transitions(payload, OBS_DIM, ACT_DIM)
+    t0 = time.perf_counter()
+    for _ in range(calls):
+        protocol.decode_transitions(payload, OBS_DIM, ACT_DIM)
+    return (time.perf_counter() - t0) / calls * 1e6
+
+
 def synthetic_batch(n: int, seed: int = 0) -> protocol.TransitionBatch:
     rng = np.random.default_rng(seed)
     b = protocol.TransitionBatch.zeros(n)
@@ -349,6 +360,7 @@ def run_bench(config: RunConfig, budget: Budget, progress=None) -> dict:
         ("bare actor", lambda: results.update(bare_actor_steps_per_s=bare_actor_steps_per_s(config, steps))),
         ("actor service", lambda: results.update(
             actor_service_steps_per_s=actor_service_steps_per_s(config, tmp, window))),
+        ("decode", lambda: results.update(decode_us_per_batch64=decode_us_per_batch(64))),
         ("bare learner", lambda: results.update(
             bare_learner_updates_per_s=bare_learner_updates_per_s(config, steps))),
         ("learner service", lambda: results.update(

@@ -94,18 +94,28 @@ class StatsWatch:
         self.board = StatsBoard(session, run)
 
     def get(self, service: str, sid: str = "0") -> dict:
-        return self.board.get(service, sid)
+        """The service's latest stats; raises NotSeenYet (which `wait` keeps waiting on) before its first."""
+        st = self.board.get(service, sid)
+        if not st:
+            raise NotSeenYet(f"{service}/{sid}")
+        return st
 
     def wait(self, predicate, timeout: float = 60.0, what: str = "condition") -> None:
+        """Poll `predicate(self)` until true. Only "no stats from that service yet" is waited out: any
+        other error of the predicate (a misspelt field, a None compared) raises at once."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             try:
                 if predicate(self):
                     return
-            except (KeyError, TypeError):
+            except NotSeenYet:
                 pass
             time.sleep(0.1)
         raise AssertionError(f"timed out after {timeout} s waiting for {what}; last stats: {self.board.latest()}")
+
+
+class NotSeenYet(LookupError):
+    """No stats from that service have arrived yet."""
 
 
 def wait_until(predicate, timeout: float = 30.0, what: str = "condition") -> None:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from common.config import load_config
 from mac.bench import TINY, plot, run_bench
 
@@ -11,6 +13,7 @@ REQUIRED = ("actor_overhead_ratio", "learner_ratio", "replay_inserts_per_s", "re
             "vs_sb3_steps_ratio")
 
 
+@pytest.mark.slow
 def test_bench_tiny_budget(tmp_path):
     results = run_bench(load_config(None), TINY)
     for key in REQUIRED:

@@ -225,6 +225,7 @@ def test_actor_entrypoint_gives_each_replica_an_integer_id():
 
 
 # ------------------------------------------------------------------------------------ services elsewhere
+@pytest.mark.slow
 def test_services_on_other_hosts_train_through_a_standalone_router(tmp_path, endpoint, services):
     run = "deploy"
     assert default_vae_path().exists(), f"the shipped VAE {default_vae_path()} is missing: actors cannot start"

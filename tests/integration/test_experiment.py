@@ -5,6 +5,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 TINY = ("[env]\nmax_episode_steps = 30\n[teacher]\nn_envs = 4\nwarmup_steps = 100\nbatch_size = 16\n"
         "eval_episodes = 2\neval_every = 200\n")
 
@@ -16,6 +18,7 @@ def _experiment(out, cfg):
     return subprocess.run(cmd, capture_output=True, text=True, timeout=600, env={**os.environ, "MUJOCO_GL": "egl"})
 
 
+@pytest.mark.slow
 def test_tiny_experiment_writes_everything_and_resumes(tmp_path):
     cfg = tmp_path / "tiny.toml"
     cfg.write_text(TINY)

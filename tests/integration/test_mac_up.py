@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 
+import pytest
 import torch
 
 from mac.run_cmd import _pid_alive
@@ -40,6 +41,7 @@ def test_up_foreground_until_max_steps(tmp_path, endpoint):
     assert "reached --max-steps 300" in out.stderr
 
 
+@pytest.mark.slow
 def test_detached_run_status_kill_restart_down_resume(tmp_path, endpoint):
     config = write_config(tmp_path, endpoint, run="det")
     run_dir = tmp_path / "runs"
@@ -51,9 +53,10 @@ def test_detached_run_status_kill_restart_down_resume(tmp_path, endpoint):
         wait_until(lambda: _moving(status_json("det", run_dir)), 120, "all services to move")
         s = status_json("det", run_dir)
         assert {a["id"] for a in s["actors"]} == {"0", "1"}
-        assert all(a["env_steps"] > 0 and a["steps_per_s"] >= 0 for a in s["actors"])
-        assert s["replay"]["size"] > 0 and s["replay"]["inserts_per_s"] >= 0 and s["replay"]["rejected"] == 0
-        assert s["learner"]["updates"] > 0 and s["learner"]["policy_version"] >= 0
+        assert all(a["env_steps"] > 0 for a in s["actors"])
+        assert s["replay"]["size"] > 0 and s["replay"]["total_inserted"] >= s["replay"]["size"]
+        assert s["replay"]["rejected"] == 0
+        assert s["learner"]["updates"] > 0 and s["learner"]["policy_version"] > 0
 
         # kill -9 one actor: the supervisor restarts it; learner and replay are unaffected.
         state = read_state(run)

@@ -42,8 +42,9 @@ def test_pipeline_transitions_samples_weights(tmp_path, endpoint, router, servic
     watch.wait(lambda w: w.get("learner")["updates"] >= 20, 60, "learner updates")
     watch.wait(lambda w: w.get("actor")["policy_version"] > 0, 60, "actor to load learner weights")
     assert len(weights_seen) >= 2 and weights_seen == sorted(weights_seen) and weights_seen[-1] > 0
-    assert watch.get("replay")["samples_per_s"] >= 0 and watch.get("replay")["total_sampled"] >= 64 * 20
-    assert watch.get("learner")["lag_max"] >= watch.get("learner")["lag_min"] >= 0
+    assert watch.get("replay")["samples_per_s"] > 0 and watch.get("replay")["total_sampled"] >= 64 * 20
+    lag = watch.get("learner")
+    assert lag["lag_max"] >= lag["lag_min"] and lag["lag_max"] > 0  # actors act on older weights than the newest
 
     # A sample query gets exactly the batch size it asks for, with valid contents.
     reply = _sample(router, keys, 64)
@@ -108,7 +109,7 @@ def test_bad_input_is_counted_and_dropped(tmp_path, endpoint, router, services):
     watch = StatsWatch(router, "it")
     replay = services.start("replay", config, endpoint)
     learner = services.start("learner", config, endpoint)
-    watch.wait(lambda w: w.get("replay") and w.get("learner"), 60, "replay and learner up")
+    watch.wait(lambda w: bool(w.get("replay") and w.get("learner")), 60, "replay and learner up")
 
     good = _valid_batch(50, 1000)
     pub = router.declare_publisher(keys.transitions("a0"), congestion_control=zenoh.CongestionControl.BLOCK)
@@ -151,7 +152,7 @@ def test_actor_survives_junk_on_weights_flow_and_control(tmp_path, endpoint, rou
     keys = protocol.Keys("it2")
     watch = StatsWatch(router, "it2")
     actor = services.start("actor", config, endpoint, sid="3")
-    watch.wait(lambda w: w.get("actor", "3").get("env_steps", 0) > 5, 90, "actor stepping")
+    watch.wait(lambda w: w.get("actor", "3")["env_steps"] > 5, 90, "actor stepping")
     bad = _bad_payloads(protocol.encode_transitions("a0", _valid_batch(16, 5)))
     real_weights = protocol.encode_weights(7, {k: v.numpy() for k, v in Actor().state_dict().items()})
     bad += [real_weights[: len(real_weights) // 2], real_weights[:-3]]

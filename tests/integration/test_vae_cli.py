@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 from typer.testing import CliRunner
 
 import common.sim  # noqa: F401  (selects EGL before mujoco loads)
@@ -17,6 +18,7 @@ def _run(*args: str) -> str:
     return result.output
 
 
+@pytest.mark.slow
 def test_collect_train_eval(tmp_path):
     data, ckpt = tmp_path / "d.npz", tmp_path / "v.pt"
     _run("collect", "--images", "48", "--seed", "3", "--out", str(data), "--per-scene", "8")

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 
 import msgpack  # tests craft malformed payloads by hand
 import numpy as np
@@ -319,18 +318,6 @@ def test_fuzz_structural_mutations():
                 parent[path[-1]] = junk[int(rng.integers(len(junk)))]
             rejected += not _expect_clean(decode, repack(msg))
     assert rejected > 2000
-
-
-def test_decode_is_fast():
-    payload = P.encode_transitions("a0", make_batch(64))
-    for _ in range(50):
-        P.decode_transitions(payload, OBS, ACT)
-    n = 500
-    t0 = time.perf_counter()
-    for _ in range(n):
-        P.decode_transitions(payload, OBS, ACT)
-    per_call_us = (time.perf_counter() - t0) / n * 1e6
-    assert per_call_us < 500, f"decode of a 64-transition batch took {per_call_us:.0f} us"
 
 
 def test_flipped_bit_inside_float_data_is_caught_by_crc():
