@@ -146,6 +146,47 @@ class RunConfig:
         """This run's directory: checkpoints, snapshots, logs, TensorBoard, the saved config."""
         return Path(self.run_dir) / self.run
 
+    @property
+    def paths(self) -> RunPaths:
+        return RunPaths(self.path)
+
+
+@dataclass(frozen=True)
+class RunPaths:
+    """The layout of a run folder, in one place."""
+
+    root: Path
+
+    @property
+    def config(self) -> Path:
+        return self.root / "config.toml"
+
+    @property
+    def state(self) -> Path:
+        return self.root / "state.json"
+
+    @property
+    def supervisor_log(self) -> Path:
+        return self.root / "supervisor.log"
+
+    @property
+    def logs(self) -> Path:
+        return self.root / "logs"
+
+    def service_log(self, service: str, sid: str) -> Path:
+        return self.logs / f"{service}-{sid}.log"
+
+    @property
+    def checkpoint(self) -> Path:
+        return self.root / "learner" / "checkpoint.pt"
+
+    @property
+    def snapshot(self) -> Path:
+        return self.root / "replay" / "replay.npz"
+
+    def tb(self, service: str) -> Path:
+        return self.root / "tb" / service
+
 
 class ConfigError(ValueError):
     pass
@@ -165,11 +206,14 @@ PRESETS: dict[str, dict[str, Any]] = {
         "teacher.updates_per_step": 0.5,
     },
     # The recipe MAC recommends (see the README's "Learning the task"): a time cost so that stalling
-    # is not free, a one-off bonus for getting the whole drone through the gap, a start curriculum,
-    # 400-step training episodes, TD3 with 3-step returns, gamma 0.99 and a LayerNorm critic.
+    # is not free, a one-off bonus for getting the whole drone through the gap, a funnel-shaped
+    # approach (lining up pays 3x), a heading cost, a milder crash penalty, a start curriculum,
+    # 400-step training episodes; TD3 with 3-step returns, gamma 0.99 and a LayerNorm critic.
     "mac": {
-        "env.max_episode_steps": 400, "env.time_penalty": 0.1, "env.gap_bonus": 50.0, "env.start_curriculum": 0.5,
+        "env.max_episode_steps": 400, "env.time_penalty": 0.1, "env.gap_bonus": 50.0, "env.start_curriculum": 0.6,
+        "env.collision_penalty": 10.0, "env.lateral_weight": 3.0, "env.heading_penalty": 0.2,
         "teacher.algo": "td3", "teacher.gamma": 0.99, "teacher.n_step": 3, "teacher.critic_layer_norm": True,
+        "teacher.batch_size": 128, "teacher.steps": 80_000, "teacher.eval_every": 20_000,
         "learner.algo": "td3", "learner.gamma": 0.99, "learner.critic_layer_norm": True, "actor.n_step": 3,
     },
 }

@@ -117,7 +117,7 @@ class ServiceRun:
         for section, values in sections.items():
             cfg = replace(cfg, **{section: replace(getattr(cfg, section), **values)})
         cfg.path.mkdir(parents=True, exist_ok=True)
-        self.config_file = cfg.path / "config.toml"
+        self.config_file = cfg.paths.config
         self.config_file.write_text(to_toml(cfg))
         self.config = cfg
         self.sup = Supervisor(cfg, self.config_file, resume=False, layout=layout)

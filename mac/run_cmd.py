@@ -13,7 +13,7 @@ from typing import Annotated
 
 import typer
 
-from common.config import ConfigError, RunConfig, load_config, to_toml
+from common.config import ConfigError, RunConfig, RunPaths, load_config, to_toml
 from mac.supervisor import Supervisor, read_state
 
 log = logging.getLogger("mac.run")
@@ -35,7 +35,7 @@ def resolve_config(config_file: Path | None, resume: bool, overrides: dict, pres
     base = config_file
     if resume and base is None:
         probe = load_config(None, overrides)
-        saved = probe.path / "config.toml"
+        saved = probe.paths.config
         if saved.exists():
             base = saved
             preset = None  # the saved config already holds the preset's values
@@ -118,27 +118,27 @@ def up(
         raise typer.BadParameter(f"run {cfg.run!r} is already up (supervisor pid {state['supervisor_pid']}); "
                                  f"mac down --run {cfg.run} first")
     cfg.path.mkdir(parents=True, exist_ok=True)
-    saved = cfg.path / "config.toml"
+    saved = cfg.paths.config
     saved.write_text(to_toml(cfg))
     if not detach:
         raise typer.Exit(supervise(cfg, saved, resume, show_progress=sys.stderr.isatty()))
     cmd = [sys.executable, "-m", "mac.cli", "supervise", "--config-file", str(saved)]
     if resume:
         cmd.append("--resume")
-    with open(cfg.path / "supervisor.log", "ab") as fh:
+    with open(cfg.paths.supervisor_log, "ab") as fh:
         proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                 start_new_session=True)
     deadline = time.monotonic() + 180.0
     while time.monotonic() < deadline:
         state = read_state(cfg.path)
         if proc.poll() is not None:
-            raise typer.Exit(_fail(f"the supervisor exited with {proc.returncode}; see {cfg.path / 'supervisor.log'}"))
+            raise typer.Exit(_fail(f"the supervisor exited with {proc.returncode}; see {cfg.paths.supervisor_log}"))
         if state and state.get("supervisor_pid") == proc.pid and state.get("status") == "running":
             typer.echo(f"run {cfg.run} is up: {len(state['services'])} services, router {cfg.listen}, "
                        f"supervisor pid {proc.pid}; watch: mac status --run {cfg.run}; stop: mac down --run {cfg.run}")
             return
         time.sleep(0.2)
-    raise typer.Exit(_fail("services did not all come up within 180 s; see the logs in " + str(cfg.path / "logs")))
+    raise typer.Exit(_fail("services did not all come up within 180 s; see the logs in " + str(cfg.paths.logs)))
 
 
 def show_config(
@@ -185,7 +185,7 @@ def down(
         for pid in left:
             if _pid_alive(pid):
                 os.kill(pid, signal.SIGKILL)
-    ckpt = path / "learner" / "checkpoint.pt"
+    ckpt = RunPaths(path).checkpoint
     typer.echo(f"run {run} is down; checkpoint: {ckpt if ckpt.exists() else 'none'}")
 
 

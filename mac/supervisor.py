@@ -23,12 +23,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from common import bus, protocol
-from common.config import RunConfig
+from common.config import RunConfig, RunPaths
 from common.service import StatsBoard, atomic_write, service_command
 
 log = logging.getLogger("mac.supervisor")
 
-STATE_FILE = "state.json"
 
 
 @dataclass
@@ -55,7 +54,7 @@ class Child:
 
 def read_state(run_path: Path) -> dict | None:
     try:
-        return json.loads((run_path / STATE_FILE).read_text())
+        return json.loads(RunPaths(run_path).state.read_text())
     except (OSError, json.JSONDecodeError):
         return None
 
@@ -89,9 +88,9 @@ class Supervisor:
 
     # --------------------------------------------------------------------------- process side
     def _spawn(self, child: Child) -> None:
-        logs = self.run_path / "logs"
-        logs.mkdir(parents=True, exist_ok=True)
-        child.log_path = logs / f"{child.service}-{child.id}.log"
+        paths = RunPaths(self.run_path)
+        paths.logs.mkdir(parents=True, exist_ok=True)
+        child.log_path = paths.service_log(child.service, child.id)
         # Restarted learner / replay always resume from their own last checkpoint / snapshot.
         cmd = service_command(child.service, self.config_file, self.config.listen, child.id,
                               resume=self.resume or child.restarts > 0)
@@ -190,7 +189,7 @@ class Supervisor:
                 for c in self.children
             },
         }
-        atomic_write(self.run_path / STATE_FILE, lambda tmp: tmp.write_text(json.dumps(state, indent=2)))
+        atomic_write(RunPaths(self.run_path).state, lambda tmp: tmp.write_text(json.dumps(state, indent=2)))
 
     # --------------------------------------------------------------------------------- totals
     def totals(self) -> dict:

@@ -102,7 +102,7 @@ class Distiller:
                 self.opt.zero_grad(set_to_none=True)
                 loss.backward()
                 self.opt.step()
-                loss_sum, count = loss_sum + float(loss) * len(idx), count + len(idx)
+                loss_sum, count = loss_sum + loss.item() * len(idx), count + len(idx)
         return loss_sum / max(count, 1)
 
     def evaluate(self) -> dict:

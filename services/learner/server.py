@@ -27,12 +27,7 @@ from services.learner.ddpg import DDPG, DDPGConfig
 
 log = logging.getLogger(__name__)
 
-CHECKPOINT_NAME = "checkpoint.pt"
 _DONE = object()
-
-
-def checkpoint_path(config: RunConfig) -> Path:
-    return config.path / "learner" / CHECKPOINT_NAME
 
 
 class PrefetchSampler:
@@ -235,8 +230,8 @@ def run(config: RunConfig, connect: list[str], service_id: str = "0", resume: bo
         ddpg = DDPG(OBS_DIM, ACT_DIM, ddpg_config, device=lc.device, seed=config.seed)
         sampler = PrefetchSampler(shell, lc.batch_size, lc.prefetch, lc.batches_per_query)
         server = LearnerServer(
-            shell, ddpg, sampler, publish_every=lc.publish_every, checkpoint_file=checkpoint_path(config),
+            shell, ddpg, sampler, publish_every=lc.publish_every, checkpoint_file=config.paths.checkpoint,
             checkpoint_interval_s=lc.checkpoint_interval_s, log_every=lc.log_every,
-            tb_dir=config.path / "tb" / "learner", resume=resume,
+            tb_dir=config.paths.tb("learner"), resume=resume,
         )
         server.serve()

@@ -27,13 +27,6 @@ from services.replay.rate_limiter import RateLimiter
 
 log = logging.getLogger(__name__)
 
-SNAPSHOT_NAME = "replay.npz"
-
-
-def snapshot_path(config: RunConfig) -> Path:
-    return config.path / "replay" / SNAPSHOT_NAME
-
-
 def snapshot_state(buffer: ReplayBuffer, limiter: RateLimiter, extra: dict) -> tuple[dict, dict]:
     """A consistent copy of buffer rows and counters plus limiter counters (take it under the lock)."""
     state = buffer.state()
@@ -205,7 +198,7 @@ def run(config: RunConfig, connect: list[str], service_id: str = "0", resume: bo
         server = ReplayServer(
             shell, capacity=rc.capacity, samples_per_insert=rc.samples_per_insert,
             min_size_to_sample=rc.min_size_to_sample, error_buffer=rc.error_buffer,
-            max_sample_batch=rc.max_sample_batch, snapshot_file=snapshot_path(config),
+            max_sample_batch=rc.max_sample_batch, snapshot_file=config.paths.snapshot,
             snapshot_interval_s=rc.snapshot_interval_s, seed=config.seed, resume=resume,
         )
         server.serve()
