@@ -27,6 +27,11 @@ ACT_DIM = 5  # vx, vy, vz, yaw rate, squeeze; each in [-1, 1]
 
 MAX_BATCH = 4096
 MAX_N_STEPS = 32  # longest n-step window a transition row may span
+# Declared ranges of transition values: actions are in [-1, 1]; an n-step reward of the env's terms
+# stays far below 1e4 and policy inputs (latents, state) far below 1e4 in magnitude. A row outside
+# them is rejected: one 3e38 reward would turn every network NaN.
+MAX_ABS_REWARD = 1e4
+MAX_ABS_OBS = 1e4
 MAX_NAME_LEN = 64
 MAX_WEIGHT_TENSORS = 64
 MAX_WEIGHT_ELEMENTS = 1 << 24  # total float32 elements in one weights message (64 MiB)
@@ -240,7 +245,10 @@ def _unpack(payload: object, kind: str) -> dict[str, Any]:
             raise ProtocolError(f"expected a bytes payload, got {type(payload).__name__}")
         payload = to_bytes()
     try:
-        msg = msgpack.unpackb(payload, raw=False)
+        # Limits from the protocol's own bounds, applied while parsing: a crafted header cannot make
+        # the parser allocate more than the payload's own size (a 2 MB "array of 10^9 items" fails at once).
+        msg = msgpack.unpackb(payload, raw=False, max_bin_len=len(payload), max_str_len=MAX_STR_LEN,
+                              max_array_len=MAX_STATS_LIST, max_map_len=MAX_STATS_FIELDS, max_ext_len=0)
     except Exception as exc:  # msgpack raises many types (ValueError, TypeError, StackError, ...)
         raise ProtocolError(f"not a valid msgpack message: {exc}") from exc
     if type(msg) is not dict:
@@ -347,6 +355,10 @@ def _batch_from_wire(obj: object, obs_dim: int, act_dim: int, max_batch: int, co
         elif shape[0] != n:
             raise ProtocolError(f"{f}: expected {n} rows like the other fields, got {shape[0]}")
         arrays[f] = _array_body(f, dtype, shape, data, copy)
+    for f, bound in (("reward", MAX_ABS_REWARD), ("obs", MAX_ABS_OBS), ("next_obs", MAX_ABS_OBS), ("action", 1.0)):
+        a = arrays[f]
+        if a.size and float(np.abs(a).max()) > bound:
+            raise ProtocolError(f"{f}: values must lie in [-{bound:g}, {bound:g}], got {float(np.abs(a).max()):.3g}")
     steps = arrays["n_steps"]
     if steps.size and (int(steps.min()) < 1 or int(steps.max()) > MAX_N_STEPS):
         lo, hi = int(steps.min()), int(steps.max())

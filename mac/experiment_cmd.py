@@ -28,6 +28,8 @@ def experiment(
     eval_max_steps: Annotated[int, typer.Option(help="Time limit of a held-out episode.", min=1)] = 1000,
     config: Annotated[Path | None, typer.Option(help="TOML config over the preset ([env], [teacher], ...).")] = None,
     out: Annotated[Path | None, typer.Option(help="Results folder (default results/NAME).")] = None,
+    jobs: Annotated[int, typer.Option(help="Runs trained at once, one process each (about one core each).",
+                                      min=1)] = 1,
 ) -> None:
     """Train teacher and student for every body x seed, evaluate on held-out scenes, write the report.
 
@@ -51,6 +53,6 @@ def experiment(
     folder = out or Path("results") / name
     with Progress(SpinnerColumn(), TextColumn("[bold]experiment[/] {task.description}"), TimeElapsedColumn()) as bar:
         task = bar.add_task("starting", total=None)
-        summary = run_experiment(cfg, plan, folder, lambda msg: bar.update(task, description=msg))
+        summary = run_experiment(cfg, plan, folder, lambda msg: bar.update(task, description=msg), jobs=jobs)
     typer.echo(json.dumps({"out": str(folder), "student": {b: a["success_rate"] for b, a in summary["student"].items()},
                            "teacher": {b: a["success_rate"] for b, a in summary["teacher"].items()}}))

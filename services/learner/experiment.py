@@ -96,25 +96,55 @@ def evaluate_policy(path: Path, body: str, plan: ExperimentPlan, keep_trace: boo
     return result if keep_trace else result.summary()
 
 
-def run_experiment(cfg: RunConfig, plan: ExperimentPlan, out: Path, progress: Callable[[str], None]) -> dict:
+def _run_in_worker(cfg: RunConfig, plan: ExperimentPlan, body: str, seed: int, folder: Path) -> dict:
+    import torch
+
+    torch.set_num_threads(1)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    return run_one(cfg, plan, body, seed, folder)
+
+
+def run_experiment(cfg: RunConfig, plan: ExperimentPlan, out: Path, progress: Callable[[str], None],
+                   jobs: int = 1) -> dict:
+    """Every body x seed not done yet; `jobs` > 1 trains that many runs at once, one process each."""
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.toml").write_text(to_toml(cfg))
     (out / "plan.json").write_text(json.dumps(dataclasses.asdict(plan), indent=1))
     t0 = time.monotonic()
-    results = []
+    results: dict[tuple[str, int], dict] = {}
+    todo = []
     for body, seed in plan.run_names():
         folder = out / "runs" / f"{body}-s{seed}"
         done_file = folder / "done.json"
         if done_file.exists():
             log.info("%s s%d: done before, kept", body, seed)
-            results.append(json.loads(done_file.read_text()))
+            results[(body, seed)] = json.loads(done_file.read_text())
             continue
         if folder.exists():
             log.info("%s s%d: unfinished, redone from scratch", body, seed)
             shutil.rmtree(folder)
-        results.append(run_one(cfg, plan, body, seed, folder, progress))
-        write_outputs(cfg, plan, out, results, time.monotonic() - t0)
-    return write_outputs(cfg, plan, out, results, time.monotonic() - t0)
+        todo.append((body, seed, folder))
+
+    def ordered() -> list[dict]:
+        return [results[k] for k in plan.run_names() if k in results]
+
+    if jobs <= 1:
+        for body, seed, folder in todo:
+            results[(body, seed)] = run_one(cfg, plan, body, seed, folder, progress)
+            write_outputs(cfg, plan, out, ordered(), time.monotonic() - t0)
+    elif todo:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
+            futures = {pool.submit(_run_in_worker, cfg, plan, b, s, f): (b, s) for b, s, f in todo}
+            progress(f"{len(todo)} runs, {jobs} at a time")
+            for fut in as_completed(futures):
+                body, seed = futures[fut]
+                results[(body, seed)] = fut.result()
+                progress(f"{body} s{seed} done ({len(results)}/{len(plan.run_names())})")
+                write_outputs(cfg, plan, out, ordered(), time.monotonic() - t0)
+    return write_outputs(cfg, plan, out, ordered(), time.monotonic() - t0)
 
 
 def aggregate(runs: list[dict], who: str) -> dict:

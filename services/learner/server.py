@@ -131,7 +131,8 @@ class LearnerServer:
         self.publish()
 
     def _restore(self) -> None:
-        state = torch.load(self.checkpoint_file, map_location=self.ddpg.device, weights_only=False)
+        # weights_only: a planted checkpoint cannot run code on load
+        state = torch.load(self.checkpoint_file, map_location=self.ddpg.device, weights_only=True)
         self.ddpg.load_state_dict(state["ddpg"])
         self.version = int(state["version"])
         log.info("learner resumed from %s: %d updates, version %d", self.checkpoint_file, self.ddpg.updates,

@@ -11,10 +11,11 @@ TINY = ("[env]\nmax_episode_steps = 30\n[teacher]\nn_envs = 4\nwarmup_steps = 10
         "eval_episodes = 2\neval_every = 200\n")
 
 
-def _experiment(out, cfg):
+def _experiment(out, cfg, jobs=1):
     cmd = [sys.executable, "-m", "mac.cli", "--log-level", "WARNING", "experiment", "tiny", "--seeds", "1",
            "--bodies", "squeezable,fixed", "--steps", "200", "--distill-rounds", "1", "--distill-steps", "16",
-           "--eval-episodes", "2", "--eval-max-steps", "30", "--config", str(cfg), "--out", str(out)]
+           "--eval-episodes", "2", "--eval-max-steps", "30", "--config", str(cfg), "--out", str(out),
+           "--jobs", str(jobs)]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=600, env={**os.environ, "MUJOCO_GL": "egl"})
 
 
@@ -23,7 +24,7 @@ def test_tiny_experiment_writes_everything_and_resumes(tmp_path):
     cfg = tmp_path / "tiny.toml"
     cfg.write_text(TINY)
     out = tmp_path / "exp"
-    r = _experiment(out, cfg)
+    r = _experiment(out, cfg, jobs=2)  # both runs at once, one process each
     assert r.returncode == 0, r.stderr[-3000:]
     for name in ("summary.json", "report.md", "return.png", "train_success.png", "heldout_success.png",
                  "xi_vs_distance.png", "squeeze.gif", "squeezable.pt", "fixed.pt", "config.toml"):

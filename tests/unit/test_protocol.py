@@ -328,3 +328,31 @@ def test_flipped_bit_inside_float_data_is_caught_by_crc():
     msg["fields"]["obs"]["data"] = bytes(data)
     with pytest.raises(ProtocolError, match="CRC"):
         P.decode_transitions(repack(msg), OBS, ACT)
+
+
+def test_msgpack_bomb_is_rejected_without_allocating_more_than_its_size():
+    import tracemalloc
+
+    import msgpack
+
+    # 2 MB of msgpack: an array header that promises 500 000 items, then 500 000 one-byte ints
+    bomb = msgpack.packb({"v": P.SCHEMA_VERSION, "kind": "transitions", "fields": list(range(100)) * 5000})
+    assert len(bomb) > 500_000
+    big = msgpack.packb([0] * 2_000_000)  # 2 MB of small ints, no map at all
+    for payload in (bomb, big):
+        tracemalloc.start()
+        with pytest.raises(ProtocolError, match="msgpack"):
+            P.decode_transitions(payload, OBS, ACT)
+        _, peak = tracemalloc.get_traced_memory()
+        tracemalloc.stop()
+        assert peak < 4 * len(payload), f"peak {peak} bytes for a {len(payload)}-byte payload"
+
+
+@pytest.mark.parametrize(("field", "value"), [("reward", 3e38), ("action", 1.5), ("obs", -2e4), ("next_obs", 2e4)])
+def test_values_outside_the_declared_ranges_are_rejected(field, value):
+    b = make_batch(4)
+    arr = getattr(b, field).copy()
+    arr.flat[1] = value
+    payload = P.encode_transitions("a0", TransitionBatch(**{**vars(b), field: arr}))  # well formed, CRC right
+    with pytest.raises(ProtocolError, match=f"{field}: values must lie in"):
+        P.decode_transitions(payload, OBS, ACT)
