@@ -78,10 +78,12 @@ fi
 
 log "building $MAC_BASE from $DEBIAN_RAW (python3, venv, EGL/Mesa, tini)"
 build_args=(-f deploy/Dockerfile.base --build-arg "DEBIAN=$DEBIAN_RAW" -t "$MAC_BASE")
-if [ "$ENGINE" = podman ]; then
-    # apt reaches the mirror through the host's network.
-    podman build --network host "${build_args[@]}" deploy
-else
-    docker build --network host "${build_args[@]}" deploy
+build_log=$(mktemp /tmp/mac-build-base.XXXXXX.log)
+# apt reaches the mirror through the host's network.
+if ! "$ENGINE" build --network host "${build_args[@]}" deploy >"$build_log" 2>&1; then
+    tail -30 "$build_log" >&2
+    log "FAILED: $ENGINE build of $MAC_BASE (log: $build_log)"
+    exit 1
 fi
+rm -f "$build_log"
 log "done: $MAC_BASE"

@@ -144,11 +144,24 @@ if [ -n "$ca" ] && [ -f "$ca" ] && ! cmp -s "$ca" deploy/local/ca-certificates.c
     cp "$ca" deploy/local/ca-certificates.crt
     log "CA bundle for pip in the build: $ca"
 fi
-t=$SECONDS
-log "building $IMAGE on $MAC_BASE"
-podman build --network host -f deploy/Dockerfile --build-arg "BASE=$MAC_BASE" -t "$IMAGE" . >$LOGS/build.log 2>&1 \
-    || { tail -40 $LOGS/build.log >&2; die "image build failed (log: $LOGS/build.log)"; }
-log "image built in $((SECONDS - t)) s"
+# The build's inputs in one digest (sources as they are on disk, the base image's id, the wheel's name, size and
+# time): an image labelled with it is current, and the build (half a minute even when every layer is cached, as
+# podman hashes the 1.4 GB venv it copies) is skipped.
+inputs=$( { podman image inspect --format '{{.Id}}' "$MAC_BASE"; echo "$MAC_BASE"
+            find pyproject.toml README.md common services mac models deploy/Dockerfile deploy/Dockerfile.dockerignore \
+                 deploy/actor-entrypoint.sh deploy/router.py deploy/config deploy/zenoh deploy/local/ca-certificates.crt \
+                 -type f -not -name '*.pyc' -not -path '*/__pycache__/*' 2>/dev/null | LC_ALL=C sort | xargs sha256sum
+            stat -c '%n %s %Y' deploy/local/*.whl 2>/dev/null; } | sha256sum | cut -c 1-16)
+if [ "$(podman image inspect --format '{{index .Labels "mac.build-inputs"}}' "$IMAGE" 2>/dev/null)" = "$inputs" ]; then
+    log "$IMAGE is current (build inputs $inputs): no build"
+else
+    t=$SECONDS
+    log "building $IMAGE on $MAC_BASE"
+    podman build --network host -f deploy/Dockerfile --ignorefile deploy/Dockerfile.dockerignore \
+        --build-arg "BASE=$MAC_BASE" --label "mac.build-inputs=$inputs" -t "$IMAGE" . >$LOGS/build.log 2>&1 \
+        || { tail -40 $LOGS/build.log >&2; die "image build failed (log: $LOGS/build.log)"; }
+    log "image built in $((SECONDS - t)) s"
+fi
 
 # ------------------------------------------------------------------------------------------- 3. up, moving
 PORT=$("$PY" -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
