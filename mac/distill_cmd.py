@@ -24,6 +24,8 @@ def distill(
     eval_episodes: Annotated[int, typer.Option(help="Held-out episodes after each round.", min=1)] = 30,
     vae: Annotated[Path | None, typer.Option(help="Depth VAE (default: the shipped one).")] = None,
     seed: Annotated[int, typer.Option(help="Seed of scenes and the student's init.")] = 0,
+    proprio: Annotated[bool, typer.Option(help="The student also sees body velocity, roll/pitch and its previous "
+                                               "action (a departure from the paper's latent + xi).")] = True,
 ) -> None:
     """Fly the student, label its states with the teacher's actions, refit; evaluate each round."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
@@ -37,7 +39,7 @@ def distill(
         raise typer.BadParameter(str(exc), param_hint="--teacher") from exc
     env_kwargs = {"morphology": pol.env.get("morphology", "squeezable"), "max_episode_steps": max_steps}
     d = Distiller(pol, env_kwargs, seed=seed, out=out, vae_path=str(vae) if vae else None,
-                  eval_episodes=eval_episodes, beta=beta)
+                  eval_episodes=eval_episodes, beta=beta, proprio=proprio)
     with Progress(TextColumn("[bold]distill[/]"), BarColumn(), TextColumn("round {task.completed}/{task.total}"),
                   TextColumn("{task.fields[info]}"), TimeElapsedColumn()) as bar:
         task = bar.add_task("distill", total=rounds, info="")

@@ -33,7 +33,7 @@ def eval_cmd(
     summary_extra: dict = {}
     if policy == "scripted":
         morph = morphology or "squeezable"
-        obs_mode = "state"
+        obs_mode, proprio = "state", False
         summary_extra["policy"] = "scripted (privileged pilot)"
     else:
         try:
@@ -41,21 +41,21 @@ def eval_cmd(
         except PolicyFileError as exc:
             raise typer.BadParameter(str(exc), param_hint="--policy") from exc
         morph = morphology or pol.env.get("morphology", "squeezable")
-        obs_mode = pol.obs_mode
-        kwargs = {"morphology": morph, "obs_mode": obs_mode}
+        obs_mode, proprio = pol.obs_mode, bool(pol.env.get("proprio", False))
+        kwargs = {"morphology": morph, "obs_mode": obs_mode, "proprio": proprio}
         try:
             pol.check_env(kwargs)
         except PolicyFileError as exc:
             raise typer.BadParameter(str(exc), param_hint="--morphology") from exc
         summary_extra["policy"] = str(policy)
-    make = _env_factory(morph, obs_mode, gap_width, max_steps)
+    make = _env_factory(morph, obs_mode, gap_width, max_steps, proprio=proprio)
     if policy == "scripted":
         result = _evaluate_scripted(make, episodes, seed, morph)
     else:
         result = evaluate(pol.act, make, episodes, seed, n_envs=envs)
     summary = {**result.summary(), "morphology": morph, "seed": seed, **summary_extra}
     if video is not None:
-        _video(video, policy, morph, obs_mode, gap_width, max_steps, seed, pol if policy != "scripted" else None)
+        _video(video, morph, obs_mode, gap_width, max_steps, seed, pol if policy != "scripted" else None, proprio)
         summary["video"] = str(video)
     if as_json:
         typer.echo(json.dumps(summary))
@@ -72,12 +72,14 @@ def eval_cmd(
     typer.echo(f"  xi at the wall {'-' if xi is None else f'{xi:.2f}'}")
 
 
-def _env_factory(morphology: str, obs_mode: str, gap_width: float, max_steps: int, render: bool = False):
+def _env_factory(morphology: str, obs_mode: str, gap_width: float, max_steps: int, render: bool = False,
+                 proprio: bool = False):
     import gymnasium as gym
 
     def make():
         return gym.make("mac/SqueezeDrone-v0", morphology=morphology, obs_mode=obs_mode, gap_width=gap_width,
-                        max_episode_steps=max_steps, render_mode="rgb_array" if render else None)
+                        max_episode_steps=max_steps, render_mode="rgb_array" if render else None,
+                        proprio=proprio and obs_mode == "depth")
     return make
 
 
@@ -98,12 +100,12 @@ def _evaluate_scripted(make, episodes: int, seed: int, morphology: str):
     return evaluate(act, make_tracked, episodes, seed, n_envs=1)
 
 
-def _video(path: Path, policy, morphology, obs_mode, gap_width, max_steps, seed, pol) -> None:
+def _video(path: Path, morphology, obs_mode, gap_width, max_steps, seed, pol, proprio: bool) -> None:
     import imageio.v2 as imageio
 
     from common.sim.scripted import ScriptedPilot
 
-    env = _env_factory(morphology, obs_mode, gap_width, max_steps, render=True)()
+    env = _env_factory(morphology, obs_mode, gap_width, max_steps, render=True, proprio=proprio)()
     obs, _ = env.reset(seed=seed, options={"start": "normal"})
     pilot = ScriptedPilot(env.unwrapped, squeeze=morphology == "squeezable") if pol is None else None
     frames = [env.render()]

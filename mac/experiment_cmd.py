@@ -28,6 +28,7 @@ def experiment(
     eval_max_steps: Annotated[int, typer.Option(help="Time limit of a held-out episode.", min=1)] = 1000,
     config: Annotated[Path | None, typer.Option(help="TOML config over the preset ([env], [teacher], ...).")] = None,
     out: Annotated[Path | None, typer.Option(help="Results folder (default results/NAME).")] = None,
+    proprio: Annotated[bool, typer.Option(help="Students also see velocity, roll/pitch, previous action.")] = True,
     jobs: Annotated[int, typer.Option(help="Runs trained at once, one process each (about one core each).",
                                       min=1)] = 1,
 ) -> None:
@@ -49,7 +50,7 @@ def experiment(
     except ConfigError as exc:
         raise typer.BadParameter(str(exc)) from exc
     plan = ExperimentPlan(name, preset, body_list, seeds, teacher_steps or cfg.teacher.steps, distill_rounds,
-                          distill_steps, eval_episodes, eval_seed, eval_max_steps)
+                          distill_steps, eval_episodes, eval_seed, eval_max_steps, proprio)
     folder = out or Path("results") / name
     with Progress(SpinnerColumn(), TextColumn("[bold]experiment[/] {task.description}"), TimeElapsedColumn()) as bar:
         task = bar.add_task("starting", total=None)

@@ -22,7 +22,8 @@ from common.nets.policy import Actor
 FORMAT = "mac-policy"
 FORMAT_VERSION = 1
 # env settings a policy depends on: evaluating it on an env that differs in these is refused
-ENV_KEYS = ("morphology", "obs_mode", "depth_shape", "policy_hz", "max_speed_xy", "max_speed_z", "max_yaw_rate")
+ENV_KEYS = ("morphology", "obs_mode", "proprio", "depth_shape", "policy_hz", "max_speed_xy", "max_speed_z",
+            "max_yaw_rate")
 
 
 class PolicyFileError(ValueError):

@@ -185,10 +185,13 @@ class DepthEncoder:
 
     def policy_obs(self, observations) -> np.ndarray:
         """The policy's input for env observations (dicts with `depth` and `xi`): (n, latent_dim + 1)
-        float32 rows [mean latent, xi], the layout actors, the learner and baselines all share."""
+        float32 rows [mean latent, xi], the layout actors, the learner and baselines all share.
+        Observations that carry `proprio` (the env's `proprio=True`) append it: [latent, xi, proprio]."""
         depth = np.stack([o["depth"] for o in observations])
-        xi = np.stack([o["xi"] for o in observations]).astype(np.float32)
-        return np.concatenate([self.encode(depth), xi], axis=1)
+        parts = [self.encode(depth), np.stack([o["xi"] for o in observations]).astype(np.float32)]
+        if "proprio" in observations[0]:
+            parts.append(np.stack([o["proprio"] for o in observations]).astype(np.float32))
+        return np.concatenate(parts, axis=1)
 
     def _check(self, depth) -> np.ndarray:
         h, w = self.depth_shape

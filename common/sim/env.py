@@ -31,6 +31,10 @@ STATE_FIELDS = (
 )
 STATE_DIM = len(STATE_FIELDS)
 STATE_BOUND = 10.0  # every state entry is clipped to [-STATE_BOUND, STATE_BOUND]
+# Proprioception a real drone has without vision (odometry / IMU and its own last command), an
+# optional extra of the depth observation (`proprio=True`); a departure from the paper's input.
+PROPRIO_FIELDS = ("vx", "vy", "vz", "roll", "pitch", "prev_vx", "prev_vy", "prev_vz", "prev_yaw_rate", "prev_squeeze")
+PROPRIO_INDEX = tuple(STATE_FIELDS.index(f) for f in PROPRIO_FIELDS)
 HIT_KINDS = ("wall", "gap_edge", "obstacle", "floor", "ceiling", "side_wall")
 _GAP_EDGE_M = 0.08  # a wall contact within this distance of the gap's opening is a gap-edge hit
 
@@ -66,6 +70,8 @@ class SqueezeDroneEnv(gym.Env):
     (`STATE_FIELDS`: the gap and the person relative to the drone, velocity, attitude, xi, the
     previous action); nothing is rendered, so a step costs well under a millisecond.
     `privileged_state()` gives the same vector in either mode (for an asymmetric critic or a teacher).
+    `proprio=True` adds `proprio` to the depth observation: `PROPRIO_FIELDS` (body-yaw velocity,
+    roll, pitch, the previous action), what odometry and the drone's own command tell without vision.
 
     ## Rewards
     - `reward_progress`: `progress_weight` x decrease of the route distance to the person. The
@@ -109,7 +115,7 @@ class SqueezeDroneEnv(gym.Env):
 
     ## Arguments
     `morphology` ("squeezable" | "fixed": welded at X | "fixed-h": welded at H), `obs_mode`
-    ("depth" | "state"), `depth_shape` (H, W; (480, 848) reproduces the paper), `max_depth`,
+    ("depth" | "state"), `proprio`, `depth_shape` (H, W; (480, 848) reproduces the paper), `max_depth`,
     `policy_hz`, `control_hz`, `timestep`, `max_speed_xy`, `max_speed_z`, `max_yaw_rate`,
     `progress_weight`, `success_bonus`, `collision_penalty`, `gap_bonus`, `time_penalty`,
     `squeeze_cost`, `heading_penalty`, `lateral_weight`, `success_radius`, `start_curriculum`,
@@ -124,6 +130,7 @@ class SqueezeDroneEnv(gym.Env):
         self,
         morphology: str = "squeezable",
         obs_mode: str = "depth",
+        proprio: bool = False,
         depth_shape: tuple[int, int] = DEFAULT_DEPTH_SHAPE,
         max_depth: float = 10.0,
         policy_hz: float = 20.0,
@@ -160,6 +167,7 @@ class SqueezeDroneEnv(gym.Env):
         self.morphology = morphology
         self.fixed = morphology != "squeezable"
         self.obs_mode = obs_mode
+        self.proprio = bool(proprio)
         self.drone = drone or DroneParams()
         if interference_loss is not None:
             self.drone = replace(self.drone, interference_loss=float(interference_loss))
@@ -201,8 +209,11 @@ class SqueezeDroneEnv(gym.Env):
 
         h, w = self.depth_shape
         if obs_mode == "depth":
+            extra = {"proprio": spaces.Box(-STATE_BOUND, STATE_BOUND, (len(PROPRIO_FIELDS),), np.float32)} \
+                if self.proprio else {}
             self.observation_space = spaces.Dict(
-                depth=spaces.Box(0.0, 1.0, (1, h, w), np.float32), xi=spaces.Box(0.0, 1.0, (1,), np.float32)
+                depth=spaces.Box(0.0, 1.0, (1, h, w), np.float32), xi=spaces.Box(0.0, 1.0, (1,), np.float32),
+                **extra,
             )
         else:
             self.observation_space = spaces.Box(-STATE_BOUND, STATE_BOUND, (STATE_DIM,), np.float32)
@@ -538,7 +549,10 @@ class SqueezeDroneEnv(gym.Env):
         if self.obs_mode == "state":
             return self.privileged_state()
         xi = np.array([self.xi_normalised], dtype=np.float32)
-        return {"depth": self._camera.render(self.data), "xi": xi}
+        obs = {"depth": self._camera.render(self.data), "xi": xi}
+        if self.proprio:
+            obs["proprio"] = self.privileged_state()[list(PROPRIO_INDEX)]
+        return obs
 
     def _info(self, collision: bool, hit: str | None, success: bool, out: bool, terms) -> dict:
         pos = self.data.qpos[0:3]

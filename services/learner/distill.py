@@ -26,6 +26,7 @@ from common.evaluate import evaluate
 from common.nets.policy import Actor
 from common.nets.policy_file import Policy, save_policy
 from common.nets.vae import DepthEncoder
+from common.sim.env import PROPRIO_FIELDS
 
 log = logging.getLogger(__name__)
 
@@ -33,15 +34,15 @@ log = logging.getLogger(__name__)
 class Distiller:
     def __init__(self, teacher: Policy, env_kwargs: dict, seed: int = 0, out: Path | None = None,
                  hidden: tuple[int, ...] = (400, 300), n_envs: int = 8, vae_path: str | None = None,
-                 eval_episodes: int = 30, eval_seed: int = 900_000, lr: float = 1e-3, epochs: int = 4,
-                 beta: float = 0.2):
+                 eval_episodes: int = 30, eval_seed: int = 900_000, lr: float = 1e-3, epochs: int = 8,
+                 beta: float = 0.2, proprio: bool = False):
         if teacher.obs_mode != "state":
             raise ValueError(f"the teacher must be a state policy, got obs_mode {teacher.obs_mode!r}")
         self.teacher, self.seed, self.out = teacher, seed, out
-        self.env_kwargs = {**env_kwargs, "obs_mode": "depth"}
+        self.env_kwargs = {**env_kwargs, "obs_mode": "depth", "proprio": bool(proprio)}
         self.encoder = DepthEncoder.load(vae_path)
         self.vae_path = vae_path or ""
-        obs_dim = self.encoder.latent_dim + 1
+        obs_dim = self.encoder.latent_dim + 1 + (len(PROPRIO_FIELDS) if proprio else 0)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
             self.student = Actor(obs_dim, 5, hidden)
@@ -132,7 +133,8 @@ class Distiller:
         if self.out is None:
             return
         self.out.mkdir(parents=True, exist_ok=True)
-        env = {k: self.env_kwargs[k] for k in ("morphology", "obs_mode", "depth_shape") if k in self.env_kwargs}
+        env = {k: self.env_kwargs[k] for k in ("morphology", "obs_mode", "proprio", "depth_shape")
+               if k in self.env_kwargs}
         save_policy(self.out / "student.pt", self.student, "depth", env,
                     {"vae_path": self.vae_path, "env_steps": self.env_steps, "seed": self.seed,
                      "teacher": self.teacher.meta})

@@ -46,6 +46,7 @@ class ExperimentPlan:
     eval_episodes: int
     eval_seed: int
     eval_max_steps: int = 1000  # time limit of a held-out episode (the paper's episode length)
+    proprio: bool = True  # the student also sees velocity, roll/pitch and its previous action
 
     def run_names(self) -> list[tuple[str, int]]:
         return [(b, s) for b in self.bodies for s in range(self.seeds)]
@@ -65,7 +66,7 @@ def run_one(cfg: RunConfig, plan: ExperimentPlan, body: str, seed: int, folder: 
     teacher = load_policy(folder / "teacher" / "teacher.pt")
     d = Distiller(teacher, {"morphology": body, "max_episode_steps": env.max_episode_steps}, seed=seed,
                   out=folder / "student", eval_episodes=plan.eval_episodes, eval_seed=plan.eval_seed,
-                  vae_path=cfg.actor.vae_path or None)
+                  vae_path=cfg.actor.vae_path or None, proprio=plan.proprio)
     d.run(plan.distill_rounds, plan.distill_steps,
           lambda r, rec: progress(f"{body} s{seed} student round {r}/{plan.distill_rounds} "
                                   f"success {rec['eval']['success_rate']:.2f}"))
@@ -91,6 +92,7 @@ def evaluate_policy(path: Path, body: str, plan: ExperimentPlan, keep_trace: boo
 
     def make():
         return gym.make("mac/SqueezeDrone-v0", morphology=body, obs_mode=pol.obs_mode,
+                        proprio=bool(pol.env.get("proprio", False)),
                         max_episode_steps=plan.eval_max_steps)
     result = evaluate(pol.act, make, plan.eval_episodes, plan.eval_seed, n_envs=8, keep_trace=keep_trace)
     return result if keep_trace else result.summary()
@@ -289,6 +291,7 @@ def make_gif(policy_path: Path, body: str, plan: ExperimentPlan, path: Path) -> 
     pol = load_policy(policy_path)
     max_steps = min(plan.eval_max_steps, 400)
     env = gym.make("mac/SqueezeDrone-v0", morphology=body, obs_mode=pol.obs_mode, render_mode="rgb_array",
+                   proprio=bool(pol.env.get("proprio", False)),
                    max_episode_steps=max_steps)
     best_frames: list = []
     for k in range(min(plan.eval_episodes, 5)):  # the first held-out scene it passes, else the first one

@@ -190,3 +190,22 @@ def test_funnel_pays_more_for_lining_up_than_for_closing_in():
     aligned = env.route_distance(p) - env.route_distance(p + [0, -0.1, 0])
     assert aligned > 2 * closer > 0  # with k = 1 lining up would pay less than closing in here
     env.close()
+
+
+def test_proprio_adds_velocity_attitude_and_previous_action_to_the_depth_obs():
+    from common.nets.vae import DepthEncoder
+    from common.sim.env import PROPRIO_FIELDS, PROPRIO_INDEX
+
+    env = gym.make("mac/SqueezeDrone-v0", proprio=True)
+    check_env(env.unwrapped, skip_render_check=True)
+    env.reset(seed=0)
+    a = np.array([0.5, 0.0, 0.2, 0.0, 1.0], np.float32)
+    for _ in range(5):
+        obs, *_ = env.step(a)
+    assert obs["proprio"].shape == (len(PROPRIO_FIELDS),)
+    np.testing.assert_allclose(obs["proprio"], env.unwrapped.privileged_state()[list(PROPRIO_INDEX)])
+    np.testing.assert_allclose(obs["proprio"][-5:], a)
+    assert obs["proprio"][0] > 0.05  # moving forward, in units of 2 m/s
+    x = DepthEncoder.load().policy_obs([obs, obs])
+    assert x.shape == (2, 64 + 1 + len(PROPRIO_FIELDS))
+    env.close()
