@@ -8,8 +8,9 @@ Layout of `out` (results/NAME)::
     runs/<body>-s<seed>/done.json  the run's final figures; present = never redone
     summary.json, report.md, *.png, squeeze.gif, <body>.pt (best seed's student)
 
-A run without done.json is removed and redone from scratch, so an interrupted experiment restarts
-cleanly; finished runs are kept. Evaluation uses scenes from `eval_seed`, which no training uses.
+A run without done.json is redone (from its teacher when teacher/done.json shows that one finished),
+so an interrupted experiment restarts cleanly; finished runs are kept. Delete a run's done.json and
+student/ to redo only its student. Evaluation uses scenes from `eval_seed`, which no training uses.
 """
 
 from __future__ import annotations
@@ -59,10 +60,17 @@ def run_one(cfg: RunConfig, plan: ExperimentPlan, body: str, seed: int, folder: 
     env = dataclasses.replace(cfg.env, morphology=body)
     teacher_cfg = dataclasses.replace(cfg.teacher, steps=plan.teacher_steps, eval_episodes=plan.eval_episodes,
                                       eval_seed=plan.eval_seed)
-    trainer = TeacherTrainer(env, teacher_cfg, seed=seed, out=folder / "teacher")
-    trainer.train(lambda done, st: progress(f"{body} s{seed} teacher {done:,}/{plan.teacher_steps:,} "
-                                            f"train success {st['train_success']:.2f}"))
-    teacher_wall = time.monotonic() - t0
+    teacher_done = folder / "teacher" / "done.json"
+    if teacher_done.exists():  # a finished teacher is kept when only the student is redone
+        tdone = json.loads(teacher_done.read_text())
+    else:
+        trainer = TeacherTrainer(env, teacher_cfg, seed=seed, out=folder / "teacher")
+        trainer.train(lambda done, st: progress(f"{body} s{seed} teacher {done:,}/{plan.teacher_steps:,} "
+                                                f"train success {st['train_success']:.2f}"))
+        tdone = {"steps": trainer.steps, "wall_s": time.monotonic() - t0,
+                 "evals": [{"steps": e["steps"], **e["eval"]} for e in trainer.evals]}
+        teacher_done.write_text(json.dumps(tdone, indent=1))
+    t1 = time.monotonic()
     teacher = load_policy(folder / "teacher" / "teacher.pt")
     d = Distiller(teacher, {"morphology": body, "max_episode_steps": env.max_episode_steps}, seed=seed,
                   out=folder / "student", eval_episodes=plan.eval_episodes, eval_seed=plan.eval_seed,
@@ -75,10 +83,11 @@ def run_one(cfg: RunConfig, plan: ExperimentPlan, body: str, seed: int, folder: 
     teacher_eval = evaluate_policy(folder / "teacher" / "teacher.pt", body, plan)
     done = {
         "body": body, "seed": seed, "preset": plan.preset,
-        "teacher_steps": trainer.steps, "student_env_steps": d.env_steps,
-        "teacher_wall_s": teacher_wall, "wall_s": time.monotonic() - t0,
+        "teacher_steps": tdone["steps"], "student_env_steps": d.env_steps,
+        "teacher_wall_s": tdone["wall_s"], "student_wall_s": time.monotonic() - t1,
+        "wall_s": tdone["wall_s"] + time.monotonic() - t1,
         "teacher": teacher_eval, "student": student_eval,
-        "teacher_evals": [{"steps": e["steps"], **e["eval"]} for e in trainer.evals],
+        "teacher_evals": tdone["evals"],
         "student_rounds": [{"round": h["round"], "env_steps": h["env_steps"], **h["eval"]} for h in d.history],
     }
     (folder / "done.json").write_text(json.dumps(done, indent=1))
@@ -123,8 +132,11 @@ def run_experiment(cfg: RunConfig, plan: ExperimentPlan, out: Path, progress: Ca
             results[(body, seed)] = json.loads(done_file.read_text())
             continue
         if folder.exists():
-            log.info("%s s%d: unfinished, redone from scratch", body, seed)
-            shutil.rmtree(folder)
+            keep_teacher = (folder / "teacher" / "done.json").exists()
+            log.info("%s s%d: unfinished, redone%s", body, seed, " from its finished teacher" if keep_teacher else "")
+            for child in folder.iterdir():
+                if not (keep_teacher and child.name == "teacher"):
+                    shutil.rmtree(child) if child.is_dir() else child.unlink()
         todo.append((body, seed, folder))
 
     def ordered() -> list[dict]:

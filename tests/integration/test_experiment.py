@@ -48,7 +48,9 @@ def test_tiny_experiment_writes_everything_and_resumes(tmp_path):
     redo = out / "runs" / "fixed-s0"
     (redo / "done.json").unlink()
     (redo / "partial-marker").write_text("x")
+    teacher_mtime = (redo / "teacher" / "teacher.pt").stat().st_mtime_ns
     r2 = _experiment(out, cfg)
     assert r2.returncode == 0, r2.stderr[-3000:]
     assert kept.stat().st_mtime_ns == kept_mtime
     assert (redo / "done.json").exists() and not (redo / "partial-marker").exists()
+    assert (redo / "teacher" / "teacher.pt").stat().st_mtime_ns == teacher_mtime  # its finished teacher kept
