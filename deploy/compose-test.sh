@@ -3,7 +3,7 @@
 #
 #  1. installs podman, podman-compose and debootstrap with apt when missing (run as root);
 #  2. builds the local base localhost/mac-base:bookworm from Debian packages once (deploy/build-base.sh; skipped
-#     when it exists) and the project image on top (podman's layer cache: seconds when nothing changed);
+#     when it exists) and the project image on top (skipped when its inputs are unchanged; else the layer cache);
 #  3. brings the stack up (Python router, replay, learner, MAC_ACTORS=2 actors) with the router published on a free
 #     127.0.0.1 port, and waits until `mac status` (from this host, over that port) shows every service moving;
 #  4. stops it (`podman-compose stop`: SIGTERM through tini -> final checkpoint and replay snapshot in the volume),
@@ -15,13 +15,12 @@
 # use it to skip plainly.
 #
 # Environment: MAC_COMPOSE_TOOL (podman-compose, or docker-compose: Debian's docker-compose 1.29 talking to a
-# `podman system service` socket this script starts and stops), MAC_ACTORS (2), MAC_BASE (localhost/mac-base:bookworm; python:3.11-slim where a registry is
-# reachable), MAC_IMAGE (localhost/mac-squeeze:compose-test), MAC_COMPOSE_PROJECT (mac-compose-test),
+# `podman system service` socket this script starts and stops), MAC_ACTORS (2), MAC_BASE
+# (localhost/mac-base:bookworm; python:3.11-slim where a registry is reachable), MAC_IMAGE (localhost/mac-squeeze:compose-test), MAC_COMPOSE_PROJECT (mac-compose-test),
 # MAC_COMPOSE_TIMEOUT (seconds to wait for the stack to move, 300), MAC_COMPOSE_MEASURE=SECONDS: also measure env
 # steps/s and updates/s of the stack, then of `mac up --actors MAC_ACTORS` with the same config and window.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-ROOT=$PWD
 START=$SECONDS
 
 ACTORS=${MAC_ACTORS:-2}
@@ -33,7 +32,7 @@ MEASURE=${MAC_COMPOSE_MEASURE:-0}
 RUN=compose  # `run` in deploy/config/mac.toml
 VENV=${VENV:-.venv}
 PY=$VENV/bin/python
-LOGS=$(mktemp -d /tmp/mac-compose-test.XXXXXX)  # build, up, stop logs and status JSON; kept for a look afterwards
+LOGS=$(mktemp -d /tmp/mac-compose-test.XXXXXX)  # build, up, stop logs and status JSON; kept when the test fails
 TOOL=${MAC_COMPOSE_TOOL:-podman-compose}
 case "$TOOL" in
     podman-compose) FILES=(-f docker-compose.yml -f docker-compose.pyrouter.yml -f docker-compose.podman.yml) ;;
@@ -101,7 +100,12 @@ cleanup() {
     podman network rm -f "${PROJECT}_default" >/dev/null 2>&1
     [ -n "$(containers)" ] && log "WARNING: containers left: $(containers)"
     [ -n "$SERVICE_PID" ] && kill "$SERVICE_PID" 2>/dev/null && wait "$SERVICE_PID" 2>/dev/null
-    if [ $rc -eq 0 ]; then log "PASSED in $((SECONDS - START)) s"; else log "FAILED (exit $rc)"; fi
+    if [ $rc -eq 0 ]; then
+        rm -rf "$LOGS"
+        log "PASSED in $((SECONDS - START)) s"
+    else
+        log "FAILED (exit $rc); logs in $LOGS"
+    fi
     exit $rc
 }
 PORT=0
