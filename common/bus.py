@@ -129,6 +129,12 @@ def _wait_matching(entity: Any, what: str, key_expr: str, timeout_s: float) -> N
         listener.undeclare()
 
 
+def wait_matched(publisher: Any, key_expr: str, timeout_s: float = 30.0) -> None:
+    """Wait until `publisher` has a matching subscriber: a put sent before the router knows the
+    subscriber is dropped silently."""
+    _wait_matching(publisher, "subscriber", key_expr, timeout_s)
+
+
 def _wait_declared(declare, what: str, key_expr: str, timeout_s: float) -> None:
     entity = declare(key_expr)
     try:

@@ -347,7 +347,8 @@ def _validate(c: RunConfig) -> None:
         rng("replay.min_size_to_sample", r.min_size_to_sample, 1, r.capacity),
         rng("replay.samples_per_insert", r.samples_per_insert, 1e-6),
         rng("replay.max_sample_batch", r.max_sample_batch, 1, MAX_BATCH),
-        rng("replay.snapshot_interval_s", r.snapshot_interval_s, 1.0),
+        (r.snapshot_interval_s == 0 or r.snapshot_interval_s >= 1.0,
+         f"replay.snapshot_interval_s = {r.snapshot_interval_s} is out of range; allowed: 0 (off) or >= 1"),
         (r.error_buffer >= need_eb,
          f"replay.error_buffer = {r.error_buffer} is too small: the limiter needs >= {need_eb} for "
          f"samples_per_insert {r.samples_per_insert}, actor.publish_batch {a.publish_batch} and sample requests "
@@ -363,7 +364,8 @@ def _validate(c: RunConfig) -> None:
         rng("learner.batches_per_query", lr.batches_per_query, 1, 64),
         rng("learner.publish_every", lr.publish_every, 1),
         rng("learner.policy_delay", lr.policy_delay, 1),
-        rng("learner.checkpoint_interval_s", lr.checkpoint_interval_s, 1.0),
+        (lr.checkpoint_interval_s == 0 or lr.checkpoint_interval_s >= 1.0,
+         f"learner.checkpoint_interval_s = {lr.checkpoint_interval_s} is out of range; allowed: 0 (off) or >= 1"),
         rng("learner.log_every", lr.log_every, 1),
         (lr.device in ("cpu", "cuda") or lr.device.startswith("cuda:"),
          f"learner.device = {lr.device!r} is not allowed; cpu, cuda or cuda:N"),

@@ -173,6 +173,7 @@ def fill_replay(run: ServiceRun, total: int, batch: int = 256) -> None:
     n = -(-total // batch)
     with bus.open_session(mode="client", connect=[run.config.listen]) as s:
         pub = s.declare_publisher(keys.transitions("fill"), congestion_control=zenoh.CongestionControl.BLOCK)
+        bus.wait_matched(pub, keys.transitions("fill"))  # else the first puts can be lost: a stalled bench
         payload = protocol.encode_transitions("fill", synthetic_batch(batch))
         for _ in range(n):
             pub.put(payload)

@@ -28,11 +28,13 @@ def distill(
                                                "action (a departure from the paper's latent + xi).")] = True,
 ) -> None:
     """Fly the student, label its states with the teacher's actions, refit; evaluate each round."""
+    import torch
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     from common.nets.policy_file import PolicyFileError, load_policy
     from services.learner.distill import Distiller
 
+    torch.set_num_threads(1)  # small nets: more threads only contend with envs and other jobs
     try:
         pol = load_policy(teacher)
     except PolicyFileError as exc:

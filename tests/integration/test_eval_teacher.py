@@ -117,7 +117,7 @@ def test_distill_writes_a_depth_student_that_mac_eval_accepts(teacher_dir, tmp_p
     assert [h["round"] for h in hist] == [0, 1] and hist[0]["teacher_share"] == 1.0
     assert hist[1]["data"] > hist[0]["data"] >= 48  # DAgger aggregates
     student = load_policy(out / "student.pt")
-    assert student.obs_mode == "depth" and student.actor.obs_dim == 65
+    assert student.obs_mode == "depth" and student.env["proprio"] and student.actor.obs_dim == 64 + 1 + 10
     ev = _mac("eval", "--policy", str(out / "student.pt"), "--episodes", "2", "--max-steps", "20", "--json")
     assert ev.returncode == 0, ev.stderr[-2000:]
     assert json.loads(ev.stdout)["episodes"] == 2
