@@ -42,28 +42,29 @@ def _encoded_env(config: RunConfig):
 
 
 def bare_actor_steps_per_s(config: RunConfig, steps: int) -> float:
-    """Env step + encode + actor forward in one process: what the actor service does minus the bus."""
+    """The actor service's own core (env step + encode + actor forward + noise + transition rows) in
+    one process: what the actor service does minus the bus."""
     import torch
 
     from common.nets.policy import Actor
+    from services.actor.core import ActorCore, Noise
 
     torch.set_num_threads(1)
     env, encoder = _encoded_env(config)
-    actor = Actor(OBS_DIM, ACT_DIM, tuple(config.learner.hidden)).requires_grad_(False)
+    actor = Actor(OBS_DIM, ACT_DIM, tuple(config.learner.hidden))
     rng = np.random.default_rng(0)
-    obs, _ = env.reset(seed=0)
-    for k in range(steps + 10):
-        if k == 10:
-            t0 = time.perf_counter()
-        x = encoder.policy_obs([obs])
-        with torch.inference_mode():
-            a = actor(torch.from_numpy(x)).numpy()[0]
-        a = np.clip(a + rng.normal(0, 0.2, ACT_DIM), -1, 1).astype(np.float32)
-        obs, _, term, trunc, _ = env.step(a)
-        if term or trunc:
-            obs, _ = env.reset()
+    ac = config.actor
+    core = ActorCore([env], encoder.policy_obs, actor, Noise(ac.noise, ac.noise_sigma, ac.ou_theta, 1, rng), rng,
+                     n_step=ac.n_step, gamma=config.learner.gamma)
+    core.load_weights(1, {k: v.numpy() for k, v in actor.state_dict().items()})  # act with the net, not uniformly
+    core.reset([0])
+    for _ in range(10):
+        core.step()
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        core.step()
     rate = steps / (time.perf_counter() - t0)
-    env.close()
+    core.close()
     return rate
 
 
