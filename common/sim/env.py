@@ -496,7 +496,9 @@ class SqueezeDroneEnv(gym.Env):
         pos = d.qpos[0:3].copy()
         sp = self.scene_params
         just_passed = False
-        if not self._gap_passed and not collision and self._drone_rear_x() > sp.wall_x + sp.wall_half_thickness:
+        # the rear of the drone is behind its centre: measure it only once the centre is past the wall plane
+        if (not self._gap_passed and not collision and pos[0] > sp.wall_x
+                and self._drone_rear_x() > sp.wall_x + sp.wall_half_thickness):
             self._gap_passed = just_passed = True
         dist = self.route_distance(pos)
         progress = self.progress_weight * (self._prev_dist - dist)

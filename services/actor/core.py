@@ -22,9 +22,7 @@ import torch
 
 from common.nets.policy import load_actor_weights
 from common.nstep import NStepAssembler, rows_to_batch
-from common.protocol import TransitionBatch
-
-ACT_DIM = 5
+from common.protocol import ACT_DIM, TransitionBatch
 
 
 class Noise:

@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 from common.nets.policy import Actor, Critic, actor_weights_numpy
+from common.protocol import MAX_N_STEPS
 
 ADAM_IMPLS = ("fused", "foreach", "for-loop")
 ALGOS = ("ddpg", "td3")
@@ -129,6 +130,9 @@ class DDPG:
         self.actor_opt = _adam(self._actor_params, config.actor_lr, 0.0, config.adam_impl)
         self.critic_opt = _adam(self._critic_params, config.critic_lr, config.critic_weight_decay, config.adam_impl)
         self.updates = 0
+        self._last_actor_loss = torch.zeros((), device=self.device)  # TD3 reports it between actor steps
+        # gamma^k for every n-step length a row may have (looked up, not recomputed, per update)
+        self._gamma_pow = torch.tensor([config.gamma**k for k in range(MAX_N_STEPS + 1)], device=self.device)
 
     # ------------------------------------------------------------------------------------ update
 
@@ -149,10 +153,11 @@ class DDPG:
         terminated = self._tensor(batch.terminated, "terminated", (n,))
         steps = getattr(batch, "n_steps", None)
         if steps is None:
-            discount = torch.full((n,), self.config.gamma, device=self.device)
+            discount = self._gamma_pow[1].expand(n)
         else:
-            k = self._tensor(np.asarray(steps), "n_steps", (n,))
-            discount = torch.pow(torch.tensor(self.config.gamma, device=self.device), k)
+            if not isinstance(steps, np.ndarray) or steps.shape != (n,):
+                raise ValueError(f"batch.n_steps: expected a numpy array of shape {(n,)}, got {np.shape(steps)}")
+            discount = self._gamma_pow[torch.from_numpy(steps.astype(np.int64)).to(self.device)]
         return obs, action, reward, next_obs, terminated, discount
 
     def _target_q(self, reward: torch.Tensor, terminated: torch.Tensor, next_obs: torch.Tensor,
@@ -202,7 +207,7 @@ class DDPG:
             self.actor_opt.step()
             self.soft_update()
             self._last_actor_loss = actor_loss.detach()
-        actor_loss = getattr(self, "_last_actor_loss", torch.zeros((), device=self.device))
+        actor_loss = self._last_actor_loss
         self.updates += 1
         with torch.no_grad():  # one device sync for all metrics
             stacked = [critic_loss, actor_loss, q.mean(), target.mean(), td.abs().mean()]

@@ -28,11 +28,11 @@ from common.config import EnvConfig, TeacherConfig
 from common.evaluate import evaluate
 from common.nets.policy_file import save_policy
 from common.nstep import NStepAssembler, rows_to_batch
+from common.protocol import ACT_DIM
 from common.sim.env import STATE_DIM
 from services.learner.ddpg import DDPG, DDPGConfig
 
 log = logging.getLogger(__name__)
-ACT_DIM = 5
 
 
 def make_state_env(env: EnvConfig, **overrides) -> gym.Env:
