@@ -147,14 +147,21 @@ class ServiceRun:
         raise RuntimeError("benchmark condition not reached in time")
 
     def window(self, seconds: float, fields: dict) -> dict:
-        """Rates over a window: counters sampled at both ends (fields: name -> (service, id, counter))."""
+        """Rates over a window (fields: name -> (service, id, counter)), from the counters and the
+        publish times of two stats messages at least `seconds` apart, so a window no longer than the
+        stats interval cannot read the same message twice."""
         def read():
-            return {k: float(self.stats(s, i).get(c, 0) or 0) for k, (s, i, c) in fields.items()}
+            out = {}
+            for k, (s, i, c) in fields.items():
+                st = self.stats(s, i)
+                out[k] = (float(st.get(c, 0) or 0), float(st.get("time", 0.0) or 0.0))
+            return out
 
-        a, t0 = read(), time.monotonic()
+        a = read()
         time.sleep(seconds)
-        b, t1 = read(), time.monotonic()
-        return {k: (b[k] - a[k]) / (t1 - t0) for k in fields}
+        self.wait(lambda: all(read()[k][1] >= a[k][1] + seconds for k in fields), seconds + 30)
+        b = read()
+        return {k: (b[k][0] - a[k][0]) / (b[k][1] - a[k][1]) for k in fields}
 
 
 def actor_service_steps_per_s(base: RunConfig, tmp: Path, seconds: float) -> float:
