@@ -82,6 +82,7 @@ class ActorConfig:
     ou_theta: float = 0.15
     n_step: int = 1  # n-step returns assembled in the actor (1: one-step, as the paper)
     torch_threads: int = 1
+    resend_buffer: int = 20_000  # transitions kept until the replay says they are durable; full: stop stepping
     vae_path: str = ""  # empty: the shipped VAE for env.depth_shape
 
 
@@ -93,6 +94,8 @@ class ReplayConfig:
     error_buffer: float = 64_000.0  # slack of the ratio, in sampled transitions
     max_sample_batch: int = 4096
     snapshot_interval_s: float = 300.0
+    log: bool = True  # append-only log of accepted batches: a kill -9 loses nothing durable
+    commit_interval_s: float = 1.0  # group commit (fsync) of the log; actors resend what is not durable
 
 
 @dataclass(frozen=True)
@@ -113,7 +116,7 @@ class LearnerConfig:
     prefetch: int = 4  # sample queries in flight
     batches_per_query: int = 4  # batches of batch_size carried by one sample query
     publish_every: int = 20  # updates between weight broadcasts
-    checkpoint_interval_s: float = 300.0
+    checkpoint_interval_s: float = 30.0  # written off the update thread: a kill -9 loses at most this much
     log_every: int = 100  # updates between TensorBoard points
     torch_threads: int = 1
 
@@ -123,6 +126,8 @@ class SupervisorConfig:
     restart_backoff_s: float = 1.0
     restart_backoff_max_s: float = 30.0
     stop_timeout_s: float = 60.0
+    max_restarts: int = 5  # more restarts than this within restart_window_s: the service failed, stop the run
+    restart_window_s: float = 120.0
 
 
 @dataclass(frozen=True)
@@ -343,6 +348,10 @@ def _validate(c: RunConfig) -> None:
         rng("actor.noise_sigma", a.noise_sigma, 0.0),
         rng("actor.n_step", a.n_step, 1, MAX_N_STEPS),
         rng("actor.torch_threads", a.torch_threads, 1),
+        rng("actor.resend_buffer", a.resend_buffer, a.publish_batch),
+        rng("replay.commit_interval_s", r.commit_interval_s, 0.01, 60.0),
+        rng("supervisor.max_restarts", sv.max_restarts, 1),
+        rng("supervisor.restart_window_s", sv.restart_window_s, 1.0),
         rng("replay.capacity", r.capacity, 1),
         rng("replay.min_size_to_sample", r.min_size_to_sample, 1, r.capacity),
         rng("replay.samples_per_insert", r.samples_per_insert, 1e-6),

@@ -21,7 +21,7 @@ from typing import Any, NamedTuple
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 2  # 2: transitions carry n_steps (n-step returns)
+SCHEMA_VERSION = 3  # 2: transitions carry n_steps (n-step returns); 3: stream numbers, durable watermarks
 OBS_DIM = 65  # 64-d VAE latent + normalised squeeze angle xi
 ACT_DIM = 5  # vx, vy, vz, yaw rate, squeeze; each in [-1, 1]
 
@@ -366,19 +366,57 @@ def _batch_from_wire(obj: object, obs_dim: int, act_dim: int, max_batch: int, co
     return TransitionBatch(**arrays)
 
 
-def encode_transitions(actor_id: str, batch: TransitionBatch) -> bytes:
+class Stream(NamedTuple):
+    """Where a transitions message sits in its actor's stream: the actor process's ``incarnation``
+    (random per start), the stream index of the message's first row (rows are numbered from 0) and
+    ``base``, the oldest row the actor still holds for a resend (rows before it are durable or gone)."""
+
+    incarnation: int
+    first_seq: int
+    base: int = 0
+
+
+class TransitionsMessage(NamedTuple):
+    actor: str
+    batch: TransitionBatch
+    stream: Stream | None  # None: an unnumbered message (benchmarks, tools): stored without dedup
+
+
+def encode_transitions(actor_id: str, batch: TransitionBatch, stream: Stream | None = None) -> bytes:
     """A batch of transitions from one actor (put on ``Keys.transitions(actor_id)``)."""
     _check_name("actor id", actor_id)
-    return _pack("transitions", {"actor": actor_id, "fields": _batch_to_wire(batch)})
+    body: dict[str, Any] = {"actor": actor_id, "fields": _batch_to_wire(batch)}
+    if stream is not None:
+        for name, x in zip(Stream._fields, stream, strict=True):
+            if type(x) is not int or not 0 <= x <= _INT_MAX:
+                raise ValueError(f"stream {name}: expected an int in [0, 2**63), got {x!r}")
+        body["stream"] = list(stream)
+    return _pack("transitions", body)
+
+
+def decode_transition_message(
+    payload: bytes, obs_dim: int, act_dim: int, max_batch: int = MAX_BATCH, copy: bool = False
+) -> TransitionsMessage:
+    """Actor id, batch and stream position; raises ProtocolError on anything malformed."""
+    msg = _unpack(payload, "transitions")
+    actor = _get_name(msg, "actor")
+    stream = msg.get("stream")
+    if stream is not None:
+        if type(stream) is not list or len(stream) != 3 or not all(type(x) is int and 0 <= x <= _INT_MAX
+                                                                   for x in stream):
+            raise ProtocolError(f"stream: expected [incarnation, first_seq, base] of ints >= 0, got {_short(stream)}")
+        if stream[2] > stream[1]:
+            raise ProtocolError(f"stream: base {stream[2]} lies after first_seq {stream[1]}")
+        stream = Stream(*stream)
+    return TransitionsMessage(actor, _batch_from_wire(msg.get("fields"), obs_dim, act_dim, max_batch, copy), stream)
 
 
 def decode_transitions(
     payload: bytes, obs_dim: int, act_dim: int, max_batch: int = MAX_BATCH, copy: bool = False
 ) -> tuple[str, TransitionBatch]:
     """``(actor_id, batch)``; raises ProtocolError on anything malformed."""
-    msg = _unpack(payload, "transitions")
-    actor = _get_name(msg, "actor")
-    return actor, _batch_from_wire(msg.get("fields"), obs_dim, act_dim, max_batch, copy)
+    m = decode_transition_message(payload, obs_dim, act_dim, max_batch, copy)
+    return m.actor, m.batch
 
 
 # ------------------------------------------------------------------------------------------ sample
@@ -549,22 +587,59 @@ def decode_stats(payload: bytes) -> Stats:
     return Stats(service, id_, flds)
 
 
-def encode_flow(insert_ok: bool, size: int) -> bytes:
-    """Replay back-pressure: whether inserts are welcome now, and the stored item count."""
+class ActorMark(NamedTuple):
+    """The replay's view of one actor's stream: rows received in order, and rows made durable."""
+
+    incarnation: int
+    received: int
+    durable: int
+
+
+class Flow(NamedTuple):
+    insert_ok: bool
+    size: int
+    epoch: int  # random per replay process start: a new value means a restarted replay
+    actors: dict[str, ActorMark]
+
+
+def encode_flow(insert_ok: bool, size: int, epoch: int = 0, actors: Mapping[str, ActorMark] | None = None) -> bytes:
+    """Replay -> actors: whether inserts are welcome now, the stored item count, and per actor the
+    received and durable watermarks (actors resend what is not durable yet after a replay restart)."""
     if type(insert_ok) is not bool:
         raise ValueError(f"insert_ok: expected a bool, got {insert_ok!r}")
-    if type(size) is not int or not 0 <= size <= _INT_MAX:
-        raise ValueError(f"size: expected an int >= 0, got {size!r}")
-    return _pack("flow", {"insert_ok": insert_ok, "size": size})
+    for name, x in (("size", size), ("epoch", epoch)):
+        if type(x) is not int or not 0 <= x <= _INT_MAX:
+            raise ValueError(f"{name}: expected an int >= 0, got {x!r}")
+    actors = dict(actors or {})
+    if len(actors) > MAX_STATS_FIELDS - 8:
+        raise ValueError(f"actors: at most {MAX_STATS_FIELDS - 8} actors per flow message, got {len(actors)}")
+    marks = {_check_name("actor id", a): [int(v) for v in m] for a, m in actors.items()}
+    return _pack("flow", {"insert_ok": insert_ok, "size": size, "epoch": epoch, "actors": marks})
 
 
-def decode_flow(payload: bytes) -> tuple[bool, int]:
-    """``(insert_ok, size)``."""
+def decode_flow_state(payload: bytes) -> Flow:
     msg = _unpack(payload, "flow")
     ok = msg.get("insert_ok")
     if type(ok) is not bool:
         raise ProtocolError(f"insert_ok: expected a bool, got {_short(ok)}")
-    return ok, _get_int(msg, "size", 0, _INT_MAX)
+    raw = msg.get("actors", {})
+    if type(raw) is not dict:
+        raise ProtocolError(f"actors: expected a map, got {_short(raw)}")
+    actors = {}
+    for a, m in raw.items():
+        if type(a) is not str or not _NAME_RE.fullmatch(a) or len(a) > MAX_NAME_LEN:
+            raise ProtocolError(f"actors: expected actor ids as keys, got {_short(a)}")
+        if type(m) is not list or len(m) != 3 or not all(type(x) is int and 0 <= x <= _INT_MAX for x in m):
+            raise ProtocolError(f"actors[{a}]: expected [incarnation, received, durable], got {_short(m)}")
+        actors[a] = ActorMark(*m)
+    return Flow(ok, _get_int(msg, "size", 0, _INT_MAX), _get_int(msg, "epoch", 0, _INT_MAX) if "epoch" in msg else 0,
+                actors)
+
+
+def decode_flow(payload: bytes) -> tuple[bool, int]:
+    """``(insert_ok, size)``."""
+    f = decode_flow_state(payload)
+    return f.insert_ok, f.size
 
 
 def encode_control(command: str) -> bytes:

@@ -1,4 +1,4 @@
-"""What every service process shares: its Zenoh session, presence, stats, shutdown and atomic files.
+"""What every service process shares: its Zenoh session, presence, stats, shutdown, dying with its parent.
 
 A service's thin shell wraps its pure core like this::
 
@@ -13,7 +13,6 @@ from __future__ import annotations
 import logging
 import os
 import signal
-import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -115,18 +114,35 @@ class RateMeter:
         return self.rate
 
 
-def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
-    """Write through a temporary file in the same folder, then rename: readers never see half a file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
+PARENT_ENV = "MAC_PARENT_PID"  # set by the supervisor: its pid; the service dies with it
+
+
+def die_with_parent() -> None:
+    """Get SIGTERM when the supervisor that started this process dies (Linux parent-death signal),
+    and stop at once if it is already gone: orphans of a killed supervisor never live on."""
+    raw = os.environ.get(PARENT_ENV)
+    if not raw:
+        return
     try:
-        write(Path(tmp))
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        pr_set_pdeathsig = 1
+        libc.prctl(pr_set_pdeathsig, signal.SIGTERM, 0, 0, 0)
+    except (OSError, AttributeError) as exc:  # not Linux: the liveliness watch below still applies
+        log.warning("no parent-death signal here (%s)", exc)
+    if os.getppid() != int(raw):
+        log.error("the supervisor (pid %s) is gone; not starting", raw)
+        raise SystemExit(3)
+
+    def watch() -> None:  # a second line of defence where prctl is unavailable
+        while True:
+            time.sleep(1.0)
+            if os.getppid() != int(raw):
+                os.kill(os.getpid(), signal.SIGTERM)
+                return
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
 def service_command(service: str, config_file: Path | str, connect: str, service_id: str = "0",
@@ -156,6 +172,7 @@ def service_main(name: str, run: Callable[..., None], argv: list[str] | None = N
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(),
                         format=f"%(asctime)s %(levelname)s {name}/{args.id} %(name)s: %(message)s")
+    die_with_parent()
     bus.init_zenoh_logging()  # Zenoh's own errors (RUST_LOG overrides the level)
     config = load_config(args.config)
     run(config, connect=args.connect or [config.listen], service_id=args.id, resume=args.resume)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -13,7 +14,9 @@ from typing import Annotated
 
 import typer
 
+from common import protocol
 from common.config import ConfigError, RunConfig, RunPaths, load_config, to_toml
+from mac import runlock
 from mac.supervisor import Supervisor, read_state
 
 log = logging.getLogger("mac.run")
@@ -45,9 +48,11 @@ def resolve_config(config_file: Path | None, resume: bool, overrides: dict, pres
         raise typer.BadParameter(str(exc)) from exc
 
 
-def supervise(config: RunConfig, config_file: Path, resume: bool, show_progress: bool) -> int:
-    """Run the supervisor in this process until max steps or a signal. Returns an exit code."""
-    sup = Supervisor(config, config_file, resume)
+def supervise(config: RunConfig, config_file: Path, resume: bool, show_progress: bool,
+              lock_fd: int | None = None) -> int:
+    """Run the supervisor in this process until max steps, a signal or a crash loop. Returns an exit code
+    (3: a service failed)."""
+    sup = Supervisor(config, config_file, resume, lock_fd=lock_fd)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: sup.stop_requested.set())
     sup.start()
@@ -84,18 +89,65 @@ def supervise(config: RunConfig, config_file: Path, resume: bool, show_progress:
             if config.max_steps and totals["env_steps"] >= config.max_steps:
                 log.info("reached --max-steps %d; stopping", config.max_steps)
                 break
+            if sup.failed:
+                log.error("run %s failed: %s; stopping the run", config.run, sup.failed)
+                break
     finally:
         if live is not None:
             live.stop()
             root.handlers = saved_handlers
         sup.stop()
-    log.info("run %s stopped: %s", config.run, progress_line(sup.totals(), config.max_steps))
-    return 0
+    log.info("run %s %s: %s", config.run, sup.status, progress_line(sup.totals(), config.max_steps))
+    return 3 if sup.failed else 0
+
+
+def fresh_run_name(run_dir: Path) -> str:
+    """A new run folder name, timestamped like TensorBoard's run folders (``20261215-013000``)."""
+    base = time.strftime("%Y%m%d-%H%M%S")
+    name, n = base, 1
+    while (run_dir / name).exists():
+        n += 1
+        name = f"{base}-{n}"
+    return name
+
+
+def runs_by_age(run_dir: Path) -> list[Path]:
+    """Run folders (those with a saved config), newest first."""
+    if not run_dir.is_dir():
+        return []
+    found = [p for p in run_dir.iterdir() if (p / "config.toml").exists()]
+    return sorted(found, key=lambda p: (p / "config.toml").stat().st_mtime, reverse=True)
+
+
+def pick_run(run: str | None, run_dir: Path, live_only: bool = True) -> str:
+    """``run`` checked, or (when None) the newest live run in ``run_dir`` (logged: the user sees which)."""
+    if run is not None:
+        try:
+            protocol.Keys(run)
+        except protocol.ProtocolError as exc:
+            raise typer.BadParameter(f"--run: {exc}") from None
+        return run
+    for path in runs_by_age(run_dir):
+        if not live_only or not runlock.is_free(path):
+            log.info("run %s (the newest%s run in %s)", path.name, " live" if live_only else "", run_dir)
+            return path.name
+    raise typer.BadParameter(f"no {'live ' if live_only else ''}run in {run_dir}; name one with --run")
+
+
+def _clear_run_folder(path: Path) -> None:
+    for entry in path.iterdir():
+        if entry.name == runlock.LOCK_NAME:
+            continue
+        if entry.is_dir() and not entry.is_symlink():
+            shutil.rmtree(entry)
+        else:
+            entry.unlink()
 
 
 def up(
     actors: Annotated[int, typer.Option(help="Number of actor processes.", min=0)] = 4,
-    run: Annotated[str | None, typer.Option(help="Run name: Zenoh keys live under mac/<run>/.")] = None,
+    run: Annotated[str | None, typer.Option(help="Run name: Zenoh keys live under mac/<run>/ (default: a new "
+                                                 "timestamped name; with --resume, the newest run).")] = None,
     run_dir: Annotated[Path | None, typer.Option(help="Folder that holds runs (default: ./runs).")] = None,
     morphology: Annotated[str | None, typer.Option(help="squeezable, fixed (X) or fixed-h (H).")] = None,
     max_steps: Annotated[int | None, typer.Option(help="Stop after this many env steps in all (0: never).")] = None,
@@ -106,28 +158,46 @@ def up(
                                                     "episode rules) or mac (the recommended recipe).")] = None,
     device: Annotated[str | None, typer.Option(help="Learner device: cpu or cuda.")] = None,
     resume: Annotated[bool, typer.Option(help="Continue the run: checkpoint, replay snapshot, counters.")] = False,
+    fresh: Annotated[bool, typer.Option(help="Discard what an older run left in the run folder and start anew.")]
+    = False,
     detach: Annotated[bool, typer.Option(help="Return once every service is alive; stop with mac down.")] = False,
 ) -> None:
     """Start a training run: a Zenoh router, the replay, the learner and N actors, supervised."""
+    if resume and fresh:
+        raise typer.BadParameter("--resume and --fresh exclude each other")
+    if run is not None:
+        pick_run(run, Path("."))
     overrides = {"actors": actors, "run": run, "run_dir": str(run_dir) if run_dir else None,
                  "env.morphology": morphology, "max_steps": max_steps, "seed": seed, "listen": listen,
                  "learner.device": device}
     cfg = resolve_config(config, resume, overrides, preset)
-    state = read_state(cfg.path)
-    if state and state.get("status") in ("starting", "running", "stopping") and _pid_alive(state["supervisor_pid"]):
-        raise typer.BadParameter(f"run {cfg.run!r} is already up (supervisor pid {state['supervisor_pid']}); "
-                                 f"mac down --run {cfg.run} first")
-    cfg.path.mkdir(parents=True, exist_ok=True)
-    saved = cfg.paths.config
-    saved.write_text(to_toml(cfg))
-    if not detach:
-        raise typer.Exit(supervise(cfg, saved, resume, show_progress=sys.stderr.isatty()))
-    cmd = [sys.executable, "-m", "mac.cli", "supervise", "--config-file", str(saved)]
-    if resume:
-        cmd.append("--resume")
-    with open(cfg.paths.supervisor_log, "ab") as fh:
-        proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                start_new_session=True)
+    if run is None and cfg.run == RunConfig.run:  # neither --run nor the config file named the run
+        name = pick_run(None, Path(cfg.run_dir), live_only=False) if resume else fresh_run_name(Path(cfg.run_dir))
+        cfg = resolve_config(config, resume, {**overrides, "run": name}, preset)
+    try:
+        lock_fd = runlock.acquire(cfg.path)  # before anything is written: a second `mac up` changes nothing
+    except runlock.RunBusy as exc:
+        raise typer.BadParameter(f"run {cfg.run!r} is already up: {exc}") from None
+    try:
+        older = cfg.paths.config.exists() or cfg.paths.state.exists()
+        if older and not (resume or fresh):
+            raise typer.BadParameter(f"run folder {cfg.path} holds an older run; add --resume to continue it, "
+                                     "--fresh to discard it, or pick another --run")
+        if fresh:
+            _clear_run_folder(cfg.path)
+        saved = cfg.paths.config
+        saved.write_text(to_toml(cfg))
+        if not detach:
+            raise typer.Exit(supervise(cfg, saved, resume, show_progress=sys.stderr.isatty(), lock_fd=lock_fd))
+        cmd = [sys.executable, "-m", "mac.cli", "supervise", "--config-file", str(saved)]
+        if resume:
+            cmd.append("--resume")
+        env = {**os.environ, runlock.FD_ENV: str(lock_fd)}
+        with open(cfg.paths.supervisor_log, "ab") as fh:
+            proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                    start_new_session=True, pass_fds=(lock_fd,), env=env)
+    finally:
+        os.close(lock_fd)  # the supervisor (and through it every service) holds the lock from here on
     deadline = time.monotonic() + 180.0
     while time.monotonic() < deadline:
         state = read_state(cfg.path)
@@ -157,36 +227,60 @@ def supervise_cmd(
 ) -> None:
     """Internal: the detached supervisor process that `mac up --detach` starts."""
     cfg = load_config(config_file)
-    raise typer.Exit(supervise(cfg, config_file, resume, show_progress=False))
+    lock_fd = runlock.inherited_fd()
+    if lock_fd is None:
+        try:
+            lock_fd = runlock.acquire(cfg.path)
+        except runlock.RunBusy as exc:
+            raise typer.BadParameter(str(exc)) from None
+    raise typer.Exit(supervise(cfg, config_file, resume, show_progress=False, lock_fd=lock_fd))
 
 
 def down(
-    run: Annotated[str, typer.Option(help="Run name.")] = "default",
+    run: Annotated[str | None, typer.Option(help="Run name (default: the newest live run).")] = None,
     run_dir: Annotated[Path, typer.Option(help="Folder that holds runs.")] = Path("runs"),
     timeout: Annotated[float, typer.Option(help="Seconds to wait for a graceful stop before killing.")] = 120.0,
 ) -> None:
-    """Stop a detached run gracefully: final checkpoint and snapshot written, no process left behind."""
+    """Stop a run gracefully: final checkpoint and snapshot written, no process of the run left behind.
+
+    The run's processes are those holding its lock file open: a pid in state.json that now belongs
+    to another program is never signalled. Returns once none of the run's processes is left.
+    """
+    run = pick_run(run, run_dir)
     path = run_dir / run
-    state = read_state(path)
-    if state is None:
-        raise typer.BadParameter(f"no run state at {path}; is {run!r} a run started with mac up?")
+    if not path.is_dir():
+        raise typer.BadParameter(f"no run folder at {path}; is {run!r} a run started with mac up?")
+    state = read_state(path) or {}
+    members = runlock.holders(path)
+    if not members:
+        typer.echo(f"run {run} is not up (no process holds {runlock.lock_path(path)})")
+        return
     sup_pid = state.get("supervisor_pid")
-    if sup_pid and _pid_alive(sup_pid):
-        os.kill(sup_pid, signal.SIGTERM)
-        if not _wait_gone([sup_pid], timeout):
-            log.error("supervisor %d did not stop in %.0f s; killing it", sup_pid, timeout)
-            os.kill(sup_pid, signal.SIGKILL)
-    # Children the supervisor could not stop (it was killed, say) are stopped here.
-    state = read_state(path) or state
-    left = [s["pid"] for s in state["services"].values() if s.get("pid") and _pid_alive(s["pid"])]
-    for pid in left:
-        os.kill(pid, signal.SIGTERM)
-    if left and not _wait_gone(left, timeout):
+    first = [sup_pid] if sup_pid in members else members  # the supervisor stops its children in order
+    for pid in first:
+        _signal(pid, signal.SIGTERM)
+    deadline = time.monotonic() + timeout
+    while not runlock.is_free(path) and time.monotonic() < deadline:
+        if sup_pid not in runlock.holders(path):  # the supervisor is gone: stop what it left
+            for pid in runlock.holders(path):
+                _signal(pid, signal.SIGTERM)
+        time.sleep(0.2)
+    left = runlock.holders(path)
+    if left:
+        log.error("processes %s of run %s did not stop in %.0f s; killing them", left, run, timeout)
         for pid in left:
-            if _pid_alive(pid):
-                os.kill(pid, signal.SIGKILL)
+            _signal(pid, signal.SIGKILL)
+        while not runlock.is_free(path):
+            time.sleep(0.1)
     ckpt = RunPaths(path).checkpoint
     typer.echo(f"run {run} is down; checkpoint: {ckpt if ckpt.exists() else 'none'}")
+
+
+def _signal(pid: int, sig: int) -> None:
+    try:
+        os.kill(pid, sig)
+    except ProcessLookupError:
+        pass
 
 
 def _fail(message: str) -> int:
@@ -207,12 +301,3 @@ def _pid_alive(pid: int) -> bool:
             return fh.read().split(")")[-1].split()[0] != "Z"
     except OSError:
         return True
-
-
-def _wait_gone(pids: list[int], timeout: float) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if not any(_pid_alive(p) for p in pids):
-            return True
-        time.sleep(0.1)
-    return False

@@ -13,6 +13,7 @@ import typer
 from common import bus
 from common.config import DEFAULT_ENDPOINT
 from common.service import StatsBoard
+from mac.run_cmd import pick_run
 from mac.supervisor import read_state
 
 
@@ -56,7 +57,9 @@ def _table(summary: dict):
         services.add_column(col)
     services.add_row("replay", f"size {f(r.get('size'), ',')}/{f(r.get('capacity'), ',')}  inserts/s "
                      f"{f(r.get('inserts_per_s'), '.0f')}  samples/s {f(r.get('samples_per_s'), '.0f')}  "
-                     f"rejected {f(r.get('rejected'), ',')}")
+                     f"rejected {f(r.get('rejected'), ',')}  lost {f(r.get('lost'), ',')}  duplicates "
+                     f"{f(r.get('duplicates'), ',')}  not durable {f(r.get('not_durable'), ',')}  "
+                     f"persist errors {f(r.get('persist_errors'), ',')}")
     services.add_row("learner", f"updates {f(lrn.get('updates'), ',')}  updates/s {f(lrn.get('updates_per_s'))}  "
                      f"version {f(lrn.get('policy_version'), ',')}  lag {f(lrn.get('lag_min'), ',')}/"
                      f"{f(lrn.get('lag_mean'))}/{f(lrn.get('lag_max'), ',')}  critic loss "
@@ -65,7 +68,7 @@ def _table(summary: dict):
 
 
 def status(
-    run: Annotated[str, typer.Option(help="Run name.")] = "default",
+    run: Annotated[str | None, typer.Option(help="Run name (default: the newest live run).")] = None,
     connect: Annotated[str | None, typer.Option(help="Router endpoint (default: the run's own).")] = None,
     run_dir: Annotated[Path, typer.Option(help="Folder that holds runs (to find the run's router).")] = Path("runs"),
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
@@ -73,6 +76,7 @@ def status(
     wait: Annotated[float, typer.Option(help="Seconds to gather stats before the first print.")] = 3.0,
 ) -> None:
     """Per-service figures of a running run: actors, replay, learner."""
+    run = pick_run(run, run_dir)
     if connect is None:
         state = read_state(run_dir / run)
         connect = state["listen"] if state and state.get("listen") else DEFAULT_ENDPOINT

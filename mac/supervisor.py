@@ -5,9 +5,11 @@ Layout of a run (one function lays out the whole distributed program)::
     router session (this process) <- replay, learner, actor 0..N-1 (child processes, Zenoh clients)
 
 Children are started with `python -m services.<name>` (spawned, so each opens its own session after
-it starts). A child that dies while the run is up is restarted with exponential backoff and the
-restart is logged and counted. Stopping goes actors -> learner (final checkpoint) -> replay (final
-snapshot), each with SIGTERM, then SIGKILL after `stop_timeout_s`.
+it starts). They hold the run's lock (`mac.runlock`) and die with the supervisor (a parent-death
+signal), so a run never forks. A child that exits while the run is up is restarted with exponential
+backoff, the restart logged and counted; more than `max_restarts` within `restart_window_s` marks
+it failed and the run stops cleanly (`failed`). Stopping goes actors -> learner (final checkpoint)
+-> replay (final snapshot), each with SIGTERM, then SIGKILL after `stop_timeout_s`.
 """
 
 from __future__ import annotations
@@ -24,7 +26,9 @@ from pathlib import Path
 
 from common import bus, protocol
 from common.config import RunConfig, RunPaths
-from common.service import StatsBoard, atomic_write, service_command
+from common.persist import atomic_write
+from common.service import PARENT_ENV, StatsBoard, service_command
+from mac import runlock
 
 log = logging.getLogger("mac.supervisor")
 
@@ -42,6 +46,7 @@ class Child:
     last_exit: int | None = None
     log_path: Path | None = None
     history: list = field(default_factory=list)
+    recent: list = field(default_factory=list)  # monotonic times of restarts inside the window
 
     @property
     def name(self) -> str:
@@ -63,8 +68,11 @@ class Supervisor:
     """Starts, watches, restarts and stops a run's services."""
 
     def __init__(self, config: RunConfig, config_file: Path, resume: bool,
-                 layout: list[tuple[str, str]] | None = None):
+                 layout: list[tuple[str, str]] | None = None, lock_fd: int | None = None):
         self.config = config
+        self.lock_fd = lock_fd
+        self.failed: str | None = None  # why the run gave up (a crash loop), None while healthy
+        self.persist_errors = 0
         self.config_file = config_file
         self.resume = resume
         self.keys = protocol.Keys(config.run)
@@ -94,10 +102,13 @@ class Supervisor:
         # Restarted learner / replay always resume from their own last checkpoint / snapshot.
         cmd = service_command(child.service, self.config_file, self.config.listen, child.id,
                               resume=self.resume or child.restarts > 0)
-        env = {"OMP_NUM_THREADS": "1", **os.environ}  # common.sim picks EGL and one llvmpipe thread
+        # common.sim picks EGL and one llvmpipe thread; MAC_PARENT_PID: the child dies with this process.
+        env = {"OMP_NUM_THREADS": "1", **os.environ, PARENT_ENV: str(os.getpid())}
+        env.pop(runlock.FD_ENV, None)
+        fds = (self.lock_fd,) if self.lock_fd is not None else ()
         with open(child.log_path, "ab") as fh:
             child.proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                          env=env, start_new_session=True)
+                                          env=env, start_new_session=True, pass_fds=fds)
         child.started_at = time.monotonic()
         log.info("started %s (pid %d)", child.name, child.proc.pid)
 
@@ -119,10 +130,12 @@ class Supervisor:
         return all(c.name in alive for c in self.children)
 
     def check_children(self) -> None:
-        """Restart children that exited while the run is up (exponential backoff)."""
+        """Restart children that exited while the run is up (exponential backoff); a crash loop fails the run."""
         sc = self.config.supervisor
         now = time.monotonic()
         for child in self.children:
+            if self.failed:
+                return
             if child.proc is not None:
                 code = child.proc.poll()
                 if code is None:
@@ -136,6 +149,14 @@ class Supervisor:
                 log.warning("%s exited with code %s; restarting in %.1f s (restart #%d)", child.name, code,
                             child.backoff_s, child.restarts + 1)
             elif now >= child.restart_at:
+                child.recent = [t for t in child.recent if now - t < sc.restart_window_s]
+                if len(child.recent) >= sc.max_restarts:
+                    self.failed = (f"{child.name} exited {len(child.recent) + 1} times within "
+                                   f"{sc.restart_window_s:.0f} s (last exit code {child.last_exit}); see "
+                                   f"{child.log_path}")
+                    log.error("giving up: %s", self.failed)
+                    return
+                child.recent.append(now)
                 child.restarts += 1
                 child.history.append({"time": time.time(), "exit": child.last_exit})
                 self._spawn(child)
@@ -145,7 +166,7 @@ class Supervisor:
     def stop(self) -> None:
         """Actors first (they flush), then the learner (checkpoint), then the replay (snapshot)."""
         self.status = "stopping"
-        self.write_state()
+        self.write_state()  # never raises: a full disk must not keep the children from being stopped
         timeout = self.config.supervisor.stop_timeout_s
         for group in ("actor", "learner", "replay"):
             members = [c for c in self.children if c.service == group and c.proc is not None]
@@ -162,7 +183,7 @@ class Supervisor:
                     c.proc.wait()
                 c.last_exit = c.proc.returncode
                 log.info("%s stopped (exit %s)", c.name, c.last_exit)
-        self.status = "stopped"
+        self.status = "failed" if self.failed else "stopped"
         self.write_state()
         if self.session is not None:
             self.session.close()
@@ -172,6 +193,7 @@ class Supervisor:
         if self.session is None:
             return
         fields = {"status": self.status, "restarts": sum(c.restarts for c in self.children),
+                  "persist_errors": self.persist_errors, "failed": self.failed or "",
                   "children": len(self.children), "alive": len(self.board.alive()), "pid": os.getpid()}
         self._stats_pub.put(protocol.encode_stats("supervisor", "0", fields))
 
@@ -181,6 +203,7 @@ class Supervisor:
             "run": self.config.run,
             "listen": self.config.listen,
             "status": self.status,
+            "failed": self.failed,
             "supervisor_pid": os.getpid(),
             "updated": time.time(),
             "services": {
@@ -189,7 +212,13 @@ class Supervisor:
                 for c in self.children
             },
         }
-        atomic_write(RunPaths(self.run_path).state, lambda tmp: tmp.write_text(json.dumps(state, indent=2)))
+        try:
+            atomic_write(RunPaths(self.run_path).state, lambda tmp: tmp.write_text(json.dumps(state, indent=2)),
+                         keep_previous=False)
+        except OSError as exc:
+            self.persist_errors += 1
+            log.error("could not write %s (%s); persist_errors=%d", RunPaths(self.run_path).state, exc,
+                      self.persist_errors)
 
     # --------------------------------------------------------------------------------- totals
     def totals(self) -> dict:

@@ -14,8 +14,10 @@ When the replay raises back-pressure (`replay/flow`), the loop pauses before the
 from __future__ import annotations
 
 import logging
+import secrets
 import threading
 import time
+from collections import deque
 
 import gymnasium as gym
 import numpy as np
@@ -72,34 +74,82 @@ class WeightsClient:
 
 
 class TransitionWriter:
-    """Preallocated rows; `flush` puts them as one message (BLOCK: transitions are never dropped)."""
+    """Preallocated rows; `flush` puts them as one numbered message (BLOCK: never dropped by Zenoh).
 
-    def __init__(self, shell: ServiceShell, actor_id: str, rows: int):
+    Every message carries its place in this actor's stream (`protocol.Stream`). Published messages
+    stay in a bounded resend buffer until the replay reports them durable; a restarted replay gets
+    them again (`resend`). `full_backlog()` tells the loop to stop stepping meanwhile.
+    """
+
+    def __init__(self, shell: ServiceShell, actor_id: str, rows: int, resend_rows: int):
         self.actor_id = actor_id
         self.rows = rows
+        self.resend_rows = resend_rows
         self.buf = TransitionBatch.zeros(rows, OBS_DIM, ACT_DIM)
         self.n = 0
         self.published = 0
+        self.resent = 0
+        self.incarnation = secrets.randbits(62) + 1
+        self.seq = 0  # stream index of the next row
+        self.backlog: deque[tuple[int, int, bytes, float]] = deque()  # (first_seq, n, payload, sent at)
+        self.backlog_rows = 0
         self._pub = shell.session.declare_publisher(
             shell.keys.transitions(actor_id), congestion_control=zenoh.CongestionControl.BLOCK
         )
 
-    def add_row(self, batch: TransitionBatch, j: int) -> None:
-        """Copy row j of `batch` into the next free row."""
+    def add_rows(self, batch: TransitionBatch, start: int, stop: int) -> int:
+        """Copy rows [start, stop) of `batch` into the free rows (as many as fit); returns how many."""
+        k = min(stop - start, self.rows - self.n)
         for f in FIELD_NAMES:
-            getattr(self.buf, f)[self.n] = getattr(batch, f)[j]
-        self.n += 1
+            getattr(self.buf, f)[self.n : self.n + k] = getattr(batch, f)[start : start + k]
+        self.n += k
+        return k
 
     def full(self) -> bool:
         return self.n >= self.rows
+
+    def full_backlog(self) -> bool:
+        return self.backlog_rows >= self.resend_rows
+
+    @property
+    def base(self) -> int:
+        return self.backlog[0][0] if self.backlog else self.seq
 
     def flush(self) -> None:
         if self.n == 0:
             return
         batch = self.buf.select(slice(0, self.n))
-        self._pub.put(protocol.encode_transitions(self.actor_id, batch))
+        payload = protocol.encode_transitions(self.actor_id, batch, protocol.Stream(self.incarnation, self.seq,
+                                                                                     self.base))
+        self._pub.put(payload)
+        self.backlog.append((self.seq, self.n, payload, time.monotonic()))
+        self.backlog_rows += self.n
+        self.seq += self.n
         self.published += self.n
         self.n = 0
+
+    def acknowledge(self, durable: int) -> None:
+        """Forget messages the replay holds durably (every row before `durable`)."""
+        while self.backlog and self.backlog[0][0] + self.backlog[0][1] <= durable:
+            self.backlog_rows -= self.backlog.popleft()[1]
+
+    def resend(self, received: int) -> int:
+        """Publish again every kept message that ends after `received`; returns the rows sent."""
+        rows = 0
+        now = time.monotonic()
+        for i, (first, n, payload, _t) in enumerate(self.backlog):
+            if first + n > received:
+                self._pub.put(payload)
+                self.backlog[i] = (first, n, payload, now)
+                rows += n
+        self.resent += rows
+        return rows
+
+    def oldest_unreceived_age(self, received: int) -> float:
+        for first, n, _p, t in self.backlog:
+            if first + n > received:
+                return time.monotonic() - t
+        return 0.0
 
 
 class ActorServer:
@@ -121,9 +171,15 @@ class ActorServer:
         self.core = ActorCore(envs, self.encoder.policy_obs, actor,
                               Noise(ac.noise, ac.noise_sigma, ac.ou_theta, len(envs), rng), rng,
                               n_step=ac.n_step, gamma=config.learner.gamma, episode_base=episode_base)
-        self.writer = TransitionWriter(shell, shell.id, ac.publish_batch)
+        self.writer = TransitionWriter(shell, shell.id, ac.publish_batch, ac.resend_buffer)
         self.publish_interval_s = ac.publish_interval_s
         self.insert_ok = True
+        self._flow_lock = threading.Lock()
+        self._flow: tuple[protocol.Flow, float] | None = None  # the newest flow message and when it came
+        self._replay_epoch = 0
+        self._last_resend = 0.0
+        self.replay_received = 0
+        self.blocked_s = 0.0  # time spent not stepping because the resend buffer was full
         self._flow_sub = shell.session.declare_subscriber(shell.keys.flow, self._on_flow)
         self.steps = RateMeter()
         self.throttled_s = 0.0
@@ -131,17 +187,52 @@ class ActorServer:
 
     def _on_flow(self, sample) -> None:
         try:
-            ok, _size = protocol.decode_flow(sample.payload.to_bytes())
+            flow = protocol.decode_flow_state(sample.payload.to_bytes())
         except protocol.ProtocolError as exc:
             self.shell.reject("flow", exc)
             return
-        self.insert_ok = ok
+        self.insert_ok = flow.insert_ok
+        with self._flow_lock:
+            self._flow = (flow, time.monotonic())
+
+    RESEND_AFTER_S = 2.0
+
+    def sync_with_replay(self) -> None:
+        """Drop what the replay holds durably; resend what a restarted (or deaf) replay misses."""
+        with self._flow_lock:
+            latest, self._flow = self._flow, None
+        if latest is None:
+            return
+        flow, _seen = latest
+        w = self.writer
+        mark = flow.actors.get(w.actor_id)
+        ours = mark is not None and mark.incarnation == w.incarnation
+        received = mark.received if ours else w.base
+        self.replay_received = received
+        if ours:
+            w.acknowledge(mark.durable)
+        now = time.monotonic()
+        if flow.epoch != self._replay_epoch:
+            if self._replay_epoch:
+                rows = w.resend(received)
+                log.info("actor %s: replay restarted (epoch %x); resent %d transitions from row %d",
+                         w.actor_id, flow.epoch, rows, received)
+            self._replay_epoch = flow.epoch
+            self._last_resend = now
+        elif (received < w.seq and now - self._last_resend > self.RESEND_AFTER_S
+              and w.oldest_unreceived_age(received) > self.RESEND_AFTER_S):
+            rows = w.resend(received)
+            self._last_resend = now
+            log.warning("actor %s: the replay did not get rows from %d on; resent %d", w.actor_id, received, rows)
 
     def stats(self) -> dict:
         return {
             **self.core.stats(),
             "steps_per_s": self.steps.tick(),
             "published": self.writer.published,
+            "resent": self.writer.resent,
+            "not_durable": self.writer.backlog_rows,
+            "blocked_s": self.blocked_s,
             "throttled_s": self.throttled_s,
         }
 
@@ -155,6 +246,13 @@ class ActorServer:
             if update is not None:
                 core.load_weights(*update)
                 log.debug("actor %s: weights version %d", self.shell.id, update[0])
+            self.sync_with_replay()
+            if self.writer.full_backlog():  # the replay has not made our rows durable: wait for it
+                t0 = time.perf_counter()
+                stop.wait(0.02)
+                self.blocked_s += time.perf_counter() - t0
+                self.shell.maybe_publish_stats(self.stats)
+                continue
             if not self.insert_ok:
                 t0 = time.perf_counter()
                 stop.wait(0.01)
@@ -163,8 +261,9 @@ class ActorServer:
                 continue
             batch = core.step()
             self.steps.add(len(core.envs))
-            for i in range(len(batch)):
-                self.writer.add_row(batch, i)
+            i = 0
+            while i < len(batch):
+                i += self.writer.add_rows(batch, i, len(batch))
                 if self.writer.full():
                     self.writer.flush()
                     last_flush = time.monotonic()
@@ -174,8 +273,11 @@ class ActorServer:
             self.shell.maybe_publish_stats(self.stats)
         self.writer.flush()
         self.shell.maybe_publish_stats(self.stats, force=True)
-        # Zenoh has no flush: give the last (BLOCK) batch a moment to leave before the session closes.
-        time.sleep(0.3)
+        # Zenoh has no flush: wait (briefly) until the replay reports our last rows received.
+        deadline = time.monotonic() + 2.0
+        while self.replay_received < self.writer.seq and time.monotonic() < deadline:
+            time.sleep(0.05)
+            self.sync_with_replay()
         core.close()
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import itertools
 import logging
+import os
 import queue
 import threading
 import time
@@ -21,13 +22,63 @@ import zenoh
 
 from common import protocol
 from common.config import RunConfig
+from common.persist import Persister, clean_temp, load_generations, previous
 from common.protocol import ACT_DIM, OBS_DIM
-from common.service import RateMeter, ServiceShell, StatsBoard, atomic_write
+from common.service import RateMeter, ServiceShell, StatsBoard
 from services.learner.ddpg import DDPG, DDPGConfig
 
 log = logging.getLogger(__name__)
 
 _DONE = object()
+
+
+def _cpu_copy(obj):
+    """A deep copy of a state dict with every tensor cloned to the CPU (safe to save in a thread)."""
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().to("cpu", copy=True)
+    if isinstance(obj, dict):
+        return {k: _cpu_copy(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return type(obj)(_cpu_copy(v) for v in obj)
+    return obj
+
+
+class VersionFile:
+    """The highest weights version ever published, rewritten in place before each publish.
+
+    A plain write (no fsync) survives a kill -9 of the process; it is fsync'ed with each checkpoint's
+    generation and at shutdown.
+    """
+
+    WIDTH = 24
+
+    def __init__(self, path: Path):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self._fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        raw = os.pread(self._fd, self.WIDTH, 0)
+        try:
+            self.highest = int(raw.decode().strip() or 0)
+        except ValueError:
+            log.error("%s holds %r, not a version; counting from 0", path, raw[:40])
+            self.highest = 0
+        self.errors = 0
+
+    def record(self, version: int) -> None:
+        if version <= self.highest:
+            return
+        self.highest = version
+        try:
+            os.pwrite(self._fd, str(version).ljust(self.WIDTH).encode(), 0)
+        except OSError as exc:
+            self.errors += 1
+            log.error("could not record weights version %d: %s", version, exc)
+
+    def close(self) -> None:
+        try:
+            os.fsync(self._fd)
+        except OSError:
+            pass
+        os.close(self._fd)
 
 
 class PrefetchSampler:
@@ -114,8 +165,21 @@ class LearnerServer:
         self.metrics: dict[str, float] = {}
         self.lag = (0, 0.0, 0)
         self.wait_s = 0.0
-        if resume and checkpoint_file.exists():
+        self.persist = Persister()
+        self.skipped_updates = 0
+        self._ckpt_thread: threading.Thread | None = None
+        self.last_checkpoint = time.time()
+        self.version_offset = 0
+        if resume:
             self._restore()
+        else:  # a new run: an older run's checkpoint must not come back at the first restart
+            for old in (checkpoint_file, previous(checkpoint_file)):
+                old.unlink(missing_ok=True)
+        clean_temp(checkpoint_file)
+        # Versions never go backwards, not even across a restart from an older checkpoint: the highest
+        # version ever published is kept on disk, and the restarted learner continues above it.
+        self._version_file = VersionFile(checkpoint_file.with_name("version"))
+        self.version_offset = max(self.version_offset, self._version_file.highest + 1 - self.ddpg.updates, 0)
         self.updates.total = self.ddpg.updates
         self._latest_weights = b""
         keys = shell.keys
@@ -131,21 +195,48 @@ class LearnerServer:
         self.publish()
 
     def _restore(self) -> None:
-        # weights_only: a planted checkpoint cannot run code on load
-        state = torch.load(self.checkpoint_file, map_location=self.ddpg.device, weights_only=True)
+        # weights_only: a planted checkpoint cannot run code on load. A corrupt or truncated file is
+        # set aside and the previous generation used (CorruptFileError when none loads).
+        loaded = load_generations(self.checkpoint_file, lambda p: torch.load(
+            p, map_location=self.ddpg.device, weights_only=True), "learner checkpoint")
+        if loaded is None:
+            log.info("learner: no checkpoint at %s; starting from scratch", self.checkpoint_file)
+            return
+        state, used = loaded
         self.ddpg.load_state_dict(state["ddpg"])
         self.version = int(state["version"])
-        log.info("learner resumed from %s: %d updates, version %d", self.checkpoint_file, self.ddpg.updates,
-                 self.version)
+        self.version_offset = int(state.get("version_offset", 0))
+        log.info("learner resumed from %s: %d updates, version %d", used, self.ddpg.updates, self.version)
 
-    def checkpoint(self) -> None:
-        state = {"ddpg": self.ddpg.state_dict(), "version": self.version, "time": time.time()}
-        atomic_write(self.checkpoint_file, lambda tmp: torch.save(state, tmp))
-        log.info("learner checkpoint: %d updates to %s", self.ddpg.updates, self.checkpoint_file)
+    def checkpoint(self, background: bool = False) -> None:
+        """Copy the state here (fast), write it in a thread of its own (fsync'ed, two generations)."""
+        if self._ckpt_thread is not None and self._ckpt_thread.is_alive():
+            if background:
+                return
+            self._ckpt_thread.join()
+        state = {"ddpg": _cpu_copy(self.ddpg.state_dict()), "version": self.version,
+                 "version_offset": self.version_offset, "time": time.time()}
+        updates = self.ddpg.updates
+
+        def write() -> None:
+            if self.persist.write(self.checkpoint_file, lambda tmp: torch.save(state, tmp), "learner checkpoint"):
+                self.last_checkpoint = state["time"]
+                log.info("learner checkpoint: %d updates to %s", updates, self.checkpoint_file)
+
+        if background:
+            self._ckpt_thread = threading.Thread(target=write, name="learner-checkpoint", daemon=True)
+            self._ckpt_thread.start()
+        else:
+            write()
 
     def publish(self) -> None:
-        self.version = self.ddpg.updates
-        self._latest_weights = protocol.encode_weights(self.version, self.ddpg.actor_weights())
+        self.version = self.ddpg.updates + self.version_offset
+        weights = self.ddpg.actor_weights()
+        if not all(np.isfinite(w).all() for w in weights.values()):
+            log.error("learner: actor weights are not finite at update %d; not published", self.ddpg.updates)
+            return
+        self._version_file.record(self.version)  # on disk before it is on the bus
+        self._latest_weights = protocol.encode_weights(self.version, weights)
         self._pub.put(self._latest_weights)
 
     def _on_weights_query(self, query) -> None:
@@ -164,6 +255,8 @@ class LearnerServer:
             "not_ready": self.sampler.not_ready,
             "wait_s": self.wait_s,
             "device": str(self.ddpg.device),
+            "persist_errors": self.persist.errors,
+            "checkpoint_age_s": time.time() - self.last_checkpoint,
         }
         out.update({k.replace("/", "_"): v for k, v in self.metrics.items()})
         return out
@@ -205,10 +298,11 @@ class LearnerServer:
                 self._log_tb()
             self.shell.maybe_publish_stats(self.stats)
             if self.checkpoint_interval_s > 0 and time.monotonic() - last_ckpt > self.checkpoint_interval_s:
-                self.checkpoint()
+                self.checkpoint(background=True)
                 last_ckpt = time.monotonic()
         self.publish()
         self.checkpoint()
+        self._version_file.close()
         self.shell.maybe_publish_stats(self.stats, force=True)
         self.sampler.close()
         if self._tb is not None:

@@ -10,7 +10,9 @@ limiter holds the learner back.
 
 from __future__ import annotations
 
+import json
 import logging
+import secrets
 import threading
 import time
 from pathlib import Path
@@ -21,9 +23,12 @@ import zenoh
 from common import protocol
 from common.buffer import ReplayBuffer
 from common.config import RunConfig
+from common.persist import Persister, atomic_write, clean_temp, load_generations, previous
 from common.protocol import ACT_DIM, OBS_DIM
-from common.service import RateMeter, ServiceShell, atomic_write
+from common.service import RateMeter, ServiceShell
+from services.replay.log import ReplayLog, read_segments
 from services.replay.rate_limiter import RateLimiter
+from services.replay.streams import StreamTracker
 
 log = logging.getLogger(__name__)
 
@@ -37,14 +42,14 @@ def snapshot_state(buffer: ReplayBuffer, limiter: RateLimiter, extra: dict) -> t
     return arrays, meta
 
 
+def write_snapshot(tmp: Path, arrays: dict, meta: dict) -> None:
+    """Write a `snapshot_state` copy as one .npz file (atomic replacement is the caller's)."""
+    with open(tmp, "wb") as fh:
+        np.savez(fh, **arrays, **{f"meta_{k}": np.asarray(v) for k, v in meta.items()})
+
+
 def save_snapshot(path: Path, arrays: dict, meta: dict) -> None:
-    """Write a `snapshot_state` copy as one atomically replaced .npz file."""
-
-    def write(tmp: Path) -> None:
-        with open(tmp, "wb") as fh:
-            np.savez(fh, **arrays, **{f"meta_{k}": np.asarray(v) for k, v in meta.items()})
-
-    atomic_write(path, write)
+    atomic_write(path, lambda tmp: write_snapshot(tmp, arrays, meta))
 
 
 def load_snapshot(path: Path, limiter_settings: dict) -> tuple[ReplayBuffer, RateLimiter, dict]:
@@ -59,32 +64,63 @@ def load_snapshot(path: Path, limiter_settings: dict) -> tuple[ReplayBuffer, Rat
 
 
 class ReplayServer:
-    """Wires ReplayBuffer + RateLimiter to the bus. Thread-safe: Zenoh callbacks run on its threads."""
+    """Wires ReplayBuffer + RateLimiter + the log to the bus. Zenoh callbacks run on its threads.
+
+    Durability: every stored message is appended to the log; about once a second the log is
+    fsync'ed (group commit) and the per-actor durable watermarks advance and go out on `replay/flow`.
+    Actors keep what is not durable yet and resend it to a restarted replay. Snapshots (in a thread
+    of their own) rotate the log, so recovery is: the newest loadable snapshot, then the log after it.
+    """
 
     def __init__(self, shell: ServiceShell, capacity: int, samples_per_insert: float, min_size_to_sample: int,
                  error_buffer: float, max_sample_batch: int, snapshot_file: Path, snapshot_interval_s: float,
-                 seed: int, resume: bool):
+                 seed: int, resume: bool, log_enabled: bool = True, commit_interval_s: float = 1.0):
         self.shell = shell
         self.max_sample_batch = max_sample_batch
         self.snapshot_file = snapshot_file
         self.snapshot_interval_s = snapshot_interval_s
+        self.commit_interval_s = commit_interval_s
+        self.persist = Persister()
+        self.epoch = secrets.randbits(62) + 1
+        self.lock = threading.Lock()
+        self.tracker = StreamTracker()
         settings = dict(samples_per_insert=samples_per_insert, min_size_to_sample=min_size_to_sample,
                         error_buffer=error_buffer)
-        if resume and snapshot_file.exists():
-            self.buffer, self.limiter, meta = load_snapshot(snapshot_file, settings)
-            log.info("replay restored %d transitions (%d inserted in all) from %s", self.buffer.size,
-                     self.buffer.total_inserted, snapshot_file)
-        else:
-            self.buffer = ReplayBuffer(capacity, OBS_DIM, ACT_DIM)
-            self.limiter = RateLimiter(**settings)
+        self.buffer = ReplayBuffer(capacity, OBS_DIM, ACT_DIM)
+        self.limiter = RateLimiter(**settings)
+        self.recovered_from_log = 0
+        self.bad_log_frames = 0
+        log_folder = snapshot_file.parent / "log"
+        log_from = 0
+        if resume:
+            t0 = time.perf_counter()
+            loaded = load_generations(snapshot_file, lambda p: load_snapshot(p, settings), "replay snapshot")
+            if loaded is not None:
+                (self.buffer, self.limiter, meta), used = loaded
+                self.tracker = StreamTracker.from_state(json.loads(meta.get("streams", "{}")))
+                log_from = int(meta.get("log_from", 0))
+                log.info("replay restored %d transitions (%d inserted in all) from %s", self.buffer.size,
+                         self.buffer.total_inserted, used)
+            if log_enabled:
+                self._recover_log(log_folder, log_from)
+            self.tracker.all_durable()
+            log.info("replay recovery: %d transitions from the log, %.2f s", self.recovered_from_log,
+                     time.perf_counter() - t0)
+        else:  # a new run: files an older run left here must not come back at the first restart
+            for old in (snapshot_file, previous(snapshot_file)):
+                old.unlink(missing_ok=True)
+        clean_temp(snapshot_file)
+        self.log = ReplayLog(log_folder, fresh=not resume) if log_enabled else None
+        self._log_from = self.log.segment if self.log else 0
+        self._prev_log_from = log_from
         self.rng = np.random.default_rng(seed)
-        self.lock = threading.Lock()
         self.inserts = RateMeter()
         self.samples = RateMeter()
         self.batches = RateMeter()
         self.not_ready = 0
         self.per_actor: dict[str, int] = {}
         self._insert_ok = True
+        self._snapshot_thread: threading.Thread | None = None
         keys = shell.keys
         s = shell.session
         self._flow = s.declare_publisher(keys.flow)
@@ -94,23 +130,50 @@ class ReplayServer:
             self._on_transitions, indirect=False))
         self._queryable = s.declare_queryable(keys.replay_sample, zenoh.handlers.Callback(
             self._on_sample, indirect=False))
+        self.publish_flow()
+
+    def _recover_log(self, folder: Path, first: int) -> None:
+        for payload in read_segments(folder, first):
+            try:
+                m = protocol.decode_transition_message(payload, OBS_DIM, ACT_DIM, copy=False)
+            except protocol.ProtocolError as exc:
+                self.bad_log_frames += 1
+                log.warning("replay log: a frame does not decode (%s); skipped", exc)
+                continue
+            self._store(m, None)
+            self.recovered_from_log += len(m.batch)
+
+    def _store(self, m: protocol.TransitionsMessage, payload: bytes | None) -> bool:
+        """Admit and store one decoded message (call under the lock); log it when `payload` is given."""
+        rows = self.tracker.admit(m.actor, m.stream, len(m.batch))
+        if rows is None:
+            return False
+        batch = m.batch if rows == slice(0, len(m.batch)) else m.batch.select(rows)
+        n = len(batch)
+        if n == 0:
+            return False
+        self.buffer.add(batch)
+        self.limiter.on_insert(n)
+        if payload is not None and self.log is not None:
+            self.log.append(payload)
+        return True
 
     # Zenoh threads ---------------------------------------------------------------------------
     def _on_transitions(self, sample) -> None:
+        payload = sample.payload.to_bytes()
         try:
             actor = self.shell.keys.actor_of(str(sample.key_expr))
-            sender, batch = protocol.decode_transitions(sample.payload.to_bytes(), OBS_DIM, ACT_DIM, copy=False)
-            if sender != actor:
-                raise protocol.ProtocolError(f"actor id in message {sender!r} differs from key's {actor!r}")
+            m = protocol.decode_transition_message(payload, OBS_DIM, ACT_DIM, copy=False)
+            if m.actor != actor:
+                raise protocol.ProtocolError(f"actor id in message {m.actor!r} differs from key's {actor!r}")
         except protocol.ProtocolError as exc:
             self.shell.reject("transitions", exc)
             return
-        n = len(batch)
         with self.lock:
-            self.buffer.add(batch)
-            self.limiter.on_insert(n)
-            self.inserts.add(n)
-            self.per_actor[actor] = self.per_actor.get(actor, 0) + n
+            if self._store(m, payload):
+                n = len(m.batch)
+                self.inserts.add(n)
+                self.per_actor[actor] = self.per_actor.get(actor, 0) + n
             ok = self.limiter.can_insert(1)
         self._set_insert_ok(ok)
 
@@ -146,11 +209,35 @@ class ReplayServer:
         """Tell the actors at once when the limiter's verdict on inserts changes."""
         if ok != self._insert_ok:
             self._insert_ok = ok
-            self._flow.put(protocol.encode_flow(ok, self.buffer.size))
+            self.publish_flow()
 
     # main thread -----------------------------------------------------------------------------
+    def publish_flow(self) -> None:
+        with self.lock:
+            payload = protocol.encode_flow(self._insert_ok, self.buffer.size, self.epoch, self.tracker.marks())
+        self._flow.put(payload)
+
+    def commit(self) -> None:
+        """Group commit: fsync the log, then advance the durable watermarks to what it holds."""
+        if self.log is None:
+            with self.lock:
+                self.tracker.all_durable()
+            return
+        with self.lock:
+            fd = self.log.flush()
+            marks = self.tracker.received_marks()
+        try:
+            self.log.sync(fd)
+        except OSError as exc:
+            self.persist.errors += 1
+            log.error("replay log fsync failed (%s); persist_errors=%d", exc, self.persist.errors)
+            return
+        with self.lock:
+            self.tracker.make_durable(marks)
+
     def stats(self) -> dict:
         with self.lock:
+            t = self.tracker
             return {
                 "size": self.buffer.size,
                 "capacity": self.buffer.capacity,
@@ -162,32 +249,72 @@ class ReplayServer:
                 "not_ready": self.not_ready,
                 "insert_ok": self._insert_ok,
                 "actors": len(self.per_actor),
+                "lost": t.lost,
+                "duplicates": t.duplicates,
+                "out_of_order": t.out_of_order,
+                "missing": t.missing,
+                "not_durable": sum(s.received - s.durable for s in t.actors.values()),
+                "recovered_from_log": self.recovered_from_log,
+                "persist_errors": self.persist.errors,
+                "log": self.log is not None,
+                "log_bytes": self.log.bytes_written if self.log else 0,
+                "epoch": self.epoch,
             }
 
-    def snapshot(self) -> None:
+    def _snapshot_copy(self) -> tuple[dict, dict]:
+        with self.lock:  # copy and rotate under the lock (fast); write outside it
+            log_from = self.log.rotate() if self.log is not None else 0
+            extra = {"rejected": self.shell.rejected, "log_from": log_from,
+                     "streams": json.dumps(self.tracker.state())}
+            return snapshot_state(self.buffer, self.limiter, extra)
+
+    def _write_snapshot(self, arrays: dict, meta: dict) -> None:
         t0 = time.perf_counter()
-        with self.lock:  # copy under the lock (fast); write outside it, so ingest never waits on the disk
-            arrays, meta = snapshot_state(self.buffer, self.limiter, {"rejected": self.shell.rejected})
-        save_snapshot(self.snapshot_file, arrays, meta)
-        size = meta["size"]
-        log.info("replay snapshot: %d transitions to %s in %.2f s", size, self.snapshot_file,
+        if not self.persist.write(self.snapshot_file, lambda tmp: write_snapshot(tmp, arrays, meta), "replay snapshot"):
+            return
+        if self.log is not None:  # keep the segments the previous generation needs, drop older ones
+            self.log.drop_before(self._prev_log_from)
+            self._prev_log_from = meta["log_from"]
+        log.info("replay snapshot: %d transitions to %s in %.2f s", meta["size"], self.snapshot_file,
                  time.perf_counter() - t0)
 
+    def snapshot(self, background: bool = False) -> None:
+        if self._snapshot_thread is not None and self._snapshot_thread.is_alive():
+            if background:
+                return  # one at a time
+            self._snapshot_thread.join()
+        arrays, meta = self._snapshot_copy()
+        if background:
+            self._snapshot_thread = threading.Thread(target=self._write_snapshot, args=(arrays, meta),
+                                                     name="replay-snapshot", daemon=True)
+            self._snapshot_thread.start()
+        else:
+            self._write_snapshot(arrays, meta)
+
     def serve(self) -> None:
-        last_snapshot = time.monotonic()
+        last_snapshot = last_commit = time.monotonic()
         last_flow = 0.0
         while not self.shell.stop.wait(0.05):
             self.shell.maybe_publish_stats(self.stats)
             now = time.monotonic()
+            if now - last_commit >= self.commit_interval_s:
+                self.commit()
+                last_commit = now
+                last_flow = 0.0  # tell the actors the new durable marks at once
             if now - last_flow > 0.25:  # repeat the flow state for late joiners and lost samples
-                self._flow.put(protocol.encode_flow(self._insert_ok, self.buffer.size))
+                self.publish_flow()
                 last_flow = now
             if self.snapshot_interval_s > 0 and now - last_snapshot > self.snapshot_interval_s:
-                self.snapshot()
-                last_snapshot = now
+                self.snapshot(background=True)
+                # after a failed write, try again sooner than a whole interval later
+                last_snapshot = now if self.persist.errors == 0 else now - self.snapshot_interval_s + 5.0
         self._sub.undeclare()
         self._queryable.undeclare()
+        self.commit()
         self.snapshot()
+        if self.log is not None:
+            self.log.close()
+        self.publish_flow()
         self.shell.maybe_publish_stats(self.stats, force=True)
 
 
@@ -200,5 +327,6 @@ def run(config: RunConfig, connect: list[str], service_id: str = "0", resume: bo
             min_size_to_sample=rc.min_size_to_sample, error_buffer=rc.error_buffer,
             max_sample_batch=rc.max_sample_batch, snapshot_file=config.paths.snapshot,
             snapshot_interval_s=rc.snapshot_interval_s, seed=config.seed, resume=resume,
+            log_enabled=rc.log, commit_interval_s=rc.commit_interval_s,
         )
         server.serve()

@@ -1,0 +1,118 @@
+"""The replay's append-only log: accepted transition messages, group-committed, replayed on restart.
+
+Segments ``log-<n>.bin`` hold frames ``b"MACL" + <u32 length> + payload`` (the payload is the
+transitions message as it arrived; its arrays carry their own CRC-32). Appends go to a buffered file;
+:meth:`ReplayLog.commit` flushes and fsyncs (about once a second: a group commit). A snapshot rotates
+to a new segment and records it: recovery loads the snapshot, then reads the segments from there on.
+A torn last frame (a kill in the middle of a write) ends its segment's replay.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+import struct
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+MAGIC = b"MACL"
+_HEADER = struct.Struct("<4sI")
+_SEGMENT_RE = re.compile(r"log-(\d{8})\.bin")
+MAX_FRAME = 256 << 20
+
+
+def segment_path(folder: Path, n: int) -> Path:
+    return Path(folder) / f"log-{n:08d}.bin"
+
+
+def segments(folder: Path) -> list[int]:
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    return sorted(int(m.group(1)) for p in folder.iterdir() if (m := _SEGMENT_RE.fullmatch(p.name)))
+
+
+def read_segments(folder: Path, first: int) -> Iterator[bytes]:
+    """Payloads of every frame in segments ``first`` onwards, in order; stops a segment at a torn frame."""
+    for n in segments(folder):
+        if n < first:
+            continue
+        path = segment_path(folder, n)
+        with open(path, "rb") as fh:
+            data = fh.read()
+        pos = 0
+        while pos < len(data):
+            if pos + _HEADER.size > len(data):
+                log.warning("%s: torn frame header at byte %d of %d; the rest is ignored", path.name, pos, len(data))
+                break
+            magic, length = _HEADER.unpack_from(data, pos)
+            end = pos + _HEADER.size + length
+            if magic != MAGIC or length > MAX_FRAME or end > len(data):
+                log.warning("%s: bad or torn frame at byte %d of %d; the rest is ignored", path.name, pos, len(data))
+                break
+            yield data[pos + _HEADER.size : end]
+            pos = end
+
+
+class ReplayLog:
+    """Appends (any thread, under the caller's lock) and group commits (one thread)."""
+
+    def __init__(self, folder: Path, fresh: bool):
+        self.folder = Path(folder)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        if fresh:
+            for n in segments(self.folder):
+                segment_path(self.folder, n).unlink()
+        existing = segments(self.folder)
+        self.segment = (existing[-1] + 1) if existing else 1
+        self._fh = open(segment_path(self.folder, self.segment), "ab", buffering=1 << 20)
+        self._io_lock = threading.Lock()  # orders flush/rotate against appends from Zenoh threads
+        self.bytes_written = 0
+        self.commits = 0
+
+    def append(self, payload: bytes | memoryview) -> None:
+        with self._io_lock:
+            self._fh.write(_HEADER.pack(MAGIC, len(payload)))
+            self._fh.write(payload)
+            self.bytes_written += _HEADER.size + len(payload)
+
+    def flush(self) -> int:
+        """Hand buffered frames to the OS (call under the replay's lock); returns the fd to fsync."""
+        with self._io_lock:
+            self._fh.flush()
+            return self._fh.fileno()
+
+    def sync(self, fd: int) -> None:
+        """fsync what :meth:`flush` handed over (outside the replay's lock: appends go on meanwhile)."""
+        os.fsync(fd)
+        self.commits += 1
+
+    def rotate(self) -> int:
+        """Close the current segment (flushed and fsync'ed) and start the next; returns its number."""
+        with self._io_lock:
+            self._fh.flush()
+            os.fsync(self._fh.fileno())
+            self._fh.close()
+            self.segment += 1
+            self._fh = open(segment_path(self.folder, self.segment), "ab", buffering=1 << 20)
+            return self.segment
+
+    def drop_before(self, n: int) -> int:
+        """Delete segments older than ``n`` (their frames are in a durable snapshot)."""
+        gone = 0
+        for s in segments(self.folder):
+            if s < n:
+                segment_path(self.folder, s).unlink(missing_ok=True)
+                gone += 1
+        return gone
+
+    def close(self) -> None:
+        with self._io_lock:
+            if not self._fh.closed:
+                self._fh.flush()
+                os.fsync(self._fh.fileno())
+                self._fh.close()
