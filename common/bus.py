@@ -18,7 +18,9 @@ import logging
 import re
 import socket
 import threading
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -29,6 +31,23 @@ MODES = ("peer", "client", "router")
 _ENDPOINT_RE = re.compile(r"(tcp|udp|tls|quic|ws|unixsock-stream)/\S+")
 _WILDCARD_HOSTS = ("0.0.0.0", "[::]")
 _log_initialised = False
+
+
+@dataclass(frozen=True)
+class TlsFiles:
+    """PEM files of one bus identity for mutual TLS: the CA that signs every identity, and this one's
+    certificate and private key (``common.certs.load_identity(dir, name).tls`` gives them)."""
+
+    ca: str
+    cert: str
+    key: str
+
+    def check(self) -> TlsFiles:
+        missing = [f"{what}={path}" for what, path in (("ca", self.ca), ("cert", self.cert), ("key", self.key))
+                   if not Path(path).is_file()]
+        if missing:
+            raise ValueError(f"tls: missing file(s) {', '.join(missing)} (make them with `mac certs`)")
+        return self
 
 
 def init_zenoh_logging(level: str = "error") -> None:
@@ -63,11 +82,19 @@ def zenoh_config(
     multicast: bool = False,
     gossip: bool = True,
     overrides: Mapping[str, Any] | None = None,
+    tls: TlsFiles | None = None,
+    max_message_size: int | None = None,
+    access_control: Mapping[str, Any] | None = None,
 ) -> zenoh.Config:
     """A Zenoh config with explicit endpoints and multicast scouting off unless asked for.
 
-    ``overrides`` maps config paths (``"transport/shared_memory/enabled"``) to JSON values and is
-    applied last.
+    ``tls`` turns on mutual TLS: every endpoint must be ``tls/...``, only the TLS link protocol is
+    enabled, this identity's certificate is presented both when listening and when connecting, and
+    the peer must present one signed by ``tls.ca`` (``enable_mtls`` on both sides). A router gets
+    ``access_control`` (:func:`acl_config`), which names identities by certificate common name.
+    ``max_message_size`` bounds what a link accepts (``transport/link/rx/max_message_size``; Zenoh's
+    default is 1 GiB). ``overrides`` maps config paths (``"transport/shared_memory/enabled"``) to JSON
+    values and is applied last.
     """
     if mode not in MODES:
         raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
@@ -77,6 +104,19 @@ def zenoh_config(
         raise ValueError("client mode needs at least one connect endpoint (multicast discovery is off)")
     if mode == "router" and not listen_eps:
         raise ValueError("router mode needs at least one listen endpoint, e.g. 'tcp/127.0.0.1:7447'")
+    if tls is not None:
+        if not isinstance(tls, TlsFiles):
+            raise ValueError(f"tls: expected a TlsFiles, got {type(tls).__name__}")
+        plain = [e for e in (*listen_eps, *connect_eps) if not e.startswith("tls/")]
+        if plain:
+            raise ValueError(f"tls: a secure session takes tls/ endpoints only, got {plain}")
+        tls.check()
+    if max_message_size is not None and (isinstance(max_message_size, bool) or not isinstance(max_message_size, int)
+                                         or max_message_size < 1024):
+        raise ValueError(f"max_message_size: expected an int >= 1024 bytes, got {max_message_size!r}")
+    if access_control is not None and tls is None:
+        log.warning("access_control without tls: no peer has a certificate name, so only rules for "
+                    "subjects without cert_common_names can ever match")
     config = zenoh.Config()
     settings: dict[str, Any] = {
         "mode": mode,
@@ -86,6 +126,21 @@ def zenoh_config(
         "scouting/multicast/enabled": bool(multicast),
         "scouting/gossip/enabled": bool(gossip),
     }
+    if tls is not None:
+        settings.update({
+            "transport/link/protocols": ["tls"],
+            "transport/link/tls/root_ca_certificate": str(tls.ca),
+            "transport/link/tls/listen_certificate": str(tls.cert),
+            "transport/link/tls/listen_private_key": str(tls.key),
+            "transport/link/tls/connect_certificate": str(tls.cert),
+            "transport/link/tls/connect_private_key": str(tls.key),
+            "transport/link/tls/enable_mtls": True,
+            "transport/link/tls/verify_name_on_connect": True,
+        })
+    if max_message_size is not None:
+        settings["transport/link/rx/max_message_size"] = int(max_message_size)
+    if access_control is not None:
+        settings["access_control"] = dict(access_control)
     settings.update(overrides or {})
     for path, value in settings.items():
         try:
@@ -99,8 +154,10 @@ def open_session(mode: str = "peer", **settings: Any) -> zenoh.Session:
     """Open a session from :func:`zenoh_config` settings. Close it (or use ``with``) when done."""
     config = zenoh_config(mode, **settings)
     session = zenoh.open(config)
-    log.info("zenoh session %s open: mode=%s listen=%s connect=%s", session.zid(), mode,
-             list(settings.get("listen", ())), list(settings.get("connect", ())))
+    log.info("zenoh session %s open: mode=%s listen=%s connect=%s%s", session.zid(), mode,
+             list(settings.get("listen", ())), list(settings.get("connect", ())),
+             " (mutual TLS" + (", access control)" if settings.get("access_control") else ")")
+             if settings.get("tls") else "")
     return session
 
 
@@ -110,6 +167,11 @@ def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
         s.bind((host, 0))
         port = s.getsockname()[1]
     return f"tcp/{host}:{port}"
+
+
+def free_tls_endpoint(host: str = "127.0.0.1") -> str:
+    """``tls/<host>:<port>`` on a port that was free a moment ago (TLS runs over TCP)."""
+    return "tls/" + free_tcp_endpoint(host).removeprefix("tcp/")
 
 
 def _wait_matching(entity: Any, what: str, key_expr: str, timeout_s: float) -> None:
@@ -171,3 +233,132 @@ def wait_for_liveliness(session: zenoh.Session, key_expr: str, timeout_s: float 
     finally:
         subscriber.undeclare()
     return found[0]
+
+
+# ------------------------------------------------------------------------------------ access control
+#
+# Zenoh's access control runs in the router, on each client's link: "ingress" is what the client sends
+# the router, "egress" what the router sends the client. A message passes when a rule of the client's
+# subject (its certificate's common name) allows that flow and message kind on a key expression that
+# *includes* the message's key expression (a subscriber declared on `transitions/*` needs a rule on
+# `transitions/*` or wider, not on `transitions/0`). Default deny. The router's own in-process session
+# (the supervisor's) has no link, so no rule applies to it.
+#
+# One role of a session on a key expression needs these (flow, message) pairs:
+_ROLES: dict[str, tuple[tuple[str, str], ...]] = {
+    # put, and learn that a subscriber exists (a client's publisher sends only when it knows of one,
+    # and matching status is how our services wait for their readers)
+    "put": (("ingress", "put"), ("egress", "declare_subscriber")),
+    "subscribe": (("ingress", "declare_subscriber"), ("egress", "put")),
+    "query": (("ingress", "query"), ("egress", "reply"), ("egress", "declare_queryable")),
+    "serve": (("ingress", "declare_queryable"), ("egress", "query"), ("ingress", "reply")),
+    "token": (("ingress", "liveliness_token"),),
+    "watch": (("ingress", "declare_liveliness_subscriber"), ("ingress", "liveliness_query"),
+              ("egress", "liveliness_token")),
+}
+
+
+def _grants(run: str, actors: Iterable[str]) -> dict[str, list[tuple[str, str, str]]]:
+    """identity -> [(role, key expression the role acts on, key expression of its counterpart)].
+
+    The counterpart is what the router announces back: the subscriber expression a publisher learns
+    of (`stats/**` for a stats put), the queryable a querier learns of.
+    """
+    p = f"mac/{run}"
+    stats_readers = f"{p}/stats/**"  # supervisor and operator (stats/**), learner (stats/actor/*)
+    control_reader = ("subscribe", f"{p}/control", f"{p}/control")
+
+    def service(name: str, sid: str) -> list[tuple[str, str, str]]:
+        return [("put", f"{p}/stats/{name}/{sid}", stats_readers),
+                ("token", f"{p}/alive/{name}/{sid}", f"{p}/alive/{name}/{sid}"),
+                control_reader]
+
+    grants: dict[str, list[tuple[str, str, str]]] = {
+        "router": [],  # hosts the supervisor's session in-process: its own face passes no ACL
+        "replay": [
+            ("subscribe", f"{p}/transitions/*", f"{p}/transitions/*"),
+            ("serve", f"{p}/replay/sample", f"{p}/replay/sample"),
+            ("put", f"{p}/replay/flow", f"{p}/replay/flow"),
+            *service("replay", "*"),
+        ],
+        "learner": [
+            ("query", f"{p}/replay/sample", f"{p}/replay/sample"),
+            ("put", f"{p}/weights", f"{p}/weights"),
+            ("serve", f"{p}/weights", f"{p}/weights"),
+            ("subscribe", f"{p}/stats/actor/*", f"{p}/stats/actor/*"),
+            ("watch", f"{p}/alive/**", f"{p}/alive/**"),  # StatsBoard watches every service's token
+            *service("learner", "*"),
+        ],
+        "operator": [
+            ("put", f"{p}/control", f"{p}/control"),
+            ("subscribe", f"{p}/stats/**", f"{p}/stats/**"),
+            ("watch", f"{p}/alive/**", f"{p}/alive/**"),
+        ],
+    }
+    for a in actors:
+        grants[f"actor-{a}"] = [
+            ("put", f"{p}/transitions/{a}", f"{p}/transitions/*"),
+            ("subscribe", f"{p}/weights", f"{p}/weights"),
+            ("query", f"{p}/weights", f"{p}/weights"),
+            ("subscribe", f"{p}/replay/flow", f"{p}/replay/flow"),
+            *service("actor", a),
+        ]
+    return grants
+
+
+def _check_acl_names(run: str, actors: Iterable[str | int]) -> list[str]:
+    ids = [str(a) for a in actors]
+    for what, value in (("run", run), *(("actor id", a) for a in ids)):
+        if not re.fullmatch(r"[A-Za-z0-9_-]{1,64}", value):
+            raise ValueError(f"{what} must match [A-Za-z0-9_-]+, got {value!r}")
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"actor ids repeat: {ids}")
+    return ids
+
+
+def _acl_entries(run: str, actors: Iterable[str | int]) -> dict[str, dict[tuple[str, str], set[str]]]:
+    """identity -> {(flow, key expression): message kinds}."""
+    out: dict[str, dict[tuple[str, str], set[str]]] = {}
+    for ident, grants in _grants(run, _check_acl_names(run, actors)).items():
+        entries = out.setdefault(ident, {})
+        for role, key, counterpart in grants:
+            for flow, message in _ROLES[role]:
+                # what the router announces back (declarations) is keyed by the counterpart's expression
+                on = counterpart if flow == "egress" and message.startswith("declare_") else key
+                entries.setdefault((flow, on), set()).add(message)
+    return out
+
+
+_MESSAGE_ORDER = ("put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
+                  "liveliness_token", "declare_liveliness_subscriber", "liveliness_query")
+
+
+def acl_config(run: str, actors: Iterable[str | int]) -> dict[str, Any]:
+    """The router's ``access_control`` section for run ``run`` with actors ``actors`` (ids, e.g. ``["0", "1"]``).
+
+    Default deny; one subject per identity (certificate common name ``router``, ``replay``, ``learner``,
+    ``operator``, ``actor-<id>``) and one rule per (identity, flow, key expression). Pass it to the
+    router's session: ``open_session(mode="router", tls=..., access_control=acl_config(run, ids))``.
+    """
+    rules, subjects, policies = [], [], []
+    for ident, entries in _acl_entries(run, actors).items():
+        subjects.append({"id": ident, "cert_common_names": [ident]})
+        ids = []
+        for n, ((flow, key), messages) in enumerate(sorted(entries.items())):
+            rule_id = f"{ident}-{n}"
+            rules.append({"id": rule_id, "permission": "allow", "flows": [flow],
+                          "messages": [m for m in _MESSAGE_ORDER if m in messages], "key_exprs": [key]})
+            ids.append(rule_id)
+        if ids:
+            policies.append({"id": ident, "rules": ids, "subjects": [ident]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
+
+
+def acl_table(run: str, actors: Iterable[str | int]) -> list[tuple[str, str, str, tuple[str, ...]]]:
+    """Every (key expression, identity, flow, message kinds) the ACL allows, sorted by key: the
+    readable form of :func:`acl_config` ("ingress" = the identity sends it, "egress" = it receives it)."""
+    rows = [(key, ident, flow, tuple(m for m in _MESSAGE_ORDER if m in messages))
+            for ident, entries in _acl_entries(run, actors).items()
+            for (flow, key), messages in entries.items()]
+    return sorted(rows)

@@ -1,0 +1,348 @@
+"""A private certificate authority and one certificate per bus identity, for mutual TLS on the Zenoh bus.
+
+Every process on a secure bus proves who it is with a certificate whose common name (CN) is its identity:
+``router``, ``replay``, ``learner``, ``operator`` (``mac status``/``down``/``chaos``) and ``actor-<id>``.
+The router's access control (:func:`common.bus.acl_config`) grants each CN its keys; a certificate that
+was not signed by the run's CA is refused at the TLS handshake.
+
+Layout of the folder :func:`make_certs` writes (mode 0700)::
+
+    ca.pem  ca.key                  the CA (keep ca.key off the hosts that only run services)
+    router.pem  router.key          SAN IP 127.0.0.1 and DNS localhost (what clients connect to)
+    replay.pem  replay.key   ...    one pair per identity; keys 0600, certificates 0644
+
+Keys are EC P-256 (PKCS#8 PEM), which Zenoh's rustls accepts; certificates carry both the server and
+the client extended key usages, so any identity can listen or connect. Made with ``cryptography``, no
+``openssl`` binary involved.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import ipaddress
+import json
+import logging
+import os
+import re
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from cryptography import x509
+from cryptography.exceptions import InvalidSignature
+from cryptography.hazmat.primitives import hashes, serialization
+from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+from common import bus
+from common.bus import TlsFiles
+
+log = logging.getLogger(__name__)
+
+SERVICE_IDENTITIES = ("router", "replay", "learner", "operator")
+CA_NAME = "ca"
+CA_COMMON_NAME = "MAC bus CA"
+VALID_DAYS = 365
+CA_VALID_DAYS = 3650
+RENEW_BEFORE_DAYS = 30  # a certificate closer than this to its end is remade, not kept
+_IDENTITY_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
+_LOOPBACK_SANS: tuple[x509.GeneralName, ...] = (
+    x509.IPAddress(ipaddress.ip_address("127.0.0.1")),
+    x509.DNSName("localhost"),
+)
+
+
+class CertError(RuntimeError):
+    """A certificate or key that is missing, unreadable or does not belong to the CA."""
+
+
+@dataclass(frozen=True)
+class Identity:
+    """One identity's files: its certificate and key, and the CA certificate that vouches for it."""
+
+    name: str
+    cert: Path
+    key: Path
+    ca: Path
+
+    @property
+    def tls(self) -> TlsFiles:
+        """The files as :func:`common.bus.open_session` takes them (``tls=identity.tls``)."""
+        return TlsFiles(ca=str(self.ca), cert=str(self.cert), key=str(self.key))
+
+
+def actor_identity(actor_id: str | int) -> str:
+    """``actor-<id>``: the certificate CN (and ACL subject) of actor ``actor_id``."""
+    return f"actor-{actor_id}"
+
+
+def identity_names(actors: int | Iterable[str | int]) -> list[str]:
+    """Every identity of a run: the services, then ``actor-0..N-1`` (or the given actor ids)."""
+    ids = [str(i) for i in (range(actors) if isinstance(actors, int) else actors)]
+    return [*SERVICE_IDENTITIES, *(actor_identity(i) for i in ids)]
+
+
+def _check_identity(name: str) -> str:
+    if not isinstance(name, str) or not _IDENTITY_RE.fullmatch(name) or name == CA_NAME:
+        raise ValueError(f"identity must match [A-Za-z0-9][A-Za-z0-9_-]* (not 'ca'), got {name!r}")
+    return name
+
+
+def _now() -> dt.datetime:
+    return dt.datetime.now(dt.UTC)
+
+
+# ------------------------------------------------------------------------------------------ files
+
+
+def _write_new(path: Path, data: bytes, mode: int) -> None:
+    """Write ``path`` atomically; the file is created with ``mode`` (O_EXCL), never widened later."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        tmp.unlink()
+    except FileNotFoundError:
+        pass
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, mode)
+    try:
+        if mode & 0o044:  # a certificate: the umask must not make it unreadable to the services
+            os.fchmod(fd, mode)
+        with os.fdopen(fd, "wb") as f:
+            fd = -1
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+    finally:
+        if fd >= 0:
+            os.close(fd)
+    os.replace(tmp, path)
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _key_pem(key: ec.EllipticCurvePrivateKey) -> bytes:
+    return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                             serialization.NoEncryption())
+
+
+def _read_cert(path: Path) -> x509.Certificate:
+    try:
+        return x509.load_pem_x509_certificate(path.read_bytes())
+    except FileNotFoundError:
+        raise CertError(f"{path}: certificate missing (make it with `mac certs --out {path.parent}`)") from None
+    except (OSError, ValueError) as exc:
+        raise CertError(f"{path}: not a PEM certificate: {exc}") from exc
+
+
+def _read_key(path: Path) -> ec.EllipticCurvePrivateKey:
+    try:
+        key = serialization.load_pem_private_key(path.read_bytes(), password=None)
+    except FileNotFoundError:
+        raise CertError(f"{path}: private key missing (make it with `mac certs --out {path.parent}`)") from None
+    except (OSError, ValueError, TypeError) as exc:
+        raise CertError(f"{path}: not an unencrypted PEM private key: {exc}") from exc
+    if not isinstance(key, ec.EllipticCurvePrivateKey):
+        raise CertError(f"{path}: expected an EC private key, got {type(key).__name__}")
+    return key
+
+
+def common_name(cert: x509.Certificate) -> str:
+    names = cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)
+    return str(names[0].value) if names else ""
+
+
+# ------------------------------------------------------------------------------------ verification
+
+
+def verify_cert(cert: x509.Certificate, ca_cert: x509.Certificate, name: str | None = None,
+                at: dt.datetime | None = None) -> None:
+    """Raise :class:`CertError` unless ``cert`` is signed by ``ca_cert``, valid at ``at`` and has CN ``name``."""
+    at = at or _now()
+    if cert.issuer != ca_cert.subject:
+        raise CertError(f"issued by {cert.issuer.rfc4514_string()}, not by {ca_cert.subject.rfc4514_string()}")
+    try:
+        cert.verify_directly_issued_by(ca_cert)
+    except (InvalidSignature, ValueError, TypeError) as exc:
+        raise CertError(f"signature does not verify against the CA: {exc or type(exc).__name__}") from exc
+    if not cert.not_valid_before_utc <= at <= cert.not_valid_after_utc:
+        raise CertError(f"not valid at {at:%Y-%m-%d %H:%M} UTC (valid {cert.not_valid_before_utc:%Y-%m-%d} to "
+                        f"{cert.not_valid_after_utc:%Y-%m-%d})")
+    if name is not None and common_name(cert) != name:
+        raise CertError(f"common name is {common_name(cert)!r}, expected {name!r}")
+
+
+def _same_key(cert: x509.Certificate, key: ec.EllipticCurvePrivateKey) -> bool:
+    fmt = (serialization.Encoding.DER, serialization.PublicFormat.SubjectPublicKeyInfo)
+    return cert.public_key().public_bytes(*fmt) == key.public_key().public_bytes(*fmt)
+
+
+def _reusable(cert_path: Path, key_path: Path, ca_cert: x509.Certificate | None, name: str | None) -> str | None:
+    """None when the pair can be kept, else why it must be remade."""
+    try:
+        cert = _read_cert(cert_path)
+        key = _read_key(key_path)
+        verify_cert(cert, ca_cert or cert, name, at=_now() + dt.timedelta(days=RENEW_BEFORE_DAYS))
+    except CertError as exc:
+        return str(exc)
+    if not _same_key(cert, key):
+        return f"{key_path} does not match {cert_path}"
+    if key_path.stat().st_mode & 0o077:
+        return f"{key_path} is readable by group or others"
+    return None
+
+
+# --------------------------------------------------------------------------------------- issuance
+
+
+def _make_ca(valid_days: int) -> tuple[x509.Certificate, ec.EllipticCurvePrivateKey]:
+    key = ec.generate_private_key(ec.SECP256R1())
+    subject = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, CA_COMMON_NAME)])
+    now = _now()
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(subject)
+        .issuer_name(subject)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - dt.timedelta(minutes=5))
+        .not_valid_after(now + dt.timedelta(days=valid_days))
+        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+        .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True,
+                                     content_commitment=False, key_encipherment=False, data_encipherment=False,
+                                     key_agreement=False, encipher_only=False, decipher_only=False), critical=True)
+        .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
+        .sign(key, hashes.SHA256())
+    )
+    return cert, key
+
+
+def _issue(name: str, ca_cert: x509.Certificate, ca_key: ec.EllipticCurvePrivateKey,
+           valid_days: int) -> tuple[x509.Certificate, ec.EllipticCurvePrivateKey]:
+    key = ec.generate_private_key(ec.SECP256R1())
+    now = _now()
+    # Every identity carries the loopback names: rustls checks the server's name, and a service that
+    # listens (a peer, or a second router) then needs no other certificate.
+    sans = [*_LOOPBACK_SANS, x509.DNSName(name)]
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)]))
+        .issuer_name(ca_cert.subject)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - dt.timedelta(minutes=5))
+        .not_valid_after(min(now + dt.timedelta(days=valid_days), ca_cert.not_valid_after_utc))
+        .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+        .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=False, crl_sign=False,
+                                     content_commitment=False, key_encipherment=False, data_encipherment=False,
+                                     key_agreement=False, encipher_only=False, decipher_only=False), critical=True)
+        .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]),
+                       critical=False)
+        .add_extension(x509.SubjectAlternativeName(sans), critical=False)
+        .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
+        .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False)
+        .sign(ca_key, hashes.SHA256())
+    )
+    return cert, key
+
+
+def _write_pair(out: Path, name: str, cert: x509.Certificate, key: ec.EllipticCurvePrivateKey) -> None:
+    _write_new(out / f"{name}.key", _key_pem(key), 0o600)
+    _write_new(out / f"{name}.pem", cert.public_bytes(serialization.Encoding.PEM), 0o644)
+
+
+def _prepare_dir(out: Path) -> None:
+    if not out.exists():
+        out.mkdir(mode=0o700, parents=True)
+        return
+    if not out.is_dir():
+        raise CertError(f"{out}: exists and is not a folder")
+    mode = out.stat().st_mode & 0o777
+    if mode & 0o077:
+        log.warning("%s had mode %03o; tightening it to 0700 (it holds private keys)", out, mode)
+        out.chmod(0o700)
+
+
+def make_certs(
+    out_dir: str | os.PathLike[str],
+    actors: int | Sequence[str | int],
+    run: str | None = None,
+    *,
+    force: bool = False,
+    valid_days: int = VALID_DAYS,
+) -> dict[str, Identity]:
+    """Make (or keep) the CA and every identity's certificate in ``out_dir``; returns them by name.
+
+    ``actors`` is a count (``actor-0..N-1``) or the actor ids. Valid existing files are kept, so a
+    second call with more actors adds only theirs; a pair that is missing, broken, not signed by the
+    CA or within :data:`RENEW_BEFORE_DAYS` of its end is remade. A CA that must be remade takes every
+    identity with it. ``force`` remakes everything. With ``run``, ``acl.json`` (the router's
+    ``access_control`` for that run, :func:`common.bus.acl_config`) is written too.
+    """
+    if isinstance(actors, int) and actors < 0:
+        raise ValueError(f"actors must be >= 0, got {actors}")
+    if valid_days < 1:
+        raise ValueError(f"valid_days must be >= 1, got {valid_days}")
+    names = [_check_identity(n) for n in identity_names(actors)]
+    out = Path(out_dir)
+    _prepare_dir(out)
+    ca_pem, ca_key_path = out / f"{CA_NAME}.pem", out / f"{CA_NAME}.key"
+
+    why = "--force" if force else _reusable(ca_pem, ca_key_path, None, CA_COMMON_NAME)
+    if why is None:
+        ca_cert, ca_key = _read_cert(ca_pem), _read_key(ca_key_path)
+        log.info("kept CA %s", ca_pem)
+        remake_all = False
+    else:
+        ca_cert, ca_key = _make_ca(max(CA_VALID_DAYS, valid_days))
+        _write_pair(out, CA_NAME, ca_cert, ca_key)
+        log.info("wrote CA %s (%s)", ca_pem, why)
+        remake_all = True
+
+    identities: dict[str, Identity] = {}
+    for name in names:
+        cert_path, key_path = out / f"{name}.pem", out / f"{name}.key"
+        why = "new CA" if remake_all else _reusable(cert_path, key_path, ca_cert, name)
+        if why is None:
+            log.info("kept %s", cert_path)
+        else:
+            _write_pair(out, name, *_issue(name, ca_cert, ca_key, valid_days))
+            log.info("wrote %s and %s (%s)", cert_path, key_path, why)
+        identities[name] = Identity(name, cert_path, key_path, ca_pem)
+
+    if run is not None:
+        actor_ids = [n.removeprefix("actor-") for n in names if n.startswith("actor-")]
+        acl = json.dumps(bus.acl_config(run, actor_ids), indent=2).encode() + b"\n"
+        _write_new(out / "acl.json", acl, 0o644)
+        log.info("wrote %s (access control for run %s)", out / "acl.json", run)
+    _fsync_dir(out)
+    return identities
+
+
+def load_identity(cert_dir: str | os.PathLike[str], name: str, check: bool = True) -> Identity:
+    """The files of identity ``name`` in ``cert_dir``; :class:`CertError` says what is missing or wrong.
+
+    With ``check`` the certificate must be signed by ``ca.pem``, valid now, carry CN ``name`` and match
+    its key, so a misconfigured service fails at start with the file to blame, not in a TLS handshake.
+    """
+    out = Path(cert_dir)
+    _check_identity(name)
+    ident = Identity(name, out / f"{name}.pem", out / f"{name}.key", out / f"{CA_NAME}.pem")
+    missing = [str(p) for p in (ident.ca, ident.cert, ident.key) if not p.is_file()]
+    if missing:
+        raise CertError(f"identity {name!r}: missing {', '.join(missing)} (make them with `mac certs --out {out}`)")
+    if check:
+        cert, key = _read_cert(ident.cert), _read_key(ident.key)
+        try:
+            verify_cert(cert, _read_cert(ident.ca), name)
+        except CertError as exc:
+            raise CertError(f"{ident.cert}: {exc}") from exc
+        if not _same_key(cert, key):
+            raise CertError(f"{ident.key} does not match {ident.cert}")
+    if ident.key.stat().st_mode & 0o077:
+        log.warning("%s is readable by group or others; it should be 0600", ident.key)
+    return ident

@@ -1,0 +1,136 @@
+"""The bus CA and identity certificates (common.certs): files, modes, names, chains, idempotence."""
+
+from __future__ import annotations
+
+import ipaddress
+import json
+import stat
+
+import pytest
+from cryptography import x509
+from cryptography.hazmat.primitives.asymmetric import ec
+
+from common import bus, certs
+
+pytestmark = pytest.mark.timeout(60)
+NAMES = ["router", "replay", "learner", "operator", "actor-0", "actor-1", "actor-2"]
+
+
+@pytest.fixture(scope="module")
+def made(tmp_path_factory):
+    out = tmp_path_factory.mktemp("certs") / "bus"
+    return out, certs.make_certs(out, 3, run="t1")
+
+
+def _cert(path) -> x509.Certificate:
+    return x509.load_pem_x509_certificate(path.read_bytes())
+
+
+def _mode(path) -> int:
+    return stat.S_IMODE(path.stat().st_mode)
+
+
+def test_every_identity_is_made_with_private_modes(made):
+    out, ids = made
+    assert sorted(ids) == sorted(NAMES)
+    assert _mode(out) == 0o700
+    assert _mode(out / "ca.key") == 0o600 and _mode(out / "ca.pem") == 0o644
+    for name, ident in ids.items():
+        assert ident.cert == out / f"{name}.pem" and ident.key == out / f"{name}.key" and ident.ca == out / "ca.pem"
+        assert _mode(ident.key) == 0o600, name
+        assert _mode(ident.cert) == 0o644, name
+        assert isinstance(certs._read_key(ident.key), ec.EllipticCurvePrivateKey)
+    assert not list(out.glob(".*.tmp"))
+    assert ids["actor-1"].tls == bus.TlsFiles(ca=str(out / "ca.pem"), cert=str(out / "actor-1.pem"),
+                                              key=str(out / "actor-1.key"))
+
+
+def test_common_names_sans_and_chain(made):
+    out, ids = made
+    ca = _cert(out / "ca.pem")
+    assert ca.extensions.get_extension_for_class(x509.BasicConstraints).value.ca
+    for name, ident in ids.items():
+        cert = _cert(ident.cert)
+        assert certs.common_name(cert) == name
+        certs.verify_cert(cert, ca, name)  # raises if the chain does not verify
+        assert not cert.extensions.get_extension_for_class(x509.BasicConstraints).value.ca
+        days = (cert.not_valid_after_utc - cert.not_valid_before_utc).days
+        assert 300 <= days <= 400
+    sans = _cert(ids["router"].cert).extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert ipaddress.ip_address("127.0.0.1") in sans.get_values_for_type(x509.IPAddress)
+    assert "localhost" in sans.get_values_for_type(x509.DNSName)
+    with pytest.raises(certs.CertError, match="common name"):
+        certs.verify_cert(_cert(ids["actor-0"].cert), ca, "operator")
+
+
+def test_a_second_ca_does_not_vouch_for_ours(made, tmp_path):
+    out, ids = made
+    other = certs.make_certs(tmp_path / "other", 1)
+    other_ca = _cert(other["router"].ca)
+    assert _cert(other["actor-0"].cert).subject == _cert(ids["actor-0"].cert).subject  # same CN ...
+    with pytest.raises(certs.CertError):  # ... but not signed by our CA
+        certs.verify_cert(_cert(other["actor-0"].cert), _cert(out / "ca.pem"))
+    with pytest.raises(certs.CertError):
+        certs.verify_cert(_cert(ids["actor-0"].cert), other_ca)
+
+
+def test_second_run_keeps_files_adds_actors_and_force_remakes(tmp_path):
+    out = tmp_path / "c"
+    first = certs.make_certs(out, 1)
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    again = certs.make_certs(out, 2)
+    after = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert sorted(again) == sorted([*first, "actor-1"])
+    assert all(after[name] == data for name, data in before.items())  # nothing kept was rewritten
+    assert "actor-1.pem" in after and "actor-1.key" in after
+    certs.verify_cert(_cert(again["actor-1"].cert), _cert(out / "ca.pem"), "actor-1")
+
+    (out / "learner.key").unlink()  # a broken pair is remade, the rest kept
+    certs.make_certs(out, 2)
+    assert (out / "learner.pem").read_bytes() != before["learner.pem"]
+    assert (out / "replay.pem").read_bytes() == before["replay.pem"]
+
+    certs.make_certs(out, 2, force=True)
+    assert (out / "ca.pem").read_bytes() != before["ca.pem"]
+    assert (out / "replay.key").read_bytes() != before["replay.key"]
+    ca = _cert(out / "ca.pem")
+    for name in ("router", "actor-1"):
+        certs.verify_cert(_cert(out / f"{name}.pem"), ca, name)
+
+
+def test_a_new_ca_remakes_every_identity(tmp_path):
+    out = tmp_path / "c"
+    certs.make_certs(out, 1)
+    old_actor = (out / "actor-0.pem").read_bytes()
+    (out / "ca.key").unlink()
+    certs.make_certs(out, 1)
+    assert (out / "actor-0.pem").read_bytes() != old_actor
+    certs.load_identity(out, "actor-0")  # signed by the new CA
+
+
+def test_load_identity_names_what_is_wrong(made, tmp_path):
+    out, ids = made
+    assert certs.load_identity(out, "learner") == ids["learner"]
+    with pytest.raises(certs.CertError, match=r"missing .*actor-9\.pem"):
+        certs.load_identity(out, "actor-9")
+    with pytest.raises(certs.CertError, match="missing"):
+        certs.load_identity(tmp_path / "nowhere", "router")
+    with pytest.raises(ValueError, match="identity"):
+        certs.load_identity(out, "../ca")
+    bad = tmp_path / "mixed"
+    certs.make_certs(bad, 1)
+    (bad / "actor-0.key").unlink()
+    (bad / "actor-0.key").write_bytes((out / "actor-0.key").read_bytes())  # another pair's key
+    with pytest.raises(certs.CertError, match="does not match"):
+        certs.load_identity(bad, "actor-0")
+
+
+def test_acl_file_and_loose_folder(tmp_path):
+    out = tmp_path / "loose"
+    out.mkdir(mode=0o755)
+    out.chmod(0o755)
+    certs.make_certs(out, ["a", "b"], run="r9")
+    assert _mode(out) == 0o700
+    acl = json.loads((out / "acl.json").read_text())
+    assert acl == bus.acl_config("r9", ["a", "b"])
+    assert {s["id"] for s in acl["subjects"]} >= {"actor-a", "actor-b", "operator"}
