@@ -1,4 +1,4 @@
-"""A standalone Zenoh router for MAC services on other hosts, where the `eclipse/zenoh` image is not at hand.
+"""`mac router` as a script (zenohd's flags), for the compose stack where the `eclipse/zenoh` image is not at hand.
 
 `mac up` runs its own router inside the supervisor; this script is the router alone, for a run whose
 services are started by hand or by another orchestrator::
@@ -15,7 +15,6 @@ SIGINT, then closes the session and exits 0.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import signal
 import sys
@@ -23,30 +22,14 @@ import threading
 from pathlib import Path
 
 try:
-    from common import bus
+    import mac  # noqa: F401
 except ImportError:  # run as `python deploy/router.py` from a source tree that is not installed
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from common import bus
 
-import zenoh
-
-from common.config import DEFAULT_ENDPOINT
+from common.config import DEFAULT_ENDPOINT  # noqa: E402  (the path fix above comes first)
+from mac.router_cmd import router_config, serve_router  # noqa: E402
 
 log = logging.getLogger("mac.router")
-
-
-def router_config(config_file: str | None, listen: list[str]) -> zenoh.Config:
-    """The router's config: `config_file` (JSON5, as zenohd reads it) or defaults, `listen` replacing its endpoints."""
-    if config_file is None:
-        return bus.zenoh_config(mode="router", listen=listen or [DEFAULT_ENDPOINT])
-    config = zenoh.Config.from_file(config_file)
-    mode = json.loads(config.get_json("mode"))
-    if mode != "router":
-        raise ValueError(f"{config_file}: mode is {mode!r}, expected 'router'")
-    if listen:
-        config.insert_json5("listen/endpoints", json.dumps(listen))
-    config.insert_json5("scouting/multicast/enabled", "false")
-    return config
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -63,16 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda signum, _frame: stop.set())
-    config = router_config(args.config, args.listen)
-    endpoints = json.loads(config.get_json("listen/endpoints"))
-    session = zenoh.open(config)
-    log.info("zenoh router %s listening on %s (multicast scouting off)", session.zid(), endpoints)
-    try:
-        while not stop.wait(0.5):
-            pass
-    finally:
-        session.close()
-    log.info("router stopped")
+    serve_router(router_config(args.config, args.listen), stop)
     return 0
 
 

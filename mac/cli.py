@@ -13,6 +13,7 @@ from mac import (
     distill_cmd,
     eval_cmd,
     experiment_cmd,
+    router_cmd,
     run_cmd,
     sim_cmd,
     status_cmd,
@@ -47,6 +48,7 @@ app.command("up")(run_cmd.up)
 app.command("down")(run_cmd.down)
 app.command("status")(status_cmd.status)
 app.command("config")(run_cmd.show_config)
+app.command("router")(router_cmd.router)
 app.command("supervise", hidden=True)(run_cmd.supervise_cmd)
 app.add_typer(vae_cmd.app, name="vae")
 

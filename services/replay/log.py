@@ -9,6 +9,7 @@ A torn last frame (a kill in the middle of a write) ends its segment's replay.
 
 from __future__ import annotations
 
+import io
 import logging
 import os
 import re
@@ -69,13 +70,15 @@ class ReplayLog:
                 segment_path(self.folder, n).unlink()
         existing = segments(self.folder)
         self.segment = (existing[-1] + 1) if existing else 1
-        self._fh = open(segment_path(self.folder, self.segment), "ab", buffering=1 << 20)
+        self._fh: io.BufferedWriter | None = open(segment_path(self.folder, self.segment), "ab", buffering=1 << 20)
         self._io_lock = threading.Lock()  # orders flush/rotate against appends from Zenoh threads
         self.bytes_written = 0
         self.commits = 0
 
     def append(self, payload: bytes | memoryview) -> None:
         with self._io_lock:
+            if self._fh is None:
+                raise OSError(f"replay log segment {self.segment} could not be opened")
             self._fh.write(_HEADER.pack(MAGIC, len(payload)))
             self._fh.write(payload)
             self.bytes_written += _HEADER.size + len(payload)
@@ -83,6 +86,8 @@ class ReplayLog:
     def flush(self) -> int:
         """Hand buffered frames to the OS (call under the replay's lock); returns the fd to fsync."""
         with self._io_lock:
+            if self._fh is None:
+                raise OSError(f"replay log segment {self.segment} could not be opened")
             self._fh.flush()
             return self._fh.fileno()
 
@@ -92,13 +97,30 @@ class ReplayLog:
         self.commits += 1
 
     def rotate(self) -> int:
-        """Close the current segment (flushed and fsync'ed) and start the next; returns its number."""
+        """Close the current segment (flushed and fsync'ed) and start the next; returns its number.
+
+        The next segment is started even when closing this one failed (a full disk): the caller's
+        snapshot holds everything up to here. Raises the first OSError after switching."""
         with self._io_lock:
-            self._fh.flush()
-            os.fsync(self._fh.fileno())
-            self._fh.close()
+            error = None
+            if self._fh is not None:
+                try:
+                    self._fh.flush()
+                    os.fsync(self._fh.fileno())
+                except OSError as exc:
+                    error = exc
+                try:
+                    self._fh.close()
+                except OSError:
+                    pass
             self.segment += 1
-            self._fh = open(segment_path(self.folder, self.segment), "ab", buffering=1 << 20)
+            try:
+                self._fh = open(segment_path(self.folder, self.segment), "ab", buffering=1 << 20)
+            except OSError as exc:
+                self._fh = None
+                error = error or exc
+            if error is not None:
+                raise error
             return self.segment
 
     def drop_before(self, n: int) -> int:
@@ -112,7 +134,13 @@ class ReplayLog:
 
     def close(self) -> None:
         with self._io_lock:
-            if not self._fh.closed:
-                self._fh.flush()
-                os.fsync(self._fh.fileno())
-                self._fh.close()
+            if self._fh is not None and not self._fh.closed:
+                try:
+                    self._fh.flush()
+                    os.fsync(self._fh.fileno())
+                finally:
+                    try:
+                        self._fh.close()
+                    except OSError:
+                        pass
+                    self._fh = None

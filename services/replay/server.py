@@ -90,6 +90,8 @@ class ReplayServer:
         self.limiter = RateLimiter(**settings)
         self.recovered_from_log = 0
         self.bad_log_frames = 0
+        self.log_broken = False  # a log write failed: rows in memory are not in the log; appends pause
+        self._healing = False  # a snapshot that holds those rows is being written
         log_folder = snapshot_file.parent / "log"
         log_from = 0
         if resume:
@@ -154,9 +156,21 @@ class ReplayServer:
             return False
         self.buffer.add(batch)
         self.limiter.on_insert(n)
-        if payload is not None and self.log is not None:
-            self.log.append(payload)
+        if payload is not None and self.log is not None and not self.log_broken:
+            try:
+                self.log.append(payload)
+            except OSError as exc:  # a full or failing disk: stored in memory, not durable
+                self._log_failed(exc)
         return True
+
+    def _log_failed(self, exc: OSError) -> None:
+        """From here on nothing becomes durable until a snapshot (which holds every row) is written."""
+        self.persist.errors += 1
+        self.persist.last_error = f"{type(exc).__name__}: {exc}"
+        if not self.log_broken:
+            log.error("replay log write failed (%s): durable marks hold still until a snapshot succeeds; "
+                      "actors keep their rows meanwhile", exc)
+        self.log_broken = True
 
     # Zenoh threads ---------------------------------------------------------------------------
     def _on_transitions(self, sample) -> None:
@@ -223,14 +237,16 @@ class ReplayServer:
             with self.lock:
                 self.tracker.all_durable()
             return
-        with self.lock:
-            fd = self.log.flush()
-            marks = self.tracker.received_marks()
+        if self.log_broken or self._healing:  # only the pending snapshot can make rows durable now
+            return
         try:
+            with self.lock:
+                fd = self.log.flush()
+                marks = self.tracker.received_marks()
             self.log.sync(fd)
         except OSError as exc:
-            self.persist.errors += 1
-            log.error("replay log fsync failed (%s); persist_errors=%d", exc, self.persist.errors)
+            with self.lock:
+                self._log_failed(exc)
             return
         with self.lock:
             self.tracker.make_durable(marks)
@@ -261,17 +277,34 @@ class ReplayServer:
                 "epoch": self.epoch,
             }
 
-    def _snapshot_copy(self) -> tuple[dict, dict]:
+    def _snapshot_copy(self) -> tuple[dict, dict, dict]:
         with self.lock:  # copy and rotate under the lock (fast); write outside it
-            log_from = self.log.rotate() if self.log is not None else 0
+            log_from = 0
+            if self.log is not None:
+                try:
+                    log_from = self.log.rotate()
+                    if self.log_broken:  # rows from here on go to the new segment; older ones need this snapshot
+                        self.log_broken, self._healing = False, True
+                except OSError as exc:
+                    self._log_failed(exc)
+                    log_from = self.log.segment
             extra = {"rejected": self.shell.rejected, "log_from": log_from,
                      "streams": json.dumps(self.tracker.state())}
-            return snapshot_state(self.buffer, self.limiter, extra)
+            arrays, meta = snapshot_state(self.buffer, self.limiter, extra)
+            return arrays, meta, self.tracker.received_marks()
 
-    def _write_snapshot(self, arrays: dict, meta: dict) -> None:
+    def _write_snapshot(self, arrays: dict, meta: dict, marks: dict) -> None:
         t0 = time.perf_counter()
         if not self.persist.write(self.snapshot_file, lambda tmp: write_snapshot(tmp, arrays, meta), "replay snapshot"):
+            with self.lock:
+                if self._healing:  # the rows only this snapshot held are still in memory only
+                    self._healing, self.log_broken = False, True
             return
+        with self.lock:  # every row in the snapshot is durable now, whatever happened to the log
+            self.tracker.make_durable(marks)
+            if self._healing:
+                self._healing = False
+                log.info("replay snapshot written: rows are durable again and the log is back on")
         if self.log is not None:  # keep the segments the previous generation needs, drop older ones
             self.log.drop_before(self._prev_log_from)
             self._prev_log_from = meta["log_from"]
@@ -283,13 +316,13 @@ class ReplayServer:
             if background:
                 return  # one at a time
             self._snapshot_thread.join()
-        arrays, meta = self._snapshot_copy()
+        arrays, meta, marks = self._snapshot_copy()
         if background:
-            self._snapshot_thread = threading.Thread(target=self._write_snapshot, args=(arrays, meta),
+            self._snapshot_thread = threading.Thread(target=self._write_snapshot, args=(arrays, meta, marks),
                                                      name="replay-snapshot", daemon=True)
             self._snapshot_thread.start()
         else:
-            self._write_snapshot(arrays, meta)
+            self._write_snapshot(arrays, meta, marks)
 
     def serve(self) -> None:
         last_snapshot = last_commit = time.monotonic()
@@ -304,16 +337,19 @@ class ReplayServer:
             if now - last_flow > 0.25:  # repeat the flow state for late joiners and lost samples
                 self.publish_flow()
                 last_flow = now
-            if self.snapshot_interval_s > 0 and now - last_snapshot > self.snapshot_interval_s:
+            due = self.snapshot_interval_s > 0 and now - last_snapshot > self.snapshot_interval_s
+            if due or (self.log_broken and now - last_snapshot > self.persist.retry_s):
                 self.snapshot(background=True)
-                # after a failed write, try again sooner than a whole interval later
-                last_snapshot = now if self.persist.errors == 0 else now - self.snapshot_interval_s + 5.0
+                last_snapshot = now
         self._sub.undeclare()
         self._queryable.undeclare()
         self.commit()
         self.snapshot()
         if self.log is not None:
-            self.log.close()
+            try:
+                self.log.close()
+            except OSError as exc:
+                self._log_failed(exc)
         self.publish_flow()
         self.shell.maybe_publish_stats(self.stats, force=True)
 

@@ -1,0 +1,73 @@
+"""`mac router`: a Zenoh router alone, for runs whose services are started by hand, by compose or on other hosts.
+
+`mac up` runs its own router inside the supervisor. This is the router by itself::
+
+    mac router                                             # tcp/127.0.0.1:7447, loopback only
+    mac router --config deploy/zenoh/router.json5          # the compose router's settings
+    mac router --listen tcp/127.0.0.1:7500
+
+Multicast scouting is always off (clients are given the router's endpoint). Services are Zenoh
+clients: when the router is killed and started again on the same endpoint they reconnect by
+themselves and declare their subscribers, queryables and liveliness tokens again (a few seconds);
+actors resend what the replay missed meanwhile. Runs until SIGTERM or SIGINT.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import threading
+from pathlib import Path
+from typing import Annotated
+
+import typer
+import zenoh
+
+from common import bus
+from common.config import DEFAULT_ENDPOINT
+
+log = logging.getLogger("mac.router")
+
+
+def router_config(config_file: str | None, listen: list[str]) -> zenoh.Config:
+    """The router's config: `config_file` (JSON5, as zenohd reads it) or defaults, `listen` replacing its endpoints."""
+    if config_file is None:
+        return bus.zenoh_config(mode="router", listen=listen or [DEFAULT_ENDPOINT])
+    config = zenoh.Config.from_file(config_file)
+    mode = json.loads(config.get_json("mode"))
+    if mode != "router":
+        raise ValueError(f"{config_file}: mode is {mode!r}, expected 'router'")
+    if listen:
+        config.insert_json5("listen/endpoints", json.dumps(listen))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    return config
+
+
+def serve_router(config: zenoh.Config, stop: threading.Event) -> None:
+    endpoints = json.loads(config.get_json("listen/endpoints"))
+    session = zenoh.open(config)
+    log.info("zenoh router %s listening on %s (multicast scouting off)", session.zid(), endpoints)
+    try:
+        while not stop.wait(0.5):
+            pass
+    finally:
+        session.close()
+    log.info("router stopped")
+
+
+def router(
+    listen: Annotated[list[str] | None, typer.Option(help=f"Endpoint to listen on (repeatable); replaces the "
+                                                          f"config's. Default: {DEFAULT_ENDPOINT}.")] = None,
+    config: Annotated[Path | None, typer.Option("--config", "-c", help="Zenoh router config (JSON5), e.g. "
+                                                "deploy/zenoh/router.json5 (-c as for zenohd).")] = None,
+) -> None:
+    """Run a Zenoh router alone (loopback by default) until SIGTERM or Ctrl-C."""
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda signum, _frame: stop.set())
+    try:
+        cfg = router_config(str(config) if config else None, list(listen or []))
+    except (ValueError, zenoh.ZError) as exc:
+        raise typer.BadParameter(str(exc)) from None
+    serve_router(cfg, stop)
