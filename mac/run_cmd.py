@@ -145,7 +145,8 @@ def _clear_run_folder(path: Path) -> None:
 
 
 def up(
-    actors: Annotated[int, typer.Option(help="Number of actor processes.", min=0)] = 4,
+    actors: Annotated[int | None, typer.Option(help="Number of actor processes (default 4, or the saved "
+                                                    "config's on --resume).", min=0)] = None,
     run: Annotated[str | None, typer.Option(help="Run name: Zenoh keys live under mac/<run>/ (default: a new "
                                                  "timestamped name; with --resume, the newest run).")] = None,
     run_dir: Annotated[Path | None, typer.Option(help="Folder that holds runs (default: ./runs).")] = None,

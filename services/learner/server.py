@@ -188,10 +188,9 @@ class LearnerServer:
         self._weights_q = s.declare_queryable(keys.weights, self._on_weights_query)
         self._actor_stats = StatsBoard(s, shell.config.run, services="actor", on_reject=shell.reject)
         self._tb = None
-        if tb_dir is not None:
-            from torch.utils.tensorboard import SummaryWriter
-
-            self._tb = SummaryWriter(str(tb_dir))
+        self._tb_dir = tb_dir
+        self._tb_retry_at = 0.0
+        self._open_tb()
         self.publish()
 
     def _restore(self) -> None:
@@ -261,9 +260,39 @@ class LearnerServer:
         out.update({k.replace("/", "_"): v for k, v in self.metrics.items()})
         return out
 
+    def _open_tb(self) -> None:
+        if self._tb_dir is None or time.monotonic() < self._tb_retry_at:
+            return
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._tb = SummaryWriter(str(self._tb_dir))
+        except OSError as exc:
+            self._tb_failed(exc)
+
+    def _tb_failed(self, exc: Exception) -> None:
+        """TensorBoard files are not worth a crash: count the error, try again in a minute."""
+        self.persist.errors += 1
+        log.error("TensorBoard logging failed (%s); persist_errors=%d, retrying in 60 s", exc, self.persist.errors)
+        if self._tb is not None:
+            try:
+                self._tb.close()
+            except Exception:  # the writer thread already died of the same error
+                pass
+        self._tb = None
+        self._tb_retry_at = time.monotonic() + 60.0
+
     def _log_tb(self) -> None:
         if self._tb is None:
-            return
+            self._open_tb()
+            if self._tb is None:
+                return
+        try:
+            self._write_tb()
+        except Exception as exc:  # OSError from the writer, re-raised by its queue
+            self._tb_failed(exc)
+
+    def _write_tb(self) -> None:
         step = self.ddpg.updates
         for k, v in self.metrics.items():
             self._tb.add_scalar(k if "/" in k else f"losses/{k}", v, step)
@@ -306,7 +335,10 @@ class LearnerServer:
         self.shell.maybe_publish_stats(self.stats, force=True)
         self.sampler.close()
         if self._tb is not None:
-            self._tb.close()
+            try:
+                self._tb.close()
+            except Exception as exc:
+                log.error("closing TensorBoard files failed: %s", exc)
 
 
 def run(config: RunConfig, connect: list[str], service_id: str = "0", resume: bool = False) -> None:
