@@ -198,11 +198,14 @@ def learner_service_updates_per_s(base: RunConfig, tmp: Path, seconds: float) ->
         return run.window(seconds, {"updates": ("learner", "0", "updates")})
 
 
-def replay_figures(base: RunConfig, tmp: Path, seconds: float, stored: int, publishers: int = 3) -> dict:
-    """Ingest from `publishers` threads, then sampled batches of 64 with 16 queries in flight."""
+def replay_figures(base: RunConfig, tmp: Path, seconds: float, stored: int, publishers: int = 3,
+                   durable_log: bool = True) -> dict:
+    """Ingest from `publishers` threads, then sampled batches of 64 with 16 queries in flight.
+    `durable_log=False`: the replay without its append-only log (what durability costs)."""
     no_limit = {"error_buffer": 1e15, "min_size_to_sample": 64, "snapshot_interval_s": 0.0,
-                "capacity": max(stored, 10_000)}
-    with ServiceRun(base, [("replay", "0")], tmp, f"bench-replay-{stored}", replay=no_limit) as run:
+                "capacity": max(stored, 10_000), "log": durable_log}
+    name = f"bench-replay-{stored}" + ("" if durable_log else "-nolog")
+    with ServiceRun(base, [("replay", "0")], tmp, name, replay=no_limit) as run:
         fill_replay(run, stored)
         # Ingest: publishers stream batches of 256 for `seconds`.
         stop = threading.Event()
@@ -375,6 +378,8 @@ def run_bench(config: RunConfig, budget: Budget, progress=None) -> dict:
         ("learner service", lambda: results.update(
             learner_service_updates_per_s=learner_service_updates_per_s(config, tmp, window)["updates"])),
         ("replay small", lambda: results.update(replay_small=replay_figures(config, tmp, window / 2, small))),
+        ("replay small, no log", lambda: results.update(
+            replay_small_nolog=replay_figures(config, tmp, window / 2, small, durable_log=False))),
         ("replay large", lambda: results.update(replay_large=replay_figures(config, tmp, window / 2, large))),
         ("sb3", lambda: results.update(sb3=sb3_figures(config, steps, min(200, 10 * steps)))),
     ]
@@ -394,6 +399,7 @@ def run_bench(config: RunConfig, budget: Budget, progress=None) -> dict:
         replay_samples_per_s=min(results["replay_small"]["sampled_batches_per_s"],
                                  results["replay_large"]["sampled_batches_per_s"]),
         vs_sb3_steps_ratio=best["env_steps_per_s"] / results["sb3"]["env_steps_per_s"],
+        durability_ratio=results["replay_small"]["inserts_per_s"] / results["replay_small_nolog"]["inserts_per_s"],
         best_actors=best["actors"],
     )
     return results
@@ -415,6 +421,8 @@ def _print_table(r: dict) -> None:
     for key, size in zip(("replay_small", "replay_large"), r["replay_sizes"], strict=True):
         t.add_row(f"replay at {size:,}: inserts/s | batches of 64/s", f"{r[key]['inserts_per_s']:,.0f}",
                   f"{r[key]['sampled_batches_per_s']:,.0f}", "")
+    t.add_row("replay ingest/s: durable log on vs off (same size)", f"{r['replay_small']['inserts_per_s']:,.0f}",
+              f"{r['replay_small_nolog']['inserts_per_s']:,.0f}", f"{r['durability_ratio']:.2f}")
     t.add_row(f"env steps/s: MAC ({r['best_actors']} actors) vs SB3 DDPG",
               f"{max(s['env_steps_per_s'] for s in r['scaling']):.0f}", f"{r['sb3']['env_steps_per_s']:.0f}",
               f"{r['vs_sb3_steps_ratio']:.2f}")

@@ -1,15 +1,15 @@
 """The replay's append-only log: accepted transition messages, group-committed, replayed on restart.
 
 Segments ``log-<n>.bin`` hold frames ``b"MACL" + <u32 length> + payload`` (the payload is the
-transitions message as it arrived; its arrays carry their own CRC-32). Appends go to a buffered file;
-:meth:`ReplayLog.commit` flushes and fsyncs (about once a second: a group commit). A snapshot rotates
+transitions message as it arrived; its arrays carry their own CRC-32). An append is one ``writev``
+(the kernel copies the payload once, without the GIL); :meth:`ReplayLog.sync` fsyncs about once a
+second (a group commit). A snapshot rotates
 to a new segment and records it: recovery loads the snapshot, then reads the segments from there on.
 A torn last frame (a kill in the middle of a write) ends its segment's replay.
 """
 
 from __future__ import annotations
 
-import io
 import logging
 import os
 import re
@@ -59,6 +59,10 @@ def read_segments(folder: Path, first: int) -> Iterator[bytes]:
             pos = end
 
 
+def _open_segment(path: Path) -> int:
+    return os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_CLOEXEC, 0o644)
+
+
 class ReplayLog:
     """Appends (any thread, under the caller's lock) and group commits (one thread)."""
 
@@ -70,7 +74,7 @@ class ReplayLog:
                 segment_path(self.folder, n).unlink()
         existing = segments(self.folder)
         self.segment = (existing[-1] + 1) if existing else 1
-        self._fh: io.BufferedWriter | None = open(segment_path(self.folder, self.segment), "ab", buffering=1 << 20)
+        self._fh: int | None = _open_segment(segment_path(self.folder, self.segment))
         self._io_lock = threading.Lock()  # orders flush/rotate against appends from Zenoh threads
         self.bytes_written = 0
         self.commits = 0
@@ -79,17 +83,18 @@ class ReplayLog:
         with self._io_lock:
             if self._fh is None:
                 raise OSError(f"replay log segment {self.segment} could not be opened")
-            self._fh.write(_HEADER.pack(MAGIC, len(payload)))
-            self._fh.write(payload)
-            self.bytes_written += _HEADER.size + len(payload)
+            header = _HEADER.pack(MAGIC, len(payload))
+            n = os.writev(self._fh, [header, payload])
+            if n != len(header) + len(payload):  # a short write (a full disk): the frame is torn
+                raise OSError(f"short write to the replay log ({n} of {len(header) + len(payload)} bytes)")
+            self.bytes_written += n
 
     def flush(self) -> int:
-        """Hand buffered frames to the OS (call under the replay's lock); returns the fd to fsync."""
+        """The fd to fsync for everything appended so far (appends are already in the OS's hands)."""
         with self._io_lock:
             if self._fh is None:
                 raise OSError(f"replay log segment {self.segment} could not be opened")
-            self._fh.flush()
-            return self._fh.fileno()
+            return self._fh
 
     def sync(self, fd: int) -> None:
         """fsync what :meth:`flush` handed over (outside the replay's lock: appends go on meanwhile)."""
@@ -105,17 +110,13 @@ class ReplayLog:
             error = None
             if self._fh is not None:
                 try:
-                    self._fh.flush()
-                    os.fsync(self._fh.fileno())
+                    os.fsync(self._fh)
                 except OSError as exc:
                     error = exc
-                try:
-                    self._fh.close()
-                except OSError:
-                    pass
+                os.close(self._fh)
             self.segment += 1
             try:
-                self._fh = open(segment_path(self.folder, self.segment), "ab", buffering=1 << 20)
+                self._fh = _open_segment(segment_path(self.folder, self.segment))
             except OSError as exc:
                 self._fh = None
                 error = error or exc
@@ -134,13 +135,9 @@ class ReplayLog:
 
     def close(self) -> None:
         with self._io_lock:
-            if self._fh is not None and not self._fh.closed:
+            if self._fh is not None:
                 try:
-                    self._fh.flush()
-                    os.fsync(self._fh.fileno())
+                    os.fsync(self._fh)
                 finally:
-                    try:
-                        self._fh.close()
-                    except OSError:
-                        pass
+                    os.close(self._fh)
                     self._fh = None
