@@ -182,7 +182,9 @@ def _same_key(cert: x509.Certificate, key: ec.EllipticCurvePrivateKey) -> bool:
 
 
 def _reusable(cert_path: Path, key_path: Path, ca_cert: x509.Certificate | None, name: str | None) -> str | None:
-    """None when the pair can be kept, else why it must be remade."""
+    """None when the pair can be kept, else why it must be (re)made."""
+    if not cert_path.exists() and not key_path.exists():
+        return "new"
     try:
         cert = _read_cert(cert_path)
         key = _read_key(key_path)

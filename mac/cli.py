@@ -10,6 +10,7 @@ import common.sim  # noqa: F401  (selects EGL before anything imports mujoco)
 from mac import (
     bench,
     bench_env,
+    certs_cmd,
     chaos_cmd,
     distill_cmd,
     eval_cmd,
@@ -49,6 +50,7 @@ app.command("up")(run_cmd.up)
 app.command("down")(run_cmd.down)
 app.command("status")(status_cmd.status)
 app.command("config")(run_cmd.show_config)
+app.command("certs")(certs_cmd.certs)
 app.command("router")(router_cmd.router)
 app.command("chaos")(chaos_cmd.chaos)
 app.command("supervise", hidden=True)(run_cmd.supervise_cmd)

@@ -134,3 +134,24 @@ def test_acl_file_and_loose_folder(tmp_path):
     acl = json.loads((out / "acl.json").read_text())
     assert acl == bus.acl_config("r9", ["a", "b"])
     assert {s["id"] for s in acl["subjects"]} >= {"actor-a", "actor-b", "operator"}
+
+
+def test_certs_command_writes_keeps_and_prints_the_table(tmp_path):
+    import typer
+    from typer.testing import CliRunner
+
+    from mac import certs_cmd
+
+    app = typer.Typer()
+    app.command()(certs_cmd.certs)
+    runner = CliRunner()
+    out = tmp_path / "c"
+    first = runner.invoke(app, ["--out", str(out), "--actors", "2", "--run", "r1"])
+    assert first.exit_code == 0, first.output
+    assert "6 identities and the CA; wrote 15 file(s), kept 0" in first.output
+    again = runner.invoke(app, ["--out", str(out), "-n", "2", "--run", "r1", "--table"])
+    assert again.exit_code == 0, again.output
+    assert "kept 7 certificate(s)" in again.output
+    assert any(line.split()[:3] == ["mac/r1/control", "operator", "ingress"] for line in again.output.splitlines())
+    assert runner.invoke(app, ["--out", str(out), "--table"]).exit_code != 0  # --table needs --run
+    assert "--actors" in runner.invoke(app, ["--help"]).output

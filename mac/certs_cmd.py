@@ -1,0 +1,50 @@
+"""`mac certs`: the bus CA and one certificate per identity, for a bus with mutual TLS and access control."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+log = logging.getLogger("mac.certs")
+
+
+def certs(
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder to write the CA, certificates and keys into "
+                                      "(made with mode 0700).")],
+    actors: Annotated[int, typer.Option("--actors", "-n", min=0,
+                                        help="Actor identities to make: actor-0 .. actor-N-1.")] = 4,
+    force: Annotated[bool, typer.Option("--force", help="Remake the CA and every certificate, even valid "
+                                        "ones (every identity then needs its new files).")] = False,
+    run: Annotated[str | None, typer.Option("--run", help="Also write acl.json: the router's access control "
+                                            "for this run name (as common.bus.acl_config builds it).")] = None,
+    table: Annotated[bool, typer.Option("--table", help="Print every key expression with the identities and "
+                                        "message kinds the access control allows on it (needs --run).")] = False,
+) -> None:
+    """Make (or keep) the bus CA and the router, replay, learner, operator and actor-<i> certificates.
+
+    Valid existing files are kept, so re-running with more --actors adds only the new ones. Keys are
+    EC P-256, written 0600; the router's certificate names 127.0.0.1 and localhost. A service uses its
+    files through common.certs.load_identity(OUT, NAME).tls; see docs/secure-bus.md.
+    """
+    from common import bus
+    from common import certs as certs_lib
+
+    if table and run is None:
+        raise typer.BadParameter("--table needs --run (the key expressions are under mac/<run>/)")
+    before = {p.name: p.stat().st_mtime_ns for p in out.glob("*")} if out.is_dir() else {}
+    try:
+        identities = certs_lib.make_certs(out, actors, run=run, force=force)
+    except (certs_lib.CertError, OSError) as exc:
+        typer.echo(f"mac certs: {exc}", err=True)
+        raise typer.Exit(1) from None
+    written = sorted(p.name for p in out.glob("*") if before.get(p.name) != p.stat().st_mtime_ns)
+    log.info("identities in %s: %s", out, ", ".join(identities))
+    if table:
+        for key, ident, flow, messages in bus.acl_table(run, [str(i) for i in range(actors)]):
+            typer.echo(f"{key:40} {ident:10} {flow:8} {', '.join(messages)}")
+    kept = len(identities) + 1 - len({n.rsplit(".", 1)[0] for n in written if n.endswith(".pem")})
+    typer.echo(f"{out}: {len(identities)} identities and the CA; wrote {len(written)} file(s), kept {kept} "
+               f"certificate(s){'; acl.json for run ' + run if run else ''}")
