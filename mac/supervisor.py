@@ -27,7 +27,7 @@ from pathlib import Path
 from common import bus, protocol
 from common.config import RunConfig, RunPaths
 from common.persist import atomic_write
-from common.service import PARENT_ENV, StatsBoard, service_command
+from common.service import PARENT_ENV, StatsBoard, number, service_command
 from mac import runlock
 
 log = logging.getLogger("mac.supervisor")
@@ -227,13 +227,15 @@ class Supervisor:
         replay = stats.get(("replay", "0"), {})
         learner = stats.get(("learner", "0"), {})
         actors = [v for (s, _), v in stats.items() if s == "actor"]
-        returns = [a["mean_return"] for a in actors if isinstance(a.get("mean_return"), int | float)]
-        success = [a["success_rate"] for a in actors if isinstance(a.get("success_rate"), int | float)]
-        return {
-            "env_steps": int(replay.get("total_inserted", 0)),
-            "steps_per_s": float(sum(a.get("steps_per_s", 0.0) or 0.0 for a in actors)),
-            "updates": int(learner.get("updates", 0)),
-            "updates_per_s": float(learner.get("updates_per_s", 0.0) or 0.0),
+        returns = [number(a, "mean_return", None) for a in actors]
+        returns = [r for r in returns if r is not None]
+        success = [number(a, "success_rate", None) for a in actors]
+        success = [r for r in success if r is not None]
+        return {  # every figure through `number`: a malformed stats field must not stop the run
+            "env_steps": int(number(replay, "total_inserted")),
+            "steps_per_s": float(sum(number(a, "steps_per_s") for a in actors)),
+            "updates": int(number(learner, "updates")),
+            "updates_per_s": float(number(learner, "updates_per_s")),
             "mean_return": sum(returns) / len(returns) if returns else None,
             "success_rate": sum(success) / len(success) if success else None,
             "restarts": sum(c.restarts for c in self.children),

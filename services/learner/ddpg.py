@@ -130,6 +130,7 @@ class DDPG:
         self.actor_opt = _adam(self._actor_params, config.actor_lr, 0.0, config.adam_impl)
         self.critic_opt = _adam(self._critic_params, config.critic_lr, config.critic_weight_decay, config.adam_impl)
         self.updates = 0
+        self.skipped = 0  # updates refused because a loss was not finite (parameters left as they were)
         self._last_actor_loss = torch.zeros((), device=self.device)  # TD3 reports it between actor steps
         # gamma^k for every n-step length a row may have (looked up, not recomputed, per update)
         self._gamma_pow = torch.tensor([config.gamma**k for k in range(MAX_N_STEPS + 1)], device=self.device)
@@ -196,12 +197,16 @@ class DDPG:
         critic_loss = td.square().mean()
         if self.twin:
             critic_loss = critic_loss + (self.critic2(obs, action) - target).square().mean()
+        if not torch.isfinite(critic_loss):  # a poisoned batch or a diverged critic: change nothing
+            return self._skip(critic_loss)
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_opt.step()
 
         if not self.twin or self.updates % self.config.policy_delay == 0:
             actor_loss = -self.critic(obs, self.actor(obs)).mean()
+            if not torch.isfinite(actor_loss):
+                return self._skip(actor_loss)
             self.actor_opt.zero_grad(set_to_none=True)
             actor_loss.backward(inputs=self._actor_params)  # no wasted critic weight gradients
             self.actor_opt.step()
@@ -213,6 +218,10 @@ class DDPG:
             stacked = [critic_loss, actor_loss, q.mean(), target.mean(), td.abs().mean()]
             values = torch.stack([v.detach() for v in stacked]).tolist()
         return dict(zip(_METRICS, values, strict=True))
+
+    def _skip(self, loss: torch.Tensor) -> dict[str, float]:
+        self.skipped += 1
+        return {"skipped": 1.0, "losses/critic": float(loss.detach())}
 
     @torch.no_grad()
     def soft_update(self) -> None:

@@ -24,7 +24,7 @@ from common import protocol
 from common.config import RunConfig
 from common.persist import Persister, clean_temp, load_generations, previous
 from common.protocol import ACT_DIM, OBS_DIM
-from common.service import RateMeter, ServiceShell, StatsBoard
+from common.service import RateMeter, ServiceShell, StatsBoard, number
 from services.learner.ddpg import DDPG, DDPGConfig
 
 log = logging.getLogger(__name__)
@@ -166,7 +166,6 @@ class LearnerServer:
         self.lag = (0, 0.0, 0)
         self.wait_s = 0.0
         self.persist = Persister()
-        self.skipped_updates = 0
         self._ckpt_thread: threading.Thread | None = None
         self.last_checkpoint = time.time()
         self.version_offset = 0
@@ -255,6 +254,7 @@ class LearnerServer:
             "wait_s": self.wait_s,
             "device": str(self.ddpg.device),
             "persist_errors": self.persist.errors,
+            "skipped_updates": self.ddpg.skipped,
             "checkpoint_age_s": time.time() - self.last_checkpoint,
         }
         out.update({k.replace("/", "_"): v for k, v in self.metrics.items()})
@@ -302,10 +302,10 @@ class LearnerServer:
         self._tb.add_scalar("charts/updates_per_s", self.updates.rate, step)
         actors = list(self._actor_stats.latest().values())
         for key in ("mean_return", "success_rate", "gap_pass_rate"):
-            vals = [a[key] for a in actors if isinstance(a.get(key), int | float)]
+            vals = [v for a in actors if (v := number(a, key, None)) is not None]
             if vals:
                 self._tb.add_scalar(f"charts/{key}", float(np.mean(vals)), step)
-        steps = sum(int(a.get("env_steps", 0)) for a in actors)
+        steps = sum(int(number(a, "env_steps")) for a in actors)
         self._tb.add_scalar("charts/env_steps", steps, step)
 
     def serve(self) -> None:
@@ -317,7 +317,13 @@ class LearnerServer:
             self.wait_s += time.perf_counter() - t0
             if batch is None:
                 break
-            self.metrics = self.ddpg.update(batch)
+            metrics = self.ddpg.update(batch)
+            if metrics.get("skipped"):
+                if self.ddpg.skipped <= 5 or self.ddpg.skipped % 1000 == 0:
+                    log.warning("learner: update skipped, loss %s is not finite (%d skipped)",
+                                metrics.get("losses/critic"), self.ddpg.skipped)
+                continue
+            self.metrics = metrics
             self.updates.add(1)
             lag = self.version - batch.policy_version
             self.lag = (int(lag.min()), float(lag.mean()), int(lag.max()))

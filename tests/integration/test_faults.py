@@ -15,7 +15,7 @@ import time
 
 import pytest
 
-from tests.integration.conftest import ROOT, StatsWatch, wait_until, write_config
+from tests.integration.conftest import ROOT, StatsWatch, write_config
 
 FAST = {"replay": {"error_buffer": 1e9, "commit_interval_s": 0.5},
         "actor": {"publish_batch": 16, "publish_interval_s": 0.1}}
@@ -113,7 +113,7 @@ def _two_generations(tmp_path, endpoint, services, run):
             replay = services.start("replay", config, endpoint, resume=resume)
             learner = services.start("learner", config, endpoint, resume=resume)
             actor = services.start("actor", config, endpoint, "0")
-            watch.wait(lambda w: w.get("learner")["updates"] > 0 and w.get("learner")["pid"] == learner.pid,
+            watch.wait(lambda w, pid=learner.pid: w.get("learner")["updates"] > 0 and w.get("learner")["pid"] == pid,
                        120, "learner updates")
             for p in (actor, learner, replay):
                 assert services.stop(p) == 0

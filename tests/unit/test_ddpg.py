@@ -219,3 +219,18 @@ def test_td3_delays_actor_and_target_updates():
     other = DDPG(OBS, ACT, DDPGConfig(algo="td3", policy_delay=2), seed=1)
     other.load_state_dict(state)
     assert torch.equal(other.critic2.net[0].weight, ddpg.critic2.net[0].weight)
+
+
+def test_an_update_with_a_non_finite_loss_is_skipped_and_changes_nothing():
+    ddpg = DDPG(OBS, ACT, seed=0)
+    ddpg.update(make_batch())
+    before = copy.deepcopy(ddpg.state_dict())
+    poisoned = make_batch(seed=1)
+    poisoned.reward[:] = 3e38  # float32 max-ish: its square overflows to inf (the wire refuses it anyway)
+    out = ddpg.update(poisoned)
+    assert out["skipped"] == 1.0 and ddpg.skipped == 1 and ddpg.updates == 1
+    after = ddpg.state_dict()
+    for name in ("actor", "critic"):
+        for k, v in before[name].items():
+            assert torch.equal(v, after[name][k]), (name, k)
+    assert all(np.isfinite(w).all() for w in ddpg.actor_weights().values())
