@@ -33,11 +33,15 @@ class EnvConfig:
     heading_penalty: float = 0.0
     lateral_weight: float = 1.0  # > 1: funnel-shaped approach to the gap (see SqueezeDroneEnv)
     start_curriculum: float = 0.0  # fraction of training episodes that start before or past the wall
+    obs_mode: str = "depth"  # what actors observe: "depth" (VAE latent + xi, the paper) or "state" (privileged)
+    proprio: bool = False  # depth mode: add velocity, attitude and the previous action to the policy input
 
-    def env_kwargs(self, obs_mode: str = "depth") -> dict:
+    def env_kwargs(self, obs_mode: str | None = None) -> dict:
         """Keyword arguments of `gymnasium.make("mac/SqueezeDrone-v0", ...)` for this section."""
+        obs_mode = obs_mode or self.obs_mode
+        extra = {"proprio": True} if self.proprio and obs_mode == "depth" else {}
         return dict(
-            morphology=self.morphology, obs_mode=obs_mode, depth_shape=tuple(self.depth_shape),
+            **extra, morphology=self.morphology, obs_mode=obs_mode, depth_shape=tuple(self.depth_shape),
             gap_width=tuple(self.gap_width), max_episode_steps=self.max_episode_steps,
             progress_weight=self.progress_weight, success_bonus=self.success_bonus,
             collision_penalty=self.collision_penalty, gap_bonus=self.gap_bonus, time_penalty=self.time_penalty,
@@ -155,6 +159,19 @@ class RunConfig:
     def paths(self) -> RunPaths:
         return RunPaths(self.path)
 
+    @property
+    def obs_dim(self) -> int:
+        """The policy input's size: the env's state vector, or the VAE latent + xi (+ proprioception)."""
+        from common.protocol import OBS_DIM
+
+        if self.env.obs_mode == "state":
+            from common.sim.env import STATE_DIM
+
+            return STATE_DIM
+        from common.sim.env import PROPRIO_FIELDS
+
+        return OBS_DIM + (len(PROPRIO_FIELDS) if self.env.proprio else 0)
+
 
 @dataclass(frozen=True)
 class RunPaths:
@@ -184,6 +201,11 @@ class RunPaths:
     @property
     def checkpoint(self) -> Path:
         return self.root / "learner" / "checkpoint.pt"
+
+    @property
+    def policy(self) -> Path:
+        """The learner's actor as a policy file (`mac eval --policy`), written with each checkpoint."""
+        return self.root / "learner" / "policy.pt"
 
     @property
     def snapshot(self) -> Path:
@@ -221,6 +243,14 @@ PRESETS: dict[str, dict[str, Any]] = {
         "teacher.batch_size": 128, "teacher.steps": 80_000, "teacher.eval_every": 20_000,
         "learner.algo": "td3", "learner.gamma": 0.99, "learner.critic_layer_norm": True, "actor.n_step": 3,
     },
+}
+# The teacher's recipe run by the distributed service: actors see the privileged state (no camera),
+# the learner uses the teacher's TD3 settings, one update of 128 per env step.
+PRESETS["mac-state"] = {
+    **PRESETS["mac"], "env.obs_mode": "state", "actor.envs_per_actor": 4,
+    "learner.actor_lr": 3e-4, "learner.critic_lr": 3e-4, "learner.tau": 0.005, "learner.critic_weight_decay": 0.0,
+    "learner.hidden": [256, 256], "learner.batch_size": 128, "learner.batches_per_query": 4,
+    "replay.samples_per_insert": 128.0, "replay.min_size_to_sample": 5000,
 }
 
 
@@ -329,6 +359,7 @@ def _validate(c: RunConfig) -> None:
     need_eb = required_error_buffer(r.samples_per_insert, a.publish_batch, request)
     checks = [
         choice("env.morphology", e.morphology, ("squeezable", "fixed", "fixed-h")),
+        choice("env.obs_mode", e.obs_mode, ("depth", "state")),
         (min(e.depth_shape) >= 16 and all(v % 16 == 0 for v in e.depth_shape),
          f"env.depth_shape = {list(e.depth_shape)} must be positive multiples of 16 (the encoder's stride)"),
         (0.05 <= e.gap_width[0] <= e.gap_width[1], f"env.gap_width = {list(e.gap_width)} needs 0.05 <= min <= max"),

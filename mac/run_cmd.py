@@ -156,7 +156,9 @@ def up(
     listen: Annotated[str | None, typer.Option(help="Router endpoint (default tcp/127.0.0.1:7447).")] = None,
     config: Annotated[Path | None, typer.Option(help="TOML config file; CLI options override it.")] = None,
     preset: Annotated[str | None, typer.Option(help="Recipe under the config file: paper (Table 1, the paper's "
-                                                    "episode rules) or mac (the recommended recipe).")] = None,
+                                                    "episode rules), mac (the recommended recipe) or mac-state "
+                                                    "(mac's rules and the teacher's TD3 on the privileged state, "
+                                                    "no camera).")] = None,
     device: Annotated[str | None, typer.Option(help="Learner device: cpu or cuda.")] = None,
     resume: Annotated[bool, typer.Option(help="Continue the run: checkpoint, replay snapshot, counters.")] = False,
     fresh: Annotated[bool, typer.Option(help="Discard what an older run left in the run folder and start anew.")]

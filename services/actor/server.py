@@ -28,7 +28,7 @@ from common import protocol
 from common.config import RunConfig
 from common.nets.policy import Actor
 from common.nets.vae import DepthEncoder
-from common.protocol import ACT_DIM, FIELD_NAMES, OBS_DIM, TransitionBatch
+from common.protocol import ACT_DIM, FIELD_NAMES, TransitionBatch
 from common.service import RateMeter, ServiceShell
 from services.actor.core import ActorCore, Noise
 
@@ -81,11 +81,11 @@ class TransitionWriter:
     them again (`resend`). `full_backlog()` tells the loop to stop stepping meanwhile.
     """
 
-    def __init__(self, shell: ServiceShell, actor_id: str, rows: int, resend_rows: int):
+    def __init__(self, shell: ServiceShell, actor_id: str, rows: int, resend_rows: int, obs_dim: int):
         self.actor_id = actor_id
         self.rows = rows
         self.resend_rows = resend_rows
-        self.buf = TransitionBatch.zeros(rows, OBS_DIM, ACT_DIM)
+        self.buf = TransitionBatch.zeros(rows, obs_dim, ACT_DIM)
         self.n = 0
         self.published = 0
         self.resent = 0
@@ -152,6 +152,10 @@ class TransitionWriter:
         return 0.0
 
 
+def _stack_states(observations) -> np.ndarray:
+    return np.stack(observations).astype(np.float32)
+
+
 class ActorServer:
     """The shell around `ActorCore`: weights from the bus, back-pressure, publishing, stats."""
 
@@ -161,17 +165,24 @@ class ActorServer:
         self.index = actor_index
         rng = np.random.default_rng([config.seed, actor_index])
         envs = [gym.make("mac/SqueezeDrone-v0", **ec.env_kwargs()) for _ in range(ac.envs_per_actor)]
-        self.encoder = DepthEncoder.load(ac.vae_path or None)
-        if tuple(self.encoder.depth_shape) != tuple(ec.depth_shape):
-            raise ValueError(f"the VAE encodes depth {self.encoder.depth_shape}, the env renders {ec.depth_shape}: "
-                             "train a VAE for this depth shape (mac vae train) or use the default shape")
-        actor = Actor(OBS_DIM, ACT_DIM, tuple(config.learner.hidden))
+        if ec.obs_mode == "state":  # privileged state: no camera, no encoder
+            self.encoder = None
+            obs_fn = _stack_states
+        else:
+            self.encoder = DepthEncoder.load(ac.vae_path or None)
+            if tuple(self.encoder.depth_shape) != tuple(ec.depth_shape):
+                raise ValueError(f"the VAE encodes depth {self.encoder.depth_shape}, the env renders "
+                                 f"{ec.depth_shape}: train a VAE for this depth shape (mac vae train) or use the "
+                                 "default shape")
+            obs_fn = self.encoder.policy_obs
+        self.obs_dim = config.obs_dim
+        actor = Actor(self.obs_dim, ACT_DIM, tuple(config.learner.hidden))
         self.weights = WeightsClient(shell, {k: tuple(v.shape) for k, v in actor.state_dict().items()})
         episode_base = (actor_index << 40) | ((int(time.time()) & 0xFFFF) << 24)
-        self.core = ActorCore(envs, self.encoder.policy_obs, actor,
+        self.core = ActorCore(envs, obs_fn, actor,
                               Noise(ac.noise, ac.noise_sigma, ac.ou_theta, len(envs), rng), rng,
                               n_step=ac.n_step, gamma=config.learner.gamma, episode_base=episode_base)
-        self.writer = TransitionWriter(shell, shell.id, ac.publish_batch, ac.resend_buffer)
+        self.writer = TransitionWriter(shell, shell.id, ac.publish_batch, ac.resend_buffer, self.obs_dim)
         self.publish_interval_s = ac.publish_interval_s
         self.insert_ok = True
         self._flow_lock = threading.Lock()

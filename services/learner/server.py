@@ -85,8 +85,9 @@ class PrefetchSampler:
     """Keeps `depth` sample queries in flight; decoded replies land in a queue for the update loop."""
 
     def __init__(self, shell: ServiceShell, batch_size: int, depth: int, batches_per_query: int = 1,
-                 timeout_s: float = 2.0):
+                 timeout_s: float = 2.0, obs_dim: int = OBS_DIM):
         self.shell = shell
+        self.obs_dim = obs_dim
         self.batch_size = batch_size
         self.depth = depth
         # One query may carry k uniform batches (k * batch_size rows drawn with replacement, split
@@ -105,7 +106,7 @@ class PrefetchSampler:
             self.shell.reject("sample reply", RuntimeError(reply.err.payload.to_bytes()[:200]))
             return
         try:
-            msg = protocol.decode_sample_reply(reply.ok.payload.to_bytes(), OBS_DIM, ACT_DIM)
+            msg = protocol.decode_sample_reply(reply.ok.payload.to_bytes(), self.obs_dim, ACT_DIM)
         except protocol.ProtocolError as exc:
             self.shell.reject("sample reply", exc)
             return
@@ -152,8 +153,9 @@ class PrefetchSampler:
 class LearnerServer:
     def __init__(self, shell: ServiceShell, ddpg: DDPG, sampler: PrefetchSampler, publish_every: int,
                  checkpoint_file: Path, checkpoint_interval_s: float, log_every: int, tb_dir: Path | None,
-                 resume: bool):
+                 resume: bool, policy_file: Path | None = None):
         self.shell = shell
+        self.policy_file = policy_file
         self.ddpg = ddpg
         self.sampler = sampler
         self.publish_every = publish_every
@@ -220,12 +222,31 @@ class LearnerServer:
             if self.persist.write(self.checkpoint_file, lambda tmp: torch.save(state, tmp), "learner checkpoint"):
                 self.last_checkpoint = state["time"]
                 log.info("learner checkpoint: %d updates to %s", updates, self.checkpoint_file)
+            if self.policy_file is not None:
+                self._write_policy(state)
 
         if background:
             self._ckpt_thread = threading.Thread(target=write, name="learner-checkpoint", daemon=True)
             self._ckpt_thread.start()
         else:
             write()
+
+    def _write_policy(self, state: dict) -> None:
+        """The actor of `state` as a policy file `mac eval --policy` reads (next to the checkpoint)."""
+        from common.nets.policy import Actor
+        from common.nets.policy_file import save_policy
+
+        d = self.ddpg
+        actor = Actor(d.obs_dim, d.act_dim, tuple(d.config.hidden))
+        actor.load_state_dict(state["ddpg"]["actor"])
+        env, cfg = self.shell.config.env, self.shell.config
+        settings = {"morphology": env.morphology, "obs_mode": env.obs_mode, "depth_shape": list(env.depth_shape)}
+        if env.obs_mode == "depth":
+            settings["proprio"] = env.proprio
+        meta = {"run": cfg.run, "updates": state["ddpg"]["updates"], "version": state["version"],
+                "vae_path": cfg.actor.vae_path}
+        self.persist.write(self.policy_file, lambda tmp: save_policy(tmp, actor, env.obs_mode, settings, meta),
+                           "policy file")
 
     def publish(self) -> None:
         self.version = self.ddpg.updates + self.version_offset
@@ -360,11 +381,11 @@ def run(config: RunConfig, connect: list[str], service_id: str = "0", resume: bo
         critic_layer_norm=lc.critic_layer_norm,
     )
     with ServiceShell("learner", service_id, config, connect) as shell:
-        ddpg = DDPG(OBS_DIM, ACT_DIM, ddpg_config, device=lc.device, seed=config.seed)
-        sampler = PrefetchSampler(shell, lc.batch_size, lc.prefetch, lc.batches_per_query)
+        ddpg = DDPG(config.obs_dim, ACT_DIM, ddpg_config, device=lc.device, seed=config.seed)
+        sampler = PrefetchSampler(shell, lc.batch_size, lc.prefetch, lc.batches_per_query, obs_dim=config.obs_dim)
         server = LearnerServer(
             shell, ddpg, sampler, publish_every=lc.publish_every, checkpoint_file=config.paths.checkpoint,
             checkpoint_interval_s=lc.checkpoint_interval_s, log_every=lc.log_every,
-            tb_dir=config.paths.tb("learner"), resume=resume,
+            tb_dir=config.paths.tb("learner"), resume=resume, policy_file=config.paths.policy,
         )
         server.serve()

@@ -80,6 +80,12 @@ class RateLimiter:
             return True
         return (self.inserts + n) * self.samples_per_insert - self.samples <= self.max_diff
 
+    def assume_allowance_used(self) -> None:
+        """After a crash the samples drawn since the last snapshot are unknown: count them as every
+        sample the ratio allowed, so a restarted replay never lets the learner run ahead."""
+        if self.inserts >= self.min_size_to_sample:
+            self.samples = max(self.samples, math.floor(self.inserts * self.samples_per_insert - self.min_diff))
+
     def on_insert(self, n: int) -> None:
         if n < 0:
             raise ValueError(f"n: expected >= 0, got {n}")

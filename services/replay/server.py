@@ -74,8 +74,10 @@ class ReplayServer:
 
     def __init__(self, shell: ServiceShell, capacity: int, samples_per_insert: float, min_size_to_sample: int,
                  error_buffer: float, max_sample_batch: int, snapshot_file: Path, snapshot_interval_s: float,
-                 seed: int, resume: bool, log_enabled: bool = True, commit_interval_s: float = 1.0):
+                 seed: int, resume: bool, log_enabled: bool = True, commit_interval_s: float = 1.0,
+                 obs_dim: int = OBS_DIM):
         self.shell = shell
+        self.obs_dim = obs_dim
         self.max_sample_batch = max_sample_batch
         self.snapshot_file = snapshot_file
         self.snapshot_interval_s = snapshot_interval_s
@@ -86,7 +88,7 @@ class ReplayServer:
         self.tracker = StreamTracker()
         settings = dict(samples_per_insert=samples_per_insert, min_size_to_sample=min_size_to_sample,
                         error_buffer=error_buffer)
-        self.buffer = ReplayBuffer(capacity, OBS_DIM, ACT_DIM)
+        self.buffer = ReplayBuffer(capacity, obs_dim, ACT_DIM)
         self.limiter = RateLimiter(**settings)
         self.recovered_from_log = 0
         self.bad_log_frames = 0
@@ -105,6 +107,8 @@ class ReplayServer:
                          self.buffer.total_inserted, used)
             if log_enabled:
                 self._recover_log(log_folder, log_from)
+            if self.recovered_from_log:  # samples since the snapshot were not logged: assume all were drawn
+                self.limiter.assume_allowance_used()
             self.tracker.all_durable()
             log.info("replay recovery: %d transitions from the log, %.2f s", self.recovered_from_log,
                      time.perf_counter() - t0)
@@ -137,7 +141,7 @@ class ReplayServer:
     def _recover_log(self, folder: Path, first: int) -> None:
         for payload in read_segments(folder, first):
             try:
-                m = protocol.decode_transition_message(payload, OBS_DIM, ACT_DIM, copy=False)
+                m = protocol.decode_transition_message(payload, self.obs_dim, ACT_DIM, copy=False)
             except protocol.ProtocolError as exc:
                 self.bad_log_frames += 1
                 log.warning("replay log: a frame does not decode (%s); skipped", exc)
@@ -177,7 +181,7 @@ class ReplayServer:
         payload = sample.payload.to_bytes()
         try:
             actor = self.shell.keys.actor_of(str(sample.key_expr))
-            m = protocol.decode_transition_message(payload, OBS_DIM, ACT_DIM, copy=False)
+            m = protocol.decode_transition_message(payload, self.obs_dim, ACT_DIM, copy=False)
             if m.actor != actor:
                 raise protocol.ProtocolError(f"actor id in message {m.actor!r} differs from key's {actor!r}")
         except protocol.ProtocolError as exc:
@@ -363,6 +367,6 @@ def run(config: RunConfig, connect: list[str], service_id: str = "0", resume: bo
             min_size_to_sample=rc.min_size_to_sample, error_buffer=rc.error_buffer,
             max_sample_batch=rc.max_sample_batch, snapshot_file=config.paths.snapshot,
             snapshot_interval_s=rc.snapshot_interval_s, seed=config.seed, resume=resume,
-            log_enabled=rc.log, commit_interval_s=rc.commit_interval_s,
+            log_enabled=rc.log, commit_interval_s=rc.commit_interval_s, obs_dim=config.obs_dim,
         )
         server.serve()

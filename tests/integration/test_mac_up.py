@@ -126,3 +126,16 @@ def test_mac_up_with_an_inconsistent_config_starts_nothing_and_names_the_field(t
     assert r.returncode != 0 and "replay.error_buffer" in r.stderr
     assert time.monotonic() - t0 < 30
     assert not (tmp_path / "runs" / "badcfg").exists()  # no run folder, so no process was started
+
+
+def test_a_state_observation_run_trains_and_leaves_a_policy_file_mac_eval_reads(tmp_path, endpoint):
+    config = write_config(tmp_path, endpoint, run="st", env={"obs_mode": "state", "max_episode_steps": 100},
+                          replay={"min_size_to_sample": 256})
+    out = mac("up", "--actors", "1", "--max-steps", "2000", "--config", str(config))
+    assert out.returncode == 0, out.stderr[-3000:]
+    policy = tmp_path / "runs" / "st" / "learner" / "policy.pt"
+    assert policy.exists()
+    ev = mac("eval", "--policy", str(policy), "-n", "2", "--max-steps", "50", "--json")
+    assert ev.returncode == 0, ev.stderr[-2000:]
+    summary = json.loads(ev.stdout.strip().splitlines()[-1])
+    assert summary["episodes"] == 2 and summary["morphology"] == "squeezable"

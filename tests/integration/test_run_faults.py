@@ -80,7 +80,10 @@ def test_learner_kill_9_versions_stay_monotonic_and_actors_move_on(tmp_path, end
         watch = StatsWatch(session, "lk")
         watch.wait(lambda w: w.get("learner")["updates"] > 100 and w.get("learner")["checkpoint_age_s"] < 3.5,
                    180, "learner updates and a checkpoint")
-        time.sleep(1.0)
+        history = []  # (time, updates) of the learner before the kill
+        for _ in range(40):
+            history.append((time.monotonic(), watch.get("learner")["updates"]))
+            time.sleep(0.2)
         victim = read_state(run)["services"]["learner/0"]["pid"]
         last = watch.get("learner")
         os.kill(victim, signal.SIGKILL)
@@ -104,9 +107,12 @@ def test_learner_kill_9_versions_stay_monotonic_and_actors_move_on(tmp_path, end
     text = (run / "logs" / "learner-0.log").read_text()
     resumed = int(text.split("learner resumed from")[-1].split(":")[1].split("updates")[0].strip().replace(",", ""))
     lost_updates = last["updates"] - resumed
-    rate = max(last["updates_per_s"], 1.0)
-    assert lost_updates <= rate * (3.0 + 2.0), (lost_updates, rate)
-    print(f"learner kill -9: {lost_updates} updates lost ({lost_updates / rate:.1f} s at {rate:.0f}/s), "
+    # at most what the learner did in one checkpoint interval (3 s) plus a stats interval and the write
+    window_start = history[-1][0] - (3.0 + 1.5)
+    allowed = last["updates"] - min(u for t, u in history if t >= window_start)
+    assert lost_updates <= allowed + 20, (lost_updates, allowed)
+    rate = (history[-1][1] - history[0][1]) / (history[-1][0] - history[0][0])
+    print(f"learner kill -9: {lost_updates} updates lost ({lost_updates / max(rate, 1e-9):.1f} s at {rate:.0f}/s), "
           f"versions {top_before} -> {first_new}, actors on new weights {took_s:.1f} s after its first broadcast; "
           f"restored learner at {restored['updates']} updates")
 

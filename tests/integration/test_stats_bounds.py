@@ -17,8 +17,8 @@ def test_ten_thousand_stats_ids_leave_the_board_within_its_bound(router, endpoin
     with bus.open_session(mode="client", connect=[endpoint]) as s:
         bus.wait_for_subscriber(s, keys.stats("actor", "0"), 10)
         for i in range(10_000):
-            s.put(keys.stats("actor", str(i)), protocol.encode_stats("actor", str(i), {"env_steps": i, "pad": "x" * 500}),
-                  congestion_control=zenoh.CongestionControl.BLOCK)
+            body = protocol.encode_stats("actor", str(i), {"env_steps": i, "pad": "x" * 500})
+            s.put(keys.stats("actor", str(i)), body, congestion_control=zenoh.CongestionControl.BLOCK)
         wait_until(lambda: board.get("actor", "9999"), 30, "the last stats message")
     entries, nbytes = board.size()
     assert entries <= 256 and nbytes <= 1 << 20

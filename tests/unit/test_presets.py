@@ -31,3 +31,14 @@ def test_unknown_preset_and_bad_values_name_the_field():
         load_config(overrides={"learner.algo": "sac"})
     with pytest.raises(ConfigError, match="env.morphology"):
         load_config(overrides={"env.morphology": "floppy"})
+
+
+def test_the_policy_input_size_follows_the_observation_settings():
+    from common.config import load_config
+    from common.sim.env import PROPRIO_FIELDS, STATE_DIM
+
+    assert load_config(None).obs_dim == 65  # the paper: VAE latent 64 + xi
+    assert load_config(None, {"env.proprio": True}).obs_dim == 65 + len(PROPRIO_FIELDS)
+    state = load_config(None, preset="mac-state")
+    assert state.obs_dim == STATE_DIM and state.env.env_kwargs()["obs_mode"] == "state"
+    assert "proprio" not in state.env.env_kwargs()

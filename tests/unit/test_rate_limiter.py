@@ -148,3 +148,13 @@ def test_from_state_errors():
         RateLimiter.from_state({**st, "inserts": -1})
     with pytest.raises(ValueError, match="n: expected"):
         RateLimiter(1.0, 10, 2.0).can_sample(0)
+
+
+def test_after_a_crash_the_unknown_samples_count_as_the_whole_allowance():
+    lim = RateLimiter(samples_per_insert=2.0, min_size_to_sample=10, error_buffer=20.0)
+    lim.on_insert(100)  # the snapshot said 0 samples; the learner may have drawn up to its allowance since
+    assert lim.can_sample(30)
+    lim.assume_allowance_used()
+    assert not lim.can_sample(1) and lim.can_insert(1)  # the learner waits for new inserts, never runs ahead
+    lim.on_insert(1)
+    assert lim.can_sample(2)
