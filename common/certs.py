@@ -181,7 +181,18 @@ def _same_key(cert: x509.Certificate, key: ec.EllipticCurvePrivateKey) -> bool:
     return cert.public_key().public_bytes(*fmt) == key.public_key().public_bytes(*fmt)
 
 
-def _reusable(cert_path: Path, key_path: Path, ca_cert: x509.Certificate | None, name: str | None) -> str | None:
+def _host_sans(hosts: Sequence[str]) -> list[x509.GeneralName]:
+    out: list[x509.GeneralName] = []
+    for h in hosts:
+        try:
+            out.append(x509.IPAddress(ipaddress.ip_address(h)))
+        except ValueError:
+            out.append(x509.DNSName(h))
+    return out
+
+
+def _reusable(cert_path: Path, key_path: Path, ca_cert: x509.Certificate | None, name: str | None,
+              hosts: Sequence[str] = ()) -> str | None:
     """None when the pair can be kept, else why it must be (re)made."""
     if not cert_path.exists() and not key_path.exists():
         return "new"
@@ -195,6 +206,13 @@ def _reusable(cert_path: Path, key_path: Path, ca_cert: x509.Certificate | None,
         return f"{key_path} does not match {cert_path}"
     if key_path.stat().st_mode & 0o077:
         return f"{key_path} is readable by group or others"
+    if hosts:
+        try:
+            have = set(cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value)
+        except x509.ExtensionNotFound:
+            have = set()
+        if not set(_host_sans(hosts)) <= have:
+            return f"{cert_path} does not name every host of {list(hosts)}"
     return None
 
 
@@ -224,12 +242,12 @@ def _make_ca(valid_days: int) -> tuple[x509.Certificate, ec.EllipticCurvePrivate
 
 
 def _issue(name: str, ca_cert: x509.Certificate, ca_key: ec.EllipticCurvePrivateKey,
-           valid_days: int) -> tuple[x509.Certificate, ec.EllipticCurvePrivateKey]:
+           valid_days: int, hosts: Sequence[str] = ()) -> tuple[x509.Certificate, ec.EllipticCurvePrivateKey]:
     key = ec.generate_private_key(ec.SECP256R1())
     now = _now()
     # Every identity carries the loopback names: rustls checks the server's name, and a service that
     # listens (a peer, or a second router) then needs no other certificate.
-    sans = [*_LOOPBACK_SANS, x509.DNSName(name)]
+    sans = [*_LOOPBACK_SANS, x509.DNSName(name), *_host_sans(hosts)]
     cert = (
         x509.CertificateBuilder()
         .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)]))
@@ -276,6 +294,7 @@ def make_certs(
     *,
     force: bool = False,
     valid_days: int = VALID_DAYS,
+    hosts: Sequence[str] = (),
 ) -> dict[str, Identity]:
     """Make (or keep) the CA and every identity's certificate in ``out_dir``; returns them by name.
 
@@ -283,7 +302,8 @@ def make_certs(
     second call with more actors adds only theirs; a pair that is missing, broken, not signed by the
     CA or within :data:`RENEW_BEFORE_DAYS` of its end is remade. A CA that must be remade takes every
     identity with it. ``force`` remakes everything. With ``run``, ``acl.json`` (the router's
-    ``access_control`` for that run, :func:`common.bus.acl_config`) is written too.
+    ``access_control`` for that run, :func:`common.bus.acl_config`) is written too. ``hosts``: more
+    addresses or DNS names every certificate names (a router reached at 10.0.0.5, say).
     """
     if isinstance(actors, int) and actors < 0:
         raise ValueError(f"actors must be >= 0, got {actors}")
@@ -308,11 +328,13 @@ def make_certs(
     identities: dict[str, Identity] = {}
     for name in names:
         cert_path, key_path = out / f"{name}.pem", out / f"{name}.key"
-        why = "new CA" if remake_all else _reusable(cert_path, key_path, ca_cert, name)
+        why = "new CA" if remake_all else _reusable(cert_path, key_path, ca_cert, name, hosts)
         if why is None:
             log.info("kept %s", cert_path)
         else:
-            _write_pair(out, name, *_issue(name, ca_cert, ca_key, valid_days))
+            for stale in (cert_path, key_path):  # files are created exclusively: clear the old pair first
+                stale.unlink(missing_ok=True)
+            _write_pair(out, name, *_issue(name, ca_cert, ca_key, valid_days, hosts))
             log.info("wrote %s and %s (%s)", cert_path, key_path, why)
         identities[name] = Identity(name, cert_path, key_path, ca_pem)
 

@@ -126,6 +126,16 @@ class LearnerConfig:
 
 
 @dataclass(frozen=True)
+class BusConfig:
+    """How services reach each other. Default: plain TCP on loopback, nothing else listens."""
+
+    secure: bool = False  # mutual TLS on every link (listen must be tls/...), the router checks access rules
+    certs: str = ""  # the run's certificates (mac certs); empty: <run folder>/certs
+    access_control: bool = True  # with secure: default deny, each identity only its own keys
+    max_message_size: int = 0  # bytes a link accepts in one message; 0: Zenoh's default (see docs/secure-bus.md)
+
+
+@dataclass(frozen=True)
 class SupervisorConfig:
     restart_backoff_s: float = 1.0
     restart_backoff_max_s: float = 30.0
@@ -149,6 +159,7 @@ class RunConfig:
     replay: ReplayConfig = field(default_factory=ReplayConfig)
     learner: LearnerConfig = field(default_factory=LearnerConfig)
     supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
+    bus: BusConfig = field(default_factory=BusConfig)
 
     @property
     def path(self) -> Path:
@@ -158,6 +169,10 @@ class RunConfig:
     @property
     def paths(self) -> RunPaths:
         return RunPaths(self.path)
+
+    @property
+    def cert_dir(self) -> Path:
+        return Path(self.bus.certs) if self.bus.certs else self.path / "certs"
 
     @property
     def obs_dim(self) -> int:
@@ -360,6 +375,10 @@ def _validate(c: RunConfig) -> None:
     checks = [
         choice("env.morphology", e.morphology, ("squeezable", "fixed", "fixed-h")),
         choice("env.obs_mode", e.obs_mode, ("depth", "state")),
+        (c.listen.startswith("tls/") == c.bus.secure,
+         f"listen = {c.listen!r} and bus.secure = {c.bus.secure}: a secure bus listens on tls/... only, "
+         "a plain one on tcp/..."),
+        rng("bus.max_message_size", c.bus.max_message_size, 0),
         (min(e.depth_shape) >= 16 and all(v % 16 == 0 for v in e.depth_shape),
          f"env.depth_shape = {list(e.depth_shape)} must be positive multiples of 16 (the encoder's stride)"),
         (0.05 <= e.gap_width[0] <= e.gap_width[1], f"env.gap_width = {list(e.gap_width)} needs 0.05 <= min <= max"),

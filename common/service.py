@@ -27,6 +27,23 @@ from common.config import RunConfig
 log = logging.getLogger(__name__)
 
 
+def identity(service: str, service_id: str) -> str:
+    """The certificate name a service presents on a secure bus (`mac certs` makes them)."""
+    return f"actor-{service_id}" if service == "actor" else service
+
+
+def bus_settings(config: RunConfig, name: str) -> dict[str, Any]:
+    """Session settings for identity `name` under the run's [bus] section (TLS files when secure)."""
+    out: dict[str, Any] = {}
+    if config.bus.max_message_size:
+        out["max_message_size"] = config.bus.max_message_size
+    if config.bus.secure:
+        from common import certs
+
+        out["tls"] = certs.load_identity(config.cert_dir, name).tls
+    return out
+
+
 class ServiceShell:
     """Session (client of the run's router), liveliness token, stats publisher, control channel."""
 
@@ -40,7 +57,8 @@ class ServiceShell:
         self.rejected = 0  # bad messages received on any key, counted and dropped
         self._rejected_lock = threading.Lock()
         self._last_stats = 0.0
-        self.session = bus.open_session(mode="client", connect=connect)
+        self.session = bus.open_session(mode="client", connect=connect,
+                                        **bus_settings(config, identity(service, service_id)))
         self._token = self.session.liveliness().declare_token(self.keys.alive(service, service_id))
         self._stats_pub = self.session.declare_publisher(self.keys.stats(service, service_id))
         self._control = self.session.declare_subscriber(self.keys.control, self._on_control)

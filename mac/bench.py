@@ -111,10 +111,17 @@ def bare_learner_updates_per_s(config: RunConfig, updates: int) -> float:
 class ServiceRun:
     """Some of the run's services as real processes behind a router in this process."""
 
-    def __init__(self, base: RunConfig, layout: list[tuple[str, str]], tmp: Path, name: str, **sections):
+    def __init__(self, base: RunConfig, layout: list[tuple[str, str]], tmp: Path, name: str, secure: bool = False,
+                 **sections):
         from mac.supervisor import Supervisor
 
-        cfg = replace(base, run=name, run_dir=str(tmp), listen=bus.free_tcp_endpoint(), stats_interval_s=0.5)
+        listen = bus.free_tls_endpoint() if secure else bus.free_tcp_endpoint()
+        cfg = replace(base, run=name, run_dir=str(tmp), listen=listen, stats_interval_s=0.5,
+                      bus=replace(base.bus, secure=secure, certs=""))
+        if secure:  # mutual TLS and default-deny access control, certificates in the run folder
+            from common.certs import make_certs
+
+            make_certs(cfg.cert_dir, [sid for s, sid in layout if s == "actor"], run=name)
         for section, values in sections.items():
             cfg = replace(cfg, **{section: replace(getattr(cfg, section), **values)})
         cfg.path.mkdir(parents=True, exist_ok=True)
@@ -267,13 +274,14 @@ def _sample_rate(endpoint: str, run: str, seconds: float, in_flight: int = 16) -
     return rate
 
 
-def system_figures(base: RunConfig, tmp: Path, actors: int, seconds: float) -> dict:
-    """The whole program (replay, learner, N actors) at its configured update-to-data ratio."""
+def system_figures(base: RunConfig, tmp: Path, actors: int, seconds: float, secure: bool = False) -> dict:
+    """The whole program (replay, learner, N actors) at its configured update-to-data ratio
+    (`secure`: over mutual TLS with access control)."""
     layout = [("replay", "0"), ("learner", "0")] + [("actor", str(i)) for i in range(actors)]
     # A narrow limiter window, so that the measured window runs at the configured update-to-data ratio.
     rc = base.replay
     narrow = max(rc.samples_per_insert * base.actor.publish_batch * 2, 4 * base.learner.batch_size)
-    with ServiceRun(base, layout, tmp, f"bench-system-{actors}",
+    with ServiceRun(base, layout, tmp, f"bench-system-{actors}" + ("-tls" if secure else ""), secure=secure,
                     replay={"snapshot_interval_s": 0.0, "error_buffer": narrow, "min_size_to_sample": 500},
                     learner={"checkpoint_interval_s": 0.0}) as run:
         run.wait(lambda: run.stats("learner").get("updates", 0) > 20, 240)
@@ -386,12 +394,16 @@ def run_bench(config: RunConfig, budget: Budget, progress=None) -> dict:
     for n in budget.actor_counts:
         phases.append((f"system x{n}", lambda n=n: results.setdefault("scaling", []).append(
             system_figures(config, tmp, n, window))))
+    # What security costs: the same system (the largest actor count) over mutual TLS + access control.
+    phases.append(("system over mTLS", lambda: results.update(
+        secure=system_figures(config, tmp, max(budget.actor_counts), window, secure=True))))
     for name, fn in phases:
         if progress is not None:
             progress(name)
         log.info("bench: %s", name)
         fn()
     best = max(results["scaling"], key=lambda r: r["env_steps_per_s"])
+    plain = max(results["scaling"], key=lambda r: r["actors"])  # the same actor count as the secure run
     results.update(
         actor_overhead_ratio=results["actor_service_steps_per_s"] / results["bare_actor_steps_per_s"],
         learner_ratio=results["learner_service_updates_per_s"] / results["bare_learner_updates_per_s"],
@@ -400,6 +412,8 @@ def run_bench(config: RunConfig, budget: Budget, progress=None) -> dict:
                                  results["replay_large"]["sampled_batches_per_s"]),
         vs_sb3_steps_ratio=best["env_steps_per_s"] / results["sb3"]["env_steps_per_s"],
         durability_ratio=results["replay_small"]["inserts_per_s"] / results["replay_small_nolog"]["inserts_per_s"],
+        security_ratio=results["secure"]["env_steps_per_s"] / plain["env_steps_per_s"],
+        security_ingest_ratio=results["secure"]["replay_inserts_per_s"] / plain["replay_inserts_per_s"],
         best_actors=best["actors"],
     )
     return results
@@ -423,6 +437,10 @@ def _print_table(r: dict) -> None:
                   f"{r[key]['sampled_batches_per_s']:,.0f}", "")
     t.add_row("replay ingest/s: durable log on vs off (same size)", f"{r['replay_small']['inserts_per_s']:,.0f}",
               f"{r['replay_small_nolog']['inserts_per_s']:,.0f}", f"{r['durability_ratio']:.2f}")
+    t.add_row(f"system env steps/s: mTLS + access control vs plain TCP ({r['secure']['actors']} actors)",
+              f"{r['secure']['env_steps_per_s']:.0f}",
+              f"{max(r['scaling'], key=lambda x: x['actors'])['env_steps_per_s']:.0f}",
+              f"{r['security_ratio']:.2f}")
     t.add_row(f"env steps/s: MAC ({r['best_actors']} actors) vs SB3 DDPG",
               f"{max(s['env_steps_per_s'] for s in r['scaling']):.0f}", f"{r['sb3']['env_steps_per_s']:.0f}",
               f"{r['vs_sb3_steps_ratio']:.2f}")

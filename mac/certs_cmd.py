@@ -22,6 +22,9 @@ def certs(
                                             "for this run name (as common.bus.acl_config builds it).")] = None,
     table: Annotated[bool, typer.Option("--table", help="Print every key expression with the identities and "
                                         "message kinds the access control allows on it (needs --run).")] = False,
+    host: Annotated[list[str] | None, typer.Option("--host", help="Another address or DNS name every "
+                                                   "certificate names, e.g. the router's 10.0.0.5 (repeatable).")]
+    = None,
 ) -> None:
     """Make (or keep) the bus CA and the router, replay, learner, operator and actor-<i> certificates.
 
@@ -36,7 +39,7 @@ def certs(
         raise typer.BadParameter("--table needs --run (the key expressions are under mac/<run>/)")
     before = {p.name: p.stat().st_mtime_ns for p in out.glob("*")} if out.is_dir() else {}
     try:
-        identities = certs_lib.make_certs(out, actors, run=run, force=force)
+        identities = certs_lib.make_certs(out, actors, run=run, force=force, hosts=host or ())
     except (certs_lib.CertError, OSError) as exc:
         typer.echo(f"mac certs: {exc}", err=True)
         raise typer.Exit(1) from None

@@ -30,7 +30,7 @@ import typer
 
 from common import bus, protocol
 from common.config import load_config
-from common.service import StatsBoard
+from common.service import StatsBoard, bus_settings
 from mac import runlock
 from mac.run_cmd import pick_run
 from mac.supervisor import read_state
@@ -142,7 +142,7 @@ def chaos(
     monitor = ChaosMonitor()
     keys = protocol.Keys(run)
     logging.getLogger("common.bus").setLevel(logging.WARNING)
-    with bus.open_session(mode="client", connect=[cfg.listen]) as session:
+    with bus.open_session(mode="client", connect=[cfg.listen], **bus_settings(cfg, "operator")) as session:
         def on_weights(sample) -> None:
             try:
                 version, _ = protocol.decode_weights(sample.payload.to_bytes())

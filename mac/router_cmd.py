@@ -30,10 +30,15 @@ from common.config import DEFAULT_ENDPOINT
 log = logging.getLogger("mac.router")
 
 
-def router_config(config_file: str | None, listen: list[str]) -> zenoh.Config:
-    """The router's config: `config_file` (JSON5, as zenohd reads it) or defaults, `listen` replacing its endpoints."""
+def router_config(config_file: str | None, listen: list[str], tls: bus.TlsFiles | None = None,
+                  access_control: dict | None = None) -> zenoh.Config:
+    """The router's config: `config_file` (JSON5, as zenohd reads it) or defaults, `listen` replacing its
+    endpoints; `tls` and `access_control` (without a config file) lock it."""
     if config_file is None:
-        return bus.zenoh_config(mode="router", listen=listen or [DEFAULT_ENDPOINT])
+        return bus.zenoh_config(mode="router", listen=listen or [DEFAULT_ENDPOINT], tls=tls,
+                                access_control=access_control)
+    if tls is not None or access_control is not None:
+        raise ValueError("--certs and --acl go without --config (put TLS and access control in the file)")
     config = zenoh.Config.from_file(config_file)
     mode = json.loads(config.get_json("mode"))
     if mode != "router":
@@ -61,13 +66,25 @@ def router(
                                                           f"config's. Default: {DEFAULT_ENDPOINT}.")] = None,
     config: Annotated[Path | None, typer.Option("--config", "-c", help="Zenoh router config (JSON5), e.g. "
                                                 "deploy/zenoh/router.json5 (-c as for zenohd).")] = None,
+    certs: Annotated[Path | None, typer.Option(help="Certificates from mac certs: mutual TLS as the router "
+                                                    "identity (listen on tls/ endpoints).")] = None,
+    acl: Annotated[Path | None, typer.Option(help="Access control (JSON), as `mac certs --run R` writes acl.json; "
+                                                  "default with --certs: that folder's acl.json if present.")] = None,
 ) -> None:
     """Run a Zenoh router alone (loopback by default) until SIGTERM or Ctrl-C."""
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda signum, _frame: stop.set())
     try:
-        cfg = router_config(str(config) if config else None, list(listen or []))
-    except (ValueError, zenoh.ZError) as exc:
+        tls = None
+        if certs is not None:
+            from common.certs import load_identity
+
+            tls = load_identity(certs, "router").tls
+            if acl is None and (certs / "acl.json").exists():
+                acl = certs / "acl.json"
+        rules = json.loads(acl.read_text()) if acl is not None else None
+        cfg = router_config(str(config) if config else None, list(listen or []), tls, rules)
+    except (ValueError, OSError, RuntimeError, zenoh.ZError) as exc:
         raise typer.BadParameter(str(exc)) from None
     serve_router(cfg, stop)

@@ -101,6 +101,11 @@ def supervise(config: RunConfig, config_file: Path, resume: bool, show_progress:
     return 3 if sup.failed else 0
 
 
+def secure_endpoint(listen: str) -> str:
+    """The router endpoint of a --secure run: tls/ on the same host and port."""
+    return "tls/" + listen.split("/", 1)[1] if listen.startswith("tcp/") else listen
+
+
 def fresh_run_name(run_dir: Path) -> str:
     """A new run folder name, timestamped like TensorBoard's run folders (``20261215-013000``)."""
     base = time.strftime("%Y%m%d-%H%M%S")
@@ -163,6 +168,10 @@ def up(
     resume: Annotated[bool, typer.Option(help="Continue the run: checkpoint, replay snapshot, counters.")] = False,
     fresh: Annotated[bool, typer.Option(help="Discard what an older run left in the run folder and start anew.")]
     = False,
+    secure: Annotated[bool, typer.Option(help="Mutual TLS on every link and access control at the router (default "
+                                              "deny); the router listens on tls/ only.")] = False,
+    certs: Annotated[Path | None, typer.Option(help="With --secure: certificates from mac certs (default: made in "
+                                                    "the run folder's certs/).")] = None,
     detach: Annotated[bool, typer.Option(help="Return once every service is alive; stop with mac down.")] = False,
 ) -> None:
     """Start a training run: a Zenoh router, the replay, the learner and N actors, supervised."""
@@ -172,7 +181,11 @@ def up(
         pick_run(run, Path("."))
     overrides = {"actors": actors, "run": run, "run_dir": str(run_dir) if run_dir else None,
                  "env.morphology": morphology, "max_steps": max_steps, "seed": seed, "listen": listen,
-                 "learner.device": device}
+                 "learner.device": device, "bus.secure": True if secure else None,
+                 "bus.certs": str(certs) if certs else None}
+    if secure:  # the router's endpoint: tls/ on the host and port the options or the config file give
+        plain = {**overrides, "bus.secure": None}
+        overrides["listen"] = secure_endpoint(listen or resolve_config(config, resume, plain, preset).listen)
     cfg = resolve_config(config, resume, overrides, preset)
     if run is None and cfg.run == RunConfig.run:  # neither --run nor the config file named the run
         name = pick_run(None, Path(cfg.run_dir), live_only=False) if resume else fresh_run_name(Path(cfg.run_dir))
@@ -188,6 +201,13 @@ def up(
                                      "--fresh to discard it, or pick another --run")
         if fresh:
             _clear_run_folder(cfg.path)
+        if cfg.bus.secure:  # a CA and a certificate per identity (valid ones are kept)
+            from common.certs import make_certs
+
+            host = cfg.listen.split("/", 1)[1].rsplit(":", 1)[0].strip("[]")
+            extra = () if host in ("127.0.0.1", "localhost") else (host,)
+            made = make_certs(cfg.cert_dir, cfg.actors, run=cfg.run, hosts=extra)
+            log.info("certificates for %d identities in %s", len(made), cfg.cert_dir)
         saved = cfg.paths.config
         saved.write_text(to_toml(cfg))
         if not detach:

@@ -11,10 +11,22 @@ from typing import Annotated
 import typer
 
 from common import bus
-from common.config import DEFAULT_ENDPOINT
-from common.service import StatsBoard
+from common.config import DEFAULT_ENDPOINT, load_config
+from common.service import StatsBoard, bus_settings
 from mac.run_cmd import pick_run
 from mac.supervisor import read_state
+
+
+def operator_settings(run_path: Path, certs: Path | None) -> dict:
+    """Session settings of the operator identity for a run (TLS files when the run's bus is secure)."""
+    saved = run_path / "config.toml"
+    if not saved.exists():
+        return {}
+    cfg = load_config(saved, {"bus.certs": str(certs)} if certs else None)
+    try:
+        return bus_settings(cfg, "operator")
+    except Exception as exc:  # CertError: a clear message, not a traceback
+        raise typer.BadParameter(f"run {cfg.run!r} has a secure bus: {exc}") from None
 
 
 def summarize(board: StatsBoard, run: str) -> dict:
@@ -74,6 +86,8 @@ def status(
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
     once: Annotated[bool, typer.Option(help="Print once and exit instead of refreshing every second.")] = False,
     wait: Annotated[float, typer.Option(help="Seconds to gather stats before the first print.")] = 3.0,
+    certs: Annotated[Path | None, typer.Option(help="A secure run's certificates (default: the run's own); "
+                                                    "status connects as the operator identity.")] = None,
 ) -> None:
     """Per-service figures of a running run: actors, replay, learner."""
     run = pick_run(run, run_dir)
@@ -82,7 +96,8 @@ def status(
         connect = state["listen"] if state and state.get("listen") else DEFAULT_ENDPOINT
     logging.getLogger("common.bus").setLevel(logging.WARNING)  # keep the table (or the JSON) alone
     try:
-        session = bus.open_session(mode="client", connect=[connect])
+        settings = operator_settings(run_dir / run, certs)
+        session = bus.open_session(mode="client", connect=[connect], **settings)
     except Exception as exc:  # zenoh raises its own error type when nothing listens there
         state = read_state(run_dir / run)
         hint = f" (its state file says: {state['status']})" if state else ""

@@ -27,7 +27,7 @@ from pathlib import Path
 from common import bus, protocol
 from common.config import RunConfig, RunPaths
 from common.persist import atomic_write
-from common.service import PARENT_ENV, StatsBoard, number, service_command
+from common.service import PARENT_ENV, StatsBoard, bus_settings, number, service_command
 from mac import runlock
 
 log = logging.getLogger("mac.supervisor")
@@ -87,7 +87,11 @@ class Supervisor:
 
     # ------------------------------------------------------------------------------- bus side
     def open_bus(self) -> None:
-        self.session = bus.open_session(mode="router", listen=[self.config.listen])
+        settings = bus_settings(self.config, "router")
+        if self.config.bus.secure and self.config.bus.access_control:  # default deny: each identity its own keys
+            actors = [c.id for c in self.children if c.service == "actor"]
+            settings["access_control"] = bus.acl_config(self.config.run, actors)
+        self.session = bus.open_session(mode="router", listen=[self.config.listen], **settings)
         self.board = StatsBoard(self.session, self.config.run)
         self._stats_pub = self.session.declare_publisher(self.keys.stats("supervisor", "0"))
 

@@ -289,6 +289,8 @@ class ActorServer:
         while self.replay_received < self.writer.seq and time.monotonic() < deadline:
             time.sleep(0.05)
             self.sync_with_replay()
+        log.info("actor %s: published %d transitions (%d resent), the replay received %d", self.shell.id,
+                 self.writer.published, self.writer.resent, self.replay_received)
         core.close()
 
 

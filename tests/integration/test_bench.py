@@ -10,7 +10,7 @@ from common.config import load_config
 from mac.bench import TINY, plot, run_bench
 
 REQUIRED = ("actor_overhead_ratio", "learner_ratio", "replay_inserts_per_s", "replay_samples_per_s",
-            "vs_sb3_steps_ratio", "durability_ratio")
+            "vs_sb3_steps_ratio", "durability_ratio", "security_ratio")
 
 
 @pytest.mark.slow

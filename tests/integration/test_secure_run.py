@@ -1,0 +1,51 @@
+"""`mac up --secure`: a run over mutual TLS with access control; `mac status` as the operator; strangers refused."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from common import bus, protocol
+from mac import runlock
+from tests.integration.conftest import wait_until, write_config
+from tests.integration.test_mac_up import mac
+
+
+def test_a_secure_run_trains_and_only_certified_identities_get_in(tmp_path, endpoint):
+    config = write_config(tmp_path, endpoint, run="sec", replay={"error_buffer": 1e9},
+                          actor={"publish_batch": 16, "publish_interval_s": 0.1})
+    run_dir = tmp_path / "runs"
+    up = mac("up", "--actors", "1", "--config", str(config), "--detach", "--secure")
+    assert up.returncode == 0, up.stderr[-3000:]
+    tls = "tls/" + endpoint.split("/", 1)[1]
+    try:
+        assert f"router {tls}" in up.stdout
+        certs = run_dir / "sec" / "certs"
+        assert (certs / "ca.pem").exists() and (certs / "operator.key").stat().st_mode & 0o077 == 0
+
+        def status():
+            out = mac("status", "--run", "sec", "--run-dir", str(run_dir), "--json", "--once", "--wait", "3")
+            assert out.returncode == 0, out.stderr[-2000:]
+            return json.loads(out.stdout.strip().splitlines()[-1])
+
+        wait_until(lambda: (s := status())["learner"].get("updates", 0) > 0
+                   and s["actors"] and s["actors"][0].get("env_steps", 0) > 0, 180, "training over mutual TLS")
+        s = status()
+        assert s["replay"]["rejected"] == 0 and s["replay"]["lost"] == 0
+        # plain TCP on the same port, or TLS without a certificate: no session
+        with pytest.raises(Exception):  # noqa: B017  (zenoh raises its own ZError)
+            bus.open_session(mode="client", connect=[endpoint])
+        # an actor's certificate cannot stop the run: control is the operator's alone
+        from common.certs import load_identity
+
+        actor = load_identity(certs, "actor-0")
+        with bus.open_session(mode="client", connect=[tls], tls=actor.tls) as s_actor:
+            for _ in range(5):
+                s_actor.put(protocol.Keys("sec").control, protocol.encode_control("shutdown"))
+        before = status()["learner"]["updates"]
+        wait_until(lambda: status()["learner"]["updates"] > before, 60, "the run going on after the forged shutdown")
+    finally:
+        down = mac("down", "--run", "sec", "--run-dir", str(run_dir))
+    assert down.returncode == 0, down.stderr
+    assert not runlock.holders(run_dir / "sec")
