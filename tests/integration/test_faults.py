@@ -15,7 +15,7 @@ import time
 
 import pytest
 
-from tests.integration.conftest import ROOT, StatsWatch, write_config
+from tests.integration.conftest import ROOT, StatsWatch, wait_until, write_config
 
 FAST = {"replay": {"error_buffer": 1e9, "commit_interval_s": 0.5},
         "actor": {"publish_batch": 16, "publish_interval_s": 0.1}}
@@ -191,3 +191,52 @@ def test_a_full_disk_is_counted_and_survived(tmp_path, endpoint, router, service
                 p.send_signal(signal.SIGKILL)
                 p.wait()
         subprocess.run(["umount", "-l", str(run)], check=False)
+
+
+def test_a_planted_checkpoint_that_would_run_code_is_refused(tmp_path, endpoint, router, services):
+    import pickle
+
+    class Payload:
+        def __reduce__(self):
+            return (os.system, ("touch " + str(tmp_path / "pwned"),))
+
+    config = _config(tmp_path, endpoint, "pc")
+    folder = tmp_path / "runs" / "pc" / "learner"
+    folder.mkdir(parents=True)
+    (folder / "checkpoint.pt").write_bytes(pickle.dumps({"ddpg": Payload()}))
+    learner = services.start("learner", config, endpoint, resume=True)
+    assert learner.wait(60) != 0
+    assert not (tmp_path / "pwned").exists()  # weights_only: nothing ran
+    assert "could not be loaded" in services.log("learner")
+
+
+def test_a_reward_of_3e38_is_rejected_and_the_learner_keeps_its_pid_and_finite_weights(tmp_path, endpoint, router,
+                                                                                          services):
+    import numpy as np
+    import zenoh
+
+    from common import protocol
+
+    config = _config(tmp_path, endpoint, "big", replay={"min_size_to_sample": 64})
+    watch = StatsWatch(router, "big")
+    services.start("replay", config, endpoint)
+    learner = services.start("learner", config, endpoint)
+    watch.wait(lambda w: w.get("replay")["size"] == 0 and w.get("learner")["pid"] == learner.pid, 60, "services up")
+    keys = protocol.Keys("big")
+    rng = np.random.default_rng(0)
+    good = protocol.TransitionBatch.zeros(128)
+    good.obs[:] = rng.normal(size=good.obs.shape)
+    bad = protocol.TransitionBatch.zeros(8)
+    bad.reward[:] = 3e38
+    versions = []
+    router.declare_subscriber(keys.weights, lambda s: versions.append(protocol.decode_weights(s.payload.to_bytes())))
+    for batch in (bad, good):
+        router.put(keys.transitions("0"), protocol.encode_transitions("0", batch),
+                   congestion_control=zenoh.CongestionControl.BLOCK)
+    watch.wait(lambda w: w.get("replay")["rejected"] == 1 and w.get("learner")["updates"] > 20, 60,
+               "the bad batch rejected and the learner updating on the good one")
+    assert learner.poll() is None and watch.get("learner")["pid"] == learner.pid
+    wait_until(lambda: versions, 10, "weights")
+    _, tensors = versions[-1]
+    assert all(np.isfinite(t).all() for t in tensors.values())
+    assert watch.get("replay")["total_inserted"] == 128
