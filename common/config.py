@@ -132,7 +132,9 @@ class BusConfig:
     secure: bool = False  # mutual TLS on every link (listen must be tls/...), the router checks access rules
     certs: str = ""  # the run's certificates (mac certs); empty: <run folder>/certs
     access_control: bool = True  # with secure: default deny, each identity only its own keys
-    max_message_size: int = 0  # bytes a link accepts in one message; 0: Zenoh's default (see docs/secure-bus.md)
+    # bytes a link accepts in one message (Zenoh's own default: 1 GiB); the largest legitimate message is a
+    # weights message of at most 64 MiB (protocol.MAX_WEIGHT_ELEMENTS). 0: Zenoh's default. See docs/secure-bus.md.
+    max_message_size: int = 80 << 20
 
 
 @dataclass(frozen=True)

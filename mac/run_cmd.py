@@ -263,14 +263,25 @@ def down(
     run: Annotated[str | None, typer.Option(help="Run name (default: the newest live run).")] = None,
     run_dir: Annotated[Path, typer.Option(help="Folder that holds runs.")] = Path("runs"),
     timeout: Annotated[float, typer.Option(help="Seconds to wait for a graceful stop before killing.")] = 120.0,
+    over_bus: Annotated[bool, typer.Option("--bus", help="Send shutdown over the bus (as the operator identity on "
+                                                         "a secure bus): for runs whose processes are elsewhere.")]
+    = False,
+    connect: Annotated[str | None, typer.Option(help="With --bus: the router endpoint (default: the run's own).")]
+    = None,
+    certs: Annotated[Path | None, typer.Option(help="With --bus: a secure run's certificates (default: the run's "
+                                                    "own).")] = None,
 ) -> None:
     """Stop a run gracefully: final checkpoint and snapshot written, no process of the run left behind.
 
     The run's processes are those holding its lock file open: a pid in state.json that now belongs
     to another program is never signalled. Returns once none of the run's processes is left.
+    With --bus, a shutdown goes over the bus instead (every service and the supervisor stop).
     """
-    run = pick_run(run, run_dir)
+    run = pick_run(run, run_dir, live_only=not over_bus)
     path = run_dir / run
+    if over_bus:
+        _down_over_bus(run, path, connect, certs, timeout)
+        return
     if not path.is_dir():
         raise typer.BadParameter(f"no run folder at {path}; is {run!r} a run started with mac up?")
     state = read_state(path) or {}
@@ -297,6 +308,37 @@ def down(
             time.sleep(0.1)
     ckpt = RunPaths(path).checkpoint
     typer.echo(f"run {run} is down; checkpoint: {ckpt if ckpt.exists() else 'none'}")
+
+
+def _down_over_bus(run: str, path: Path, connect: str | None, certs: Path | None, timeout: float) -> None:
+    from common import bus
+    from mac.status_cmd import operator_settings
+
+    state = read_state(path) or {}
+    endpoint = connect or state.get("listen")
+    if not endpoint:
+        raise typer.BadParameter(f"no router endpoint for run {run!r}: give --connect")
+    keys = protocol.Keys(run)
+    with bus.open_session(mode="client", connect=[endpoint], **operator_settings(path, certs)) as session:
+        pub = session.declare_publisher(keys.control)
+        try:
+            bus.wait_matched(pub, keys.control, 10.0)
+        except TimeoutError:
+            raise typer.BadParameter(f"no service of run {run!r} listens at {endpoint}") from None
+        pub.put(protocol.encode_control("shutdown"))
+        deadline = time.monotonic() + timeout
+        alive = session.liveliness()
+        while time.monotonic() < deadline:  # until no service of the run is left on the bus
+            if not list(alive.get(keys.alive_all, timeout=1.0)):
+                break
+            time.sleep(0.5)
+        else:
+            raise typer.Exit(_fail(f"services of run {run} still alive after {timeout:.0f} s"))
+    if path.is_dir():
+        deadline = time.monotonic() + timeout
+        while not runlock.is_free(path) and time.monotonic() < deadline:
+            time.sleep(0.2)
+    typer.echo(f"run {run} is down (shutdown sent over the bus to {endpoint})")
 
 
 def _signal(pid: int, sig: int) -> None:

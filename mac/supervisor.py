@@ -93,7 +93,20 @@ class Supervisor:
             settings["access_control"] = bus.acl_config(self.config.run, actors)
         self.session = bus.open_session(mode="router", listen=[self.config.listen], **settings)
         self.board = StatsBoard(self.session, self.config.run)
+        # A shutdown on the bus (on a secure bus only the operator identity may send one) stops the
+        # whole run cleanly instead of being taken for crashes to restart.
+        self._control = self.session.declare_subscriber(self.keys.control, self._on_control)
         self._stats_pub = self.session.declare_publisher(self.keys.stats("supervisor", "0"))
+
+    def _on_control(self, sample) -> None:
+        try:
+            command = protocol.decode_control(sample.payload.to_bytes())
+        except protocol.ProtocolError as exc:
+            log.warning("rejected a control message: %s", exc)
+            return
+        if command == "shutdown" and not self.stop_requested.is_set():
+            log.info("shutdown requested over the bus; stopping the run")
+            self.stop_requested.set()
 
     def snapshot_stats(self) -> dict[tuple[str, str], dict]:
         return self.board.latest() if self.board is not None else {}
@@ -152,6 +165,8 @@ class Supervisor:
                 child.restart_at = now + child.backoff_s
                 log.warning("%s exited with code %s; restarting in %.1f s (restart #%d)", child.name, code,
                             child.backoff_s, child.restarts + 1)
+            elif self.stop_requested.is_set():
+                continue  # the run is stopping: an exit now is not a crash
             elif now >= child.restart_at:
                 child.recent = [t for t in child.recent if now - t < sc.restart_window_s]
                 if len(child.recent) >= sc.max_restarts:

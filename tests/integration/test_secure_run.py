@@ -45,6 +45,10 @@ def test_a_secure_run_trains_and_only_certified_identities_get_in(tmp_path, endp
                 s_actor.put(protocol.Keys("sec").control, protocol.encode_control("shutdown"))
         before = status()["learner"]["updates"]
         wait_until(lambda: status()["learner"]["updates"] > before, 60, "the run going on after the forged shutdown")
+        down = mac("down", "--run", "sec", "--run-dir", str(run_dir), "--bus")  # the operator's shutdown
+        assert down.returncode == 0, down.stderr[-2000:]
+        assert "shutdown sent over the bus" in down.stdout
+        assert (run_dir / "sec" / "learner" / "checkpoint.pt").exists()
     finally:
         down = mac("down", "--run", "sec", "--run-dir", str(run_dir))
     assert down.returncode == 0, down.stderr
