@@ -8,7 +8,6 @@ in order), and then for a further quiet second.
 from __future__ import annotations
 
 import json
-import threading
 import time
 from contextlib import contextmanager
 
@@ -17,6 +16,7 @@ import zenoh
 
 from common import bus, certs
 from common import protocol as P
+from tests.integration.test_bus import Inbox as BusInbox
 
 pytestmark = pytest.mark.timeout(60)
 RUN = "sec"
@@ -26,17 +26,8 @@ BLOCK = zenoh.CongestionControl.BLOCK
 QUIET_S = 1.0
 
 
-class Inbox:
+class Inbox(BusInbox):
     """Samples from a Zenoh callback (never blocks it); tests wait on a condition over them."""
-
-    def __init__(self) -> None:
-        self.items: list[tuple[str, bytes]] = []
-        self._cond = threading.Condition()
-
-    def __call__(self, sample) -> None:
-        with self._cond:
-            self.items.append((str(sample.key_expr), sample.payload.to_bytes()))
-            self._cond.notify_all()
 
     def wait(self, pred, timeout_s: float = 5.0) -> bool:
         with self._cond:
