@@ -30,7 +30,8 @@ import typer
 
 from common import bus, protocol
 from common.config import load_config
-from common.service import StatsBoard, bus_settings
+from common.service import bus_settings
+from common.stats import StatsBoard
 from mac import runlock
 from mac.run_cmd import pick_run
 from mac.supervisor import read_state

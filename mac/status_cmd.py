@@ -12,7 +12,8 @@ import typer
 
 from common import bus
 from common.config import DEFAULT_ENDPOINT, load_config
-from common.service import StatsBoard, bus_settings
+from common.service import bus_settings
+from common.stats import StatsBoard
 from mac.run_cmd import pick_run
 from mac.supervisor import read_state
 

@@ -27,7 +27,8 @@ from pathlib import Path
 from common import bus, protocol
 from common.config import RunConfig, RunPaths
 from common.persist import atomic_write
-from common.service import PARENT_ENV, StatsBoard, bus_settings, number, service_command
+from common.service import PARENT_ENV, bus_settings, service_command
+from common.stats import StatsBoard, number
 from mac import runlock
 
 log = logging.getLogger("mac.supervisor")

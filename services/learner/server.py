@@ -24,7 +24,8 @@ from common import protocol
 from common.config import RunConfig
 from common.persist import Persister, clean_temp, load_generations, previous
 from common.protocol import ACT_DIM, OBS_DIM
-from common.service import RateMeter, ServiceShell, StatsBoard, number
+from common.service import RateMeter, ServiceShell
+from common.stats import StatsBoard, number
 from services.learner.ddpg import DDPG, DDPGConfig
 
 log = logging.getLogger(__name__)

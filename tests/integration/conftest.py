@@ -12,7 +12,8 @@ from pathlib import Path
 import pytest
 
 from common import bus
-from common.service import StatsBoard, service_command
+from common.service import service_command
+from common.stats import StatsBoard
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -6,7 +6,7 @@ import zenoh
 
 from common import bus, protocol
 from common.config import load_config
-from common.service import StatsBoard, number
+from common.stats import StatsBoard, number
 from mac.supervisor import Supervisor
 from tests.integration.conftest import wait_until
 
