@@ -25,6 +25,7 @@ import typer
 from common import bus, protocol
 from common.config import RunConfig, load_config, to_toml
 from common.protocol import ACT_DIM, OBS_DIM
+from common.stats import number
 
 log = logging.getLogger("mac.bench")
 
@@ -161,7 +162,7 @@ class ServiceRun:
             out = {}
             for k, (s, i, c) in fields.items():
                 st = self.stats(s, i)
-                out[k] = (float(st.get(c, 0) or 0), float(st.get("time", 0.0) or 0.0))
+                out[k] = (float(number(st, c)), float(number(st, "time")))
             return out
 
         a = read()
@@ -174,7 +175,7 @@ class ServiceRun:
 def actor_service_steps_per_s(base: RunConfig, tmp: Path, seconds: float) -> float:
     no_limit = {"error_buffer": 1e12, "snapshot_interval_s": 0.0}
     with ServiceRun(base, [("replay", "0"), ("actor", "0")], tmp, "bench-actor", replay=no_limit) as run:
-        run.wait(lambda: run.stats("actor").get("env_steps", 0) > 20)
+        run.wait(lambda: number(run.stats("actor"), "env_steps") > 20)
         return run.window(seconds, {"steps": ("actor", "0", "env_steps")})["steps"]
 
 
@@ -184,7 +185,7 @@ def fill_replay(run: ServiceRun, total: int, batch: int = 256) -> None:
     import zenoh
 
     keys = protocol.Keys(run.config.run)
-    start = int(run.stats("replay").get("total_inserted", 0))
+    start = int(number(run.stats("replay"), "total_inserted"))
     n = -(-total // batch)
     with bus.open_session(mode="client", connect=[run.config.listen]) as s:
         pub = s.declare_publisher(keys.transitions("fill"), congestion_control=zenoh.CongestionControl.BLOCK)
@@ -192,7 +193,7 @@ def fill_replay(run: ServiceRun, total: int, batch: int = 256) -> None:
         payload = protocol.encode_transitions("fill", synthetic_batch(batch))
         for _ in range(n):
             pub.put(payload)
-        run.wait(lambda: run.stats("replay").get("total_inserted", 0) >= start + n * batch, 300)
+        run.wait(lambda: number(run.stats("replay"), "total_inserted") >= start + n * batch, 300)
 
 
 def learner_service_updates_per_s(base: RunConfig, tmp: Path, seconds: float) -> dict:
@@ -201,7 +202,7 @@ def learner_service_updates_per_s(base: RunConfig, tmp: Path, seconds: float) ->
                     learner={"checkpoint_interval_s": 0.0}) as run:
         fill_replay(run, 10_000)
         run.sup.add_child("learner", "0")
-        run.wait(lambda: run.stats("learner").get("updates", 0) > 50)
+        run.wait(lambda: number(run.stats("learner"), "updates") > 50)
         return run.window(seconds, {"updates": ("learner", "0", "updates")})
 
 
@@ -284,7 +285,7 @@ def system_figures(base: RunConfig, tmp: Path, actors: int, seconds: float, secu
     with ServiceRun(base, layout, tmp, f"bench-system-{actors}" + ("-tls" if secure else ""), secure=secure,
                     replay={"snapshot_interval_s": 0.0, "error_buffer": narrow, "min_size_to_sample": 500},
                     learner={"checkpoint_interval_s": 0.0}) as run:
-        run.wait(lambda: run.stats("learner").get("updates", 0) > 20, 240)
+        run.wait(lambda: number(run.stats("learner"), "updates") > 20, 240)
         fields = {f"a{i}": ("actor", str(i), "env_steps") for i in range(actors)}
         fields.update(updates=("learner", "0", "updates"), inserts=("replay", "0", "total_inserted"),
                       sampled=("replay", "0", "total_sampled"))
