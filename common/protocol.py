@@ -632,8 +632,7 @@ def decode_flow_state(payload: bytes) -> Flow:
         if type(m) is not list or len(m) != 3 or not all(type(x) is int and 0 <= x <= _INT_MAX for x in m):
             raise ProtocolError(f"actors[{a}]: expected [incarnation, received, durable], got {_short(m)}")
         actors[a] = ActorMark(*m)
-    return Flow(ok, _get_int(msg, "size", 0, _INT_MAX), _get_int(msg, "epoch", 0, _INT_MAX) if "epoch" in msg else 0,
-                actors)
+    return Flow(ok, _get_int(msg, "size", 0, _INT_MAX), _get_int(msg, "epoch", 0, _INT_MAX), actors)
 
 
 def decode_flow(payload: bytes) -> tuple[bool, int]:

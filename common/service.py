@@ -42,6 +42,21 @@ def bus_settings(config: RunConfig, name: str) -> dict[str, Any]:
     return out
 
 
+def control_handler(on_shutdown: Callable[[], None], on_reject: Callable[[str, Exception], None]):
+    """A subscriber callback for the run's `control` key: decodes, rejects bad messages, acts on shutdown."""
+
+    def handle(sample) -> None:
+        try:
+            command = protocol.decode_control(sample.payload.to_bytes())
+        except protocol.ProtocolError as exc:
+            on_reject("control", exc)
+            return
+        if command == "shutdown":
+            on_shutdown()
+
+    return handle
+
+
 class ServiceShell:
     """Session (client of the run's router), liveliness token, stats publisher, control channel."""
 
@@ -59,7 +74,8 @@ class ServiceShell:
                                         **bus_settings(config, identity(service, service_id)))
         self._token = self.session.liveliness().declare_token(self.keys.alive(service, service_id))
         self._stats_pub = self.session.declare_publisher(self.keys.stats(service, service_id))
-        self._control = self.session.declare_subscriber(self.keys.control, self._on_control)
+        self._control = self.session.declare_subscriber(self.keys.control,
+                                                        control_handler(self._on_shutdown, self.reject))
         if install_signals:
             for sig in (signal.SIGTERM, signal.SIGINT):
                 signal.signal(sig, self._on_signal)
@@ -69,15 +85,9 @@ class ServiceShell:
         log.info("%s/%s: signal %d, stopping", self.service, self.id, signum)
         self.stop.set()
 
-    def _on_control(self, sample) -> None:
-        try:
-            command = protocol.decode_control(sample.payload.to_bytes())
-        except protocol.ProtocolError as exc:
-            self.reject("control", exc)
-            return
-        if command == "shutdown":
-            log.info("%s/%s: shutdown requested over the bus", self.service, self.id)
-            self.stop.set()
+    def _on_shutdown(self) -> None:
+        log.info("%s/%s: shutdown requested over the bus", self.service, self.id)
+        self.stop.set()
 
     def reject(self, what: str, exc: Exception) -> None:
         """Count a bad message and drop it (logged at debug level: floods must not flood the log)."""

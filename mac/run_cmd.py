@@ -124,14 +124,18 @@ def runs_by_age(run_dir: Path) -> list[Path]:
     return sorted(found, key=lambda p: (p / "config.toml").stat().st_mtime, reverse=True)
 
 
+def check_run_name(run: str) -> str:
+    try:
+        protocol.Keys(run)
+    except protocol.ProtocolError as exc:
+        raise typer.BadParameter(f"--run: {exc}") from None
+    return run
+
+
 def pick_run(run: str | None, run_dir: Path, live_only: bool = True) -> str:
     """``run`` checked, or (when None) the newest live run in ``run_dir`` (logged: the user sees which)."""
     if run is not None:
-        try:
-            protocol.Keys(run)
-        except protocol.ProtocolError as exc:
-            raise typer.BadParameter(f"--run: {exc}") from None
-        return run
+        return check_run_name(run)
     for path in runs_by_age(run_dir):
         if not live_only or not runlock.is_free(path):
             log.info("run %s (the newest%s run in %s)", path.name, " live" if live_only else "", run_dir)
@@ -178,7 +182,7 @@ def up(
     if resume and fresh:
         raise typer.BadParameter("--resume and --fresh exclude each other")
     if run is not None:
-        pick_run(run, Path("."))
+        check_run_name(run)
     overrides = {"actors": actors, "run": run, "run_dir": str(run_dir) if run_dir else None,
                  "env.morphology": morphology, "max_steps": max_steps, "seed": seed, "listen": listen,
                  "learner.device": device, "bus.secure": True if secure else None,
@@ -291,13 +295,16 @@ def down(
         return
     sup_pid = state.get("supervisor_pid")
     first = [sup_pid] if sup_pid in members else members  # the supervisor stops its children in order
+    signalled = set(first)
     for pid in first:
         _signal(pid, signal.SIGTERM)
     deadline = time.monotonic() + timeout
     while not runlock.is_free(path) and time.monotonic() < deadline:
-        if sup_pid not in runlock.holders(path):  # the supervisor is gone: stop what it left
-            for pid in runlock.holders(path):
+        left = set(runlock.holders(path))
+        if sup_pid not in left:  # the supervisor is gone: stop what it left, each process once
+            for pid in left - signalled:
                 _signal(pid, signal.SIGTERM)
+            signalled |= left
         time.sleep(0.2)
     left = runlock.holders(path)
     if left:

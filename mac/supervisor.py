@@ -27,7 +27,7 @@ from pathlib import Path
 from common import bus, protocol
 from common.config import RunConfig, RunPaths
 from common.persist import atomic_write
-from common.service import PARENT_ENV, bus_settings, service_command
+from common.service import PARENT_ENV, bus_settings, control_handler, service_command
 from common.stats import StatsBoard, number
 from mac import runlock
 
@@ -96,16 +96,12 @@ class Supervisor:
         self.board = StatsBoard(self.session, self.config.run)
         # A shutdown on the bus (on a secure bus only the operator identity may send one) stops the
         # whole run cleanly instead of being taken for crashes to restart.
-        self._control = self.session.declare_subscriber(self.keys.control, self._on_control)
+        self._control = self.session.declare_subscriber(self.keys.control, control_handler(
+            self._on_shutdown, lambda what, exc: log.warning("rejected a %s message: %s", what, exc)))
         self._stats_pub = self.session.declare_publisher(self.keys.stats("supervisor", "0"))
 
-    def _on_control(self, sample) -> None:
-        try:
-            command = protocol.decode_control(sample.payload.to_bytes())
-        except protocol.ProtocolError as exc:
-            log.warning("rejected a control message: %s", exc)
-            return
-        if command == "shutdown" and not self.stop_requested.is_set():
+    def _on_shutdown(self) -> None:
+        if not self.stop_requested.is_set():
             log.info("shutdown requested over the bus; stopping the run")
             self.stop_requested.set()
 

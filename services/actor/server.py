@@ -186,7 +186,7 @@ class ActorServer:
         self.publish_interval_s = ac.publish_interval_s
         self.insert_ok = True
         self._flow_lock = threading.Lock()
-        self._flow: tuple[protocol.Flow, float] | None = None  # the newest flow message and when it came
+        self._flow: protocol.Flow | None = None  # the newest flow message, not yet looked at
         self._replay_epoch = 0
         self._last_resend = 0.0
         self.replay_received = 0
@@ -204,17 +204,16 @@ class ActorServer:
             return
         self.insert_ok = flow.insert_ok
         with self._flow_lock:
-            self._flow = (flow, time.monotonic())
+            self._flow = flow
 
     RESEND_AFTER_S = 2.0
 
     def sync_with_replay(self) -> None:
         """Drop what the replay holds durably; resend what a restarted (or deaf) replay misses."""
         with self._flow_lock:
-            latest, self._flow = self._flow, None
-        if latest is None:
+            flow, self._flow = self._flow, None
+        if flow is None:
             return
-        flow, _seen = latest
         w = self.writer
         mark = flow.actors.get(w.actor_id)
         ours = mark is not None and mark.incarnation == w.incarnation

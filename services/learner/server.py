@@ -47,8 +47,8 @@ def _cpu_copy(obj):
 class VersionFile:
     """The highest weights version ever published, rewritten in place before each publish.
 
-    A plain write (no fsync) survives a kill -9 of the process; it is fsync'ed with each checkpoint's
-    generation and at shutdown.
+    A plain write (no fsync) survives a kill -9 of the process (the page cache holds it); it is
+    fsync'ed at shutdown.
     """
 
     WIDTH = 24
@@ -62,17 +62,18 @@ class VersionFile:
         except ValueError:
             log.error("%s holds %r, not a version; counting from 0", path, raw[:40])
             self.highest = 0
-        self.errors = 0
 
-    def record(self, version: int) -> None:
+    def record(self, version: int) -> bool:
+        """Keep `version` if it is the highest yet; False when the disk refused (the caller counts it)."""
         if version <= self.highest:
-            return
+            return True
         self.highest = version
         try:
             os.pwrite(self._fd, str(version).ljust(self.WIDTH).encode(), 0)
         except OSError as exc:
-            self.errors += 1
             log.error("could not record weights version %d: %s", version, exc)
+            return False
+        return True
 
     def close(self) -> None:
         try:
@@ -177,7 +178,7 @@ class LearnerServer:
         else:  # a new run: an older run's checkpoint must not come back at the first restart
             for old in (checkpoint_file, previous(checkpoint_file)):
                 old.unlink(missing_ok=True)
-        clean_temp(checkpoint_file)
+            clean_temp(checkpoint_file)  # (load_generations does it on resume)
         # Versions never go backwards, not even across a restart from an older checkpoint: the highest
         # version ever published is kept on disk, and the restarted learner continues above it.
         self._version_file = VersionFile(checkpoint_file.with_name("version"))
@@ -255,7 +256,8 @@ class LearnerServer:
         if not all(np.isfinite(w).all() for w in weights.values()):
             log.error("learner: actor weights are not finite at update %d; not published", self.ddpg.updates)
             return
-        self._version_file.record(self.version)  # on disk before it is on the bus
+        if not self._version_file.record(self.version):  # on disk before it is on the bus
+            self.persist.errors += 1
         self._latest_weights = protocol.encode_weights(self.version, weights)
         self._pub.put(self._latest_weights)
 

@@ -115,9 +115,8 @@ class ReplayServer:
         else:  # a new run: files an older run left here must not come back at the first restart
             for old in (snapshot_file, previous(snapshot_file)):
                 old.unlink(missing_ok=True)
-        clean_temp(snapshot_file)
+            clean_temp(snapshot_file)  # (load_generations does it on resume)
         self.log = ReplayLog(log_folder, fresh=not resume) if log_enabled else None
-        self._log_from = self.log.segment if self.log else 0
         self._prev_log_from = log_from
         self.rng = np.random.default_rng(seed)
         self.inserts = RateMeter()
@@ -146,18 +145,18 @@ class ReplayServer:
                 self.bad_log_frames += 1
                 log.warning("replay log: a frame does not decode (%s); skipped", exc)
                 continue
-            self._store(m, None)
-            self.recovered_from_log += len(m.batch)
+            self.recovered_from_log += self._store(m, None)
 
-    def _store(self, m: protocol.TransitionsMessage, payload: bytes | None) -> bool:
-        """Admit and store one decoded message (call under the lock); log it when `payload` is given."""
+    def _store(self, m: protocol.TransitionsMessage, payload: bytes | None) -> int:
+        """Admit and store one decoded message (call under the lock); log it when `payload` is given.
+        Returns the rows stored (0: a duplicate or a message waiting for the resend)."""
         rows = self.tracker.admit(m.actor, m.stream, len(m.batch))
         if rows is None:
-            return False
+            return 0
         batch = m.batch if rows == slice(0, len(m.batch)) else m.batch.select(rows)
         n = len(batch)
         if n == 0:
-            return False
+            return 0
         self.buffer.add(batch)
         self.limiter.on_insert(n)
         if payload is not None and self.log is not None and not self.log_broken:
@@ -165,7 +164,7 @@ class ReplayServer:
                 self.log.append(payload)
             except OSError as exc:  # a full or failing disk: stored in memory, not durable
                 self._log_failed(exc)
-        return True
+        return n
 
     def _log_failed(self, exc: OSError) -> None:
         """From here on nothing becomes durable until a snapshot (which holds every row) is written."""
@@ -188,8 +187,8 @@ class ReplayServer:
             self.shell.reject("transitions", exc)
             return
         with self.lock:
-            if self._store(m, payload):
-                n = len(m.batch)
+            n = self._store(m, payload)
+            if n:
                 self.inserts.add(n)
                 self.per_actor[actor] = self.per_actor.get(actor, 0) + n
             ok = self.limiter.can_insert(1)
@@ -275,6 +274,7 @@ class ReplayServer:
                 "missing": t.missing,
                 "not_durable": sum(s.received - s.durable for s in t.actors.values()),
                 "recovered_from_log": self.recovered_from_log,
+                "bad_log_frames": self.bad_log_frames,
                 "persist_errors": self.persist.errors,
                 "log": self.log is not None,
                 "log_bytes": self.log.bytes_written if self.log else 0,
