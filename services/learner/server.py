@@ -251,7 +251,10 @@ class LearnerServer:
                            "policy file")
 
     def publish(self) -> None:
-        self.version = self.ddpg.updates + self.version_offset
+        version = self.ddpg.updates + self.version_offset
+        if self._latest_weights and version == self.version:
+            return  # these weights are on the bus already (the final publish right after a periodic one)
+        self.version = version
         weights = self.ddpg.actor_weights()
         if not all(np.isfinite(w).all() for w in weights.values()):
             log.error("learner: actor weights are not finite at update %d; not published", self.ddpg.updates)

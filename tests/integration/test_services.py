@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import zenoh
 
@@ -61,6 +63,27 @@ def test_pipeline_transitions_samples_weights(tmp_path, endpoint, router, servic
     assert (tmp_path / "runs/it/learner/checkpoint.pt").exists()
     assert (tmp_path / "runs/it/replay/replay.npz").exists()
     sub.undeclare()
+
+
+def test_a_stopping_learner_never_repeats_a_version(tmp_path, endpoint, router, services):
+    """Every update is broadcast (publish_every 1), so the final publish at shutdown must not repeat the last one."""
+    config = write_config(tmp_path, endpoint, learner={"publish_every": 1, "checkpoint_interval_s": 0})
+    keys = protocol.Keys("it")
+    watch = StatsWatch(router, "it")
+    seen: list[int] = []
+    shapes = weight_shapes(Actor())
+    sub = router.declare_subscriber(keys.weights,
+                                    lambda s: seen.append(protocol.decode_weights(s.payload.to_bytes(), shapes)[0]))
+    replay = services.start("replay", config, endpoint)
+    learner = services.start("learner", config, endpoint)
+    actor = services.start("actor", config, endpoint, sid="0")
+    watch.wait(lambda w: w.get("learner")["updates"] >= 5, 120, "learner updates")
+    for p in (actor, replay, learner):  # the learner stops last, idle, right after its last broadcast
+        assert services.stop(p) == 0
+    time.sleep(1.0)  # the last broadcasts
+    sub.undeclare()
+    assert len(seen) >= 5
+    assert all(b > a for a, b in zip(seen, seen[1:])), seen
 
 
 def _valid_batch(n: int, first_episode: int) -> protocol.TransitionBatch:
