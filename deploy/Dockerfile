@@ -66,24 +66,27 @@ COPY services services
 COPY mac mac
 COPY models models
 # deploy/ file by file: deploy/local (a torch wheel, a CA bundle) stays out of this image.
-COPY deploy/actor-entrypoint.sh deploy/router.py deploy/
+COPY deploy/entrypoint.sh deploy/actor-entrypoint.sh deploy/
 COPY deploy/config deploy/config
 COPY deploy/zenoh deploy/zenoh
 # Offline: every dependency is in the venv already.
 RUN pip install --no-deps --no-build-isolation . \
     && python -m common.gym_plugin \
     && rm -rf build /opt/mac/*.egg-info \
-    && chmod +x deploy/actor-entrypoint.sh
+    && chmod +x deploy/entrypoint.sh deploy/actor-entrypoint.sh
 # The source tree comes first on sys.path, so the shipped VAE (models/vae-<H>x<W>.pt, found next to the
 # sources) is the one in this image.
 ENV PYTHONPATH=/opt/mac
 
+# Fail the build, not the first actor, when EGL rendering does not work (as the services' user).
 USER mac
-# Fail the build, not the first actor, when EGL rendering does not work.
 RUN python -c "import mujoco; m = mujoco.MjModel.from_xml_string('<mujoco/>'); r = mujoco.Renderer(m, 8, 8); \
 r.update_scene(mujoco.MjData(m)); r.render(); print('EGL rendering works')"
 
+# The container starts as root only for deploy/entrypoint.sh: it copies this service's own certificate and key
+# (MAC_IDENTITY) out of the read-only /certs-in mount, then runs the command as mac (setpriv, util-linux).
+USER root
 # tini is PID 1: it forwards SIGTERM (`compose stop`) to the service, which then writes its final checkpoint or
 # replay snapshot, and it reaps zombies.
-ENTRYPOINT ["tini", "--"]
+ENTRYPOINT ["tini", "--", "sh", "/opt/mac/deploy/entrypoint.sh"]
 CMD ["mac", "--help"]

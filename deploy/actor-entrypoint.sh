@@ -7,8 +7,10 @@
 #   otherwise        -> CRC-32 of the container hostname (the container id in compose) mod 10^6:
 #                       stable across restarts of the same container, distinct between replicas
 #                       (two of N replicas collide with odds about N^2 / 2 000 000).
-# MAC_CONFIG (default /etc/mac/mac.toml) and MAC_CONNECT (default tcp/router:7447) pick the run config and
-# the router; extra arguments go to the actor. MAC_DRY_RUN=1 prints the command instead of running it.
+# On the compose stack's locked bus deploy/entrypoint.sh has set ACTOR_ID already: the id of the actor
+# certificate this container claimed.
+# MAC_CONFIG (default /etc/mac/mac.toml) picks the run config; MAC_CONNECT, when set, the router (default: the
+# config's `listen`); extra arguments go to the actor. MAC_DRY_RUN=1 prints the command instead of running it.
 set -eu
 
 if [ -n "${ACTOR_ID:-}" ]; then
@@ -30,8 +32,10 @@ if [ "${#id}" -gt 6 ]; then
     exit 2
 fi
 
-set -- python -m services.actor --config "${MAC_CONFIG:-/etc/mac/mac.toml}" \
-    --connect "${MAC_CONNECT:-tcp/router:7447}" --id "$id" "$@"
+if [ -n "${MAC_CONNECT:-}" ]; then
+    set -- --connect "$MAC_CONNECT" "$@"
+fi
+set -- python -m services.actor --config "${MAC_CONFIG:-/etc/mac/mac.toml}" --id "$id" "$@"
 if [ "${MAC_DRY_RUN:-0}" = 1 ]; then
     echo "$@"
     exit 0

@@ -4,8 +4,12 @@
 #  1. installs podman, podman-compose and debootstrap with apt when missing (run as root);
 #  2. builds the local base localhost/mac-base:bookworm from Debian packages once (deploy/build-base.sh; skipped
 #     when it exists) and the project image on top (skipped when its inputs are unchanged; else the layer cache);
-#  3. brings the stack up (Python router, replay, learner, MAC_ACTORS=2 actors) with the router published on a free
-#     127.0.0.1 port, and waits until `mac status` (from this host, over that port) shows every service moving;
+#  3. makes the stack's certificates (`mac certs`), brings it up on its locked bus (`mac router` with mutual TLS and
+#     access control, replay, learner, MAC_ACTORS=2 actors) with the router published on a free 127.0.0.1 port,
+#     and waits until `mac status` (from this host, over that port, as the operator) shows every service moving;
+#     checks that the actors took ids 0..N-1 from the certificates, that each container holds only its own key and
+#     runs its service as user mac, that plain TCP is refused and that an actor's certificate cannot stop or steer
+#     the run (`compose_check.py locked`);
 #  4. stops it (`podman-compose stop`: SIGTERM through tini -> final checkpoint and replay snapshot in the volume),
 #     checks the exit codes and the files, starts it again and checks that the learner resumed its update count;
 #  5. removes every container, network and volume it made, also on failure (images stay, as the build cache).
@@ -35,8 +39,8 @@ PY=$VENV/bin/python
 LOGS=$(mktemp -d /tmp/mac-compose-test.XXXXXX)  # build, up, stop logs and status JSON; kept when the test fails
 TOOL=${MAC_COMPOSE_TOOL:-podman-compose}
 case "$TOOL" in
-    podman-compose) FILES=(-f docker-compose.yml -f docker-compose.pyrouter.yml -f docker-compose.podman.yml) ;;
-    docker-compose) FILES=(-f docker-compose.yml -f docker-compose.pyrouter.yml) ;;
+    podman-compose) FILES=(-f docker-compose.yml -f docker-compose.podman.yml) ;;
+    docker-compose) FILES=(-f docker-compose.yml) ;;
     *) echo "compose-test: MAC_COMPOSE_TOOL must be podman-compose or docker-compose, not '$TOOL'" >&2; exit 2 ;;
 esac
 
@@ -79,8 +83,9 @@ if [ ${#missing[@]} -gt 0 ]; then apt_install "${missing[@]}" || die "cannot ins
 . deploy/podman/env.sh  # runc with explicit rlimits where the host needs it (deploy/podman/containers.conf)
 log "podman $(podman version --format '{{.Client.Version}}'), $TOOL, CONTAINERS_CONF=${CONTAINERS_CONF:-}"
 
+CERTS=$LOGS/certs  # this test's own CA and identities (mac certs), mounted read-only into every container
 compose() { (cd deploy && MAC_IMAGE=$IMAGE MAC_BASE=$MAC_BASE MAC_ACTORS=$ACTORS MAC_PUBLISH_ADDR=127.0.0.1 \
-    MAC_PUBLISH_PORT=$PORT "$TOOL" -p "$PROJECT" "${FILES[@]}" "$@"); }
+    MAC_PUBLISH_PORT=$PORT MAC_CERTS=$CERTS "$TOOL" -p "$PROJECT" "${FILES[@]}" "$@"); }
 
 # Both tools label their containers with the project (podman-compose adds Docker's label too).
 containers() { podman ps -a --format '{{.Names}}' --filter "label=com.docker.compose.project=$PROJECT"; }
@@ -96,7 +101,7 @@ cleanup() {
     fi
     log "removing the containers, network and volume of project $PROJECT"
     for c in $(containers); do podman rm -f -t 0 "$c" >/dev/null; done
-    podman volume rm -f "${PROJECT}_runs" >/dev/null 2>&1
+    podman volume rm -f "${PROJECT}_runs" "${PROJECT}_claims" >/dev/null 2>&1
     podman network rm -f "${PROJECT}_default" >/dev/null 2>&1
     [ -n "$(containers)" ] && log "WARNING: containers left: $(containers)"
     [ -n "$SERVICE_PID" ] && kill "$SERVICE_PID" 2>/dev/null && wait "$SERVICE_PID" 2>/dev/null
@@ -112,7 +117,7 @@ PORT=0
 SERVICE_PID=
 # A stack left over by an interrupted run would hold the names: clear it first.
 for c in $(containers); do podman rm -f -t 0 "$c" >/dev/null || true; done
-podman volume rm -f "${PROJECT}_runs" >/dev/null 2>&1 || true
+podman volume rm -f "${PROJECT}_runs" "${PROJECT}_claims" >/dev/null 2>&1 || true
 trap cleanup EXIT
 trap 'exit 130' INT TERM
 if [ "$TOOL" = docker-compose ]; then
@@ -153,7 +158,7 @@ fi
 # podman hashes the 1.4 GB venv it copies) is skipped.
 inputs=$( { podman image inspect --format '{{.Id}}' "$MAC_BASE"; echo "$MAC_BASE"
             find pyproject.toml README.md common services mac models deploy/Dockerfile deploy/Dockerfile.dockerignore \
-                 deploy/actor-entrypoint.sh deploy/router.py deploy/config deploy/zenoh deploy/local/ca-certificates.crt \
+                 deploy/entrypoint.sh deploy/actor-entrypoint.sh deploy/config deploy/zenoh deploy/local/ca-certificates.crt \
                  -type f -not -name '*.pyc' -not -path '*/__pycache__/*' 2>/dev/null | LC_ALL=C sort | xargs sha256sum
             stat -c '%n %s %Y' deploy/local/*.whl 2>/dev/null; } | sha256sum | cut -c 1-16)
 if [ "$(podman image inspect --format '{{index .Labels "mac.build-inputs"}}' "$IMAGE" 2>/dev/null)" = "$inputs" ]; then
@@ -169,22 +174,41 @@ fi
 
 # ------------------------------------------------------------------------------------------- 3. up, moving
 PORT=$("$PY" -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
-ENDPOINT=tcp/127.0.0.1:$PORT
-log "up: router, replay, learner, $ACTORS actors; router published on 127.0.0.1:$PORT"
+ENDPOINT=tls/127.0.0.1:$PORT
+"$PY" -m mac.cli certs --out "$CERTS" --actors "$ACTORS" --run "$RUN" --host router >$LOGS/certs.log 2>&1 \
+    || { cat $LOGS/certs.log >&2; die "mac certs"; }
+log "up: router, replay, learner, $ACTORS actors on mutual TLS; router published on 127.0.0.1:$PORT"
 if [ "$TOOL" = docker-compose ]; then up_args=(--scale "actor=$ACTORS"); else up_args=(); fi
 compose up -d --no-build "${up_args[@]}" >$LOGS/up.log 2>&1 || { cat $LOGS/up.log >&2; die "podman-compose up"; }
 t=$SECONDS
 "$PY" deploy/compose_check.py wait --connect "$ENDPOINT" --run "$RUN" --actors "$ACTORS" --timeout "$TIMEOUT" \
-    >$LOGS/status.json || die "the stack did not move"
+    --certs "$CERTS" >$LOGS/status.json || die "the stack did not move"
 log "every service moving after $((SECONDS - t)) s: $(head -c 400 $LOGS/status.json)"
 n_actors=$(podman ps --format '{{.Names}}' --filter "label=com.docker.compose.project=$PROJECT" \
     --filter "label=com.docker.compose.service=actor" | wc -l)
 [ "$n_actors" = "$ACTORS" ] || die "$n_actors actor containers running, expected $ACTORS"
+ids=$("$PY" -c 'import json, sys; print(",".join(sorted(a["id"] for a in json.load(open(sys.argv[1]))["actors"])))' \
+    $LOGS/status.json)
+want=$(seq -s, 0 $((ACTORS - 1)))
+[ "$ids" = "$want" ] || die "actor ids $ids: expected one per certificate, $want"
+for c in $(podman ps --format '{{.Names}}' --filter "label=com.docker.compose.project=$PROJECT"); do
+    held=$(podman exec "$c" ls /run/mac/certs | tr '\n' ' ')
+    case "$(echo $held | wc -w)" in 3|4) ;; *) die "$c holds $held in /run/mac/certs: expected its own identity only" ;; esac
+    users=$(podman top "$c" user comm | awk 'NR > 1 && $2 ~ /python|mac/ {print $1}' | sort -u | tr '\n' ' ')
+    [ "$users" = "mac " ] || die "$c runs its service as '$users', expected mac"
+done
+log "actor ids $ids, one per certificate; each container holds its own identity and runs as mac"
+started() { for c in $(containers); do podman inspect --format '{{.Name}} {{.State.StartedAt}}' "$c"; done; }
+started >$LOGS/started-before
+"$PY" deploy/compose_check.py locked --connect "$ENDPOINT" --run "$RUN" --certs "$CERTS" --actor-id 0 \
+    >$LOGS/locked.json || die "the bus is not locked"
+started | cmp -s - $LOGS/started-before || die "a container restarted after the actor's puts on control/weights"
+log "bus locked: $(cat $LOGS/locked.json)"
 
 if [ "$MEASURE" != 0 ]; then
     sleep 20  # past the start-up transient, as for mac up below
     "$PY" deploy/compose_check.py rates --connect "$ENDPOINT" --run "$RUN" --window "$MEASURE" \
-        >$LOGS/rates.json || die "measuring the stack"
+        --certs "$CERTS" >$LOGS/rates.json || die "measuring the stack"
     log "compose rates: $(cat $LOGS/rates.json)"
 fi
 
@@ -212,7 +236,7 @@ log "start again"
 compose start >$LOGS/start.log 2>&1 || { cat $LOGS/start.log >&2; die "podman-compose start"; }
 t=$SECONDS
 "$PY" deploy/compose_check.py wait --connect "$ENDPOINT" --run "$RUN" --actors "$ACTORS" --timeout "$TIMEOUT" \
-    --min-updates "$before" >$LOGS/status.json || die "the restarted stack did not resume and move"
+    --min-updates "$before" --certs "$CERTS" >$LOGS/status.json || die "the restarted stack did not resume and move"
 after=$("$PY" -c 'import json, sys; s = json.load(open(sys.argv[1])); print(s["learner"]["updates"])' \
     $LOGS/status.json)
 resumed=$(podman logs "$learner" 2>&1 | grep 'learner resumed from' | tail -n 1)

@@ -1,14 +1,17 @@
 """Checks of a running MAC stack through `mac status --json --once`, for deploy/compose-test.sh.
 
-    python deploy/compose_check.py wait  --connect tcp/127.0.0.1:17447 --run compose --actors 2 [--min-updates N]
-    python deploy/compose_check.py rates --connect tcp/127.0.0.1:17447 --run compose --window 60
+    python deploy/compose_check.py wait   --connect tls/127.0.0.1:17447 --certs CERTS --actors 2 [--min-updates N]
+    python deploy/compose_check.py rates  --connect tls/127.0.0.1:17447 --certs CERTS --window 60
+    python deploy/compose_check.py locked --connect tls/127.0.0.1:17447 --certs CERTS --actor-id 0
     python deploy/compose_check.py mac-up --config deploy/config/mac.toml --actors 2 --warmup 20 --window 60
 
 `wait` returns once every service is moving: N actors whose env steps grow, a replay whose size grows and a learner
 whose update count grows, between two looks; with --min-updates the learner's first count must be at least N
 (a resumed run). It prints the last summary as one JSON line. `rates` prints env steps/s (all actors) and learner
-updates/s over one window, with the load average. `mac-up` starts `mac up --actors N --detach` on a free loopback
-port with the same run config, waits and measures the same way, then stops it with `mac down`.
+updates/s over one window, with the load average. `locked` checks that the bus is locked (plain TCP refused, an
+actor's certificate cannot stop or steer the run). `mac-up` starts `mac up --actors N --secure --detach` on a free
+loopback port with the same run config, waits and measures the same way, then stops it with `mac down`. CERTS: the
+stack's certificates (`mac certs`); status connects as their operator identity.
 """
 
 from __future__ import annotations
@@ -32,10 +35,12 @@ def mac_cmd() -> list[str]:
     return [str(script)] if script.exists() else [sys.executable, "-m", "mac.cli"]
 
 
-def status(connect: str, run: str) -> dict | None:
-    """One `mac status --json --once` summary, or None while the run cannot be reached."""
+def status(connect: str, run: str, certs: str | None = None) -> dict | None:
+    """One `mac status --json --once` summary (as the operator identity in `certs` on a locked bus), or None
+    while the run cannot be reached."""
+    extra = ["--certs", certs] if certs else []
     try:
-        out = subprocess.run([*mac_cmd(), "status", "--connect", connect, "--run", run, "--json", "--once"],
+        out = subprocess.run([*mac_cmd(), "status", "--connect", connect, "--run", run, "--json", "--once", *extra],
                              cwd=ROOT, capture_output=True, text=True, timeout=60)
     except subprocess.TimeoutExpired:
         return None
@@ -59,11 +64,12 @@ def load_average() -> list[float]:
     return [float(x) for x in Path("/proc/loadavg").read_text().split()[:3]]
 
 
-def wait_moving(connect: str, run: str, actors: int, timeout: float, min_updates: int | None = None) -> dict:
+def wait_moving(connect: str, run: str, actors: int, timeout: float, min_updates: int | None = None,
+                certs: str | None = None) -> dict:
     deadline = time.monotonic() + timeout
     previous, first_updates, last = None, None, None
     while time.monotonic() < deadline:
-        summary = status(connect, run)
+        summary = status(connect, run, certs)
         if summary is None:
             time.sleep(2)
             continue
@@ -89,13 +95,13 @@ def wait_moving(connect: str, run: str, actors: int, timeout: float, min_updates
                      f"{json.dumps(last)}")
 
 
-def rates(connect: str, run: str, window: float) -> dict:
+def rates(connect: str, run: str, window: float, certs: str | None = None) -> dict:
     """Env steps/s and updates/s between two looks `window` seconds apart (their own timestamps)."""
     load_before = load_average()
-    a = status(connect, run)
+    a = status(connect, run, certs)
     t_a = time.monotonic()
     time.sleep(max(0.0, window - 3.0))  # a status call itself takes about 3 s
-    b = status(connect, run)
+    b = status(connect, run, certs)
     t_b = time.monotonic()
     if a is None or b is None:
         raise SystemExit(f"lost the run {run!r} at {connect} while measuring")
@@ -117,19 +123,61 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def locked(connect: str, run: str, certs: str, actor_id: str) -> dict:
+    """The stack's bus is locked: plain TCP to its port gets no session; with an actor's certificate, puts on
+    `control`, `weights` and another actor's transitions change nothing (the run keeps moving, no service
+    restarts). Raises SystemExit naming what got through."""
+    sys.path.insert(0, str(ROOT))
+    import zenoh
+
+    from common import bus, protocol
+    from common import certs as certs_lib
+
+    host_port = connect.split("/", 1)[1]
+    try:
+        with bus.open_session(mode="client", connect=[f"tcp/{host_port}"]):
+            raise SystemExit(f"a plain-TCP client got a session at tcp/{host_port}")
+    except zenoh.ZError:
+        pass
+    before = status(connect, run, certs)
+    if before is None:
+        raise SystemExit(f"no status from {connect} as the operator")
+    keys = protocol.Keys(run)
+    tls = certs_lib.load_identity(certs, f"actor-{actor_id}").tls
+    with bus.open_session(mode="client", connect=[connect], tls=tls) as session:
+        other = str(int(actor_id) + 1000)
+        for key, payload in ((keys.control, protocol.encode_control("shutdown")),
+                             (keys.weights, b"\x00" * 64), (keys.transitions(other), b"\x00" * 64)):
+            session.put(key, payload)
+    time.sleep(5.0)
+    after = wait_moving(connect, run, len(before["actors"]), 60.0, certs=certs)
+    # A restarted process starts its counters again (actors from 0, the learner from its last checkpoint).
+    was, now = counters(before), counters(after)
+    went_back = [k for k in ("inserts", "updates") if now[k] < was[k]]
+    went_back += [f"actor {i}" for i, steps in was["actors"].items() if now["actors"].get(i, 0) < steps]
+    if went_back:
+        raise SystemExit(f"counters went back after the actor's puts (a service restarted): {went_back}")
+    if other in {a["id"] for a in after["actors"]}:
+        raise SystemExit(f"actor {other} appeared from another actor's certificate")
+    return {"plain_tcp": "refused", "actor_puts": "no effect", "updates": [was["updates"], now["updates"]],
+            "inserts": [was["inserts"], now["inserts"]]}
+
+
 def mac_up_rates(config: str, actors: int, warmup: float, window: float, timeout: float) -> dict:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    # The same locked bus as the stack's: mutual TLS with certificates made in the run folder (mac up --secure).
+    endpoint = f"tls/127.0.0.1:{free_port()}"
     with tempfile.TemporaryDirectory(prefix="mac-compose-bench-") as tmp:
         run, run_dir = "compose-bench", Path(tmp) / "runs"
         up = subprocess.run([*mac_cmd(), "up", "--config", config, "--actors", str(actors), "--run", run,
-                             "--run-dir", str(run_dir), "--listen", endpoint, "--detach"],
+                             "--run-dir", str(run_dir), "--listen", endpoint, "--secure", "--detach"],
                             cwd=ROOT, capture_output=True, text=True, timeout=timeout)
         if up.returncode != 0:
             raise SystemExit(f"mac up failed:\n{up.stdout}\n{up.stderr}")
         try:
-            wait_moving(endpoint, run, actors, timeout)
+            certs = str(run_dir / run / "certs")
+            wait_moving(endpoint, run, actors, timeout, certs=certs)
             time.sleep(warmup)
-            return rates(endpoint, run, window)
+            return rates(endpoint, run, window, certs)
         finally:
             subprocess.run([*mac_cmd(), "down", "--run", run, "--run-dir", str(run_dir)], cwd=ROOT,
                            capture_output=True, timeout=300)
@@ -138,15 +186,17 @@ def mac_up_rates(config: str, actors: int, warmup: float, window: float, timeout
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python deploy/compose_check.py", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="cmd", required=True)
-    for name in ("wait", "rates"):
+    for name in ("wait", "rates", "locked"):
         p = sub.add_parser(name)
         p.add_argument("--connect", required=True, help="Router endpoint, e.g. tcp/127.0.0.1:7447.")
         p.add_argument("--run", default="compose")
+        p.add_argument("--certs", default=None, help="The stack's certificates (mac certs): status as operator.")
     w = sub.choices["wait"]
     w.add_argument("--actors", type=int, default=1)
     w.add_argument("--timeout", type=float, default=300.0)
     w.add_argument("--min-updates", type=int, default=None)
     sub.choices["rates"].add_argument("--window", type=float, default=60.0)
+    sub.choices["locked"].add_argument("--actor-id", default="0", help="The actor identity to try the keys with.")
     m = sub.add_parser("mac-up")
     m.add_argument("--config", default=str(ROOT / "deploy" / "config" / "mac.toml"))
     m.add_argument("--actors", type=int, default=2)
@@ -156,9 +206,11 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
     if args.cmd == "wait":
-        result = wait_moving(args.connect, args.run, args.actors, args.timeout, args.min_updates)
+        result = wait_moving(args.connect, args.run, args.actors, args.timeout, args.min_updates, args.certs)
     elif args.cmd == "rates":
-        result = rates(args.connect, args.run, args.window)
+        result = rates(args.connect, args.run, args.window, args.certs)
+    elif args.cmd == "locked":
+        result = locked(args.connect, args.run, args.certs, args.actor_id)
     else:
         result = mac_up_rates(args.config, args.actors, args.warmup, args.window, args.timeout)
     print(json.dumps(result))

@@ -1,14 +1,17 @@
 # MAC on one Docker (or Podman) host: a Zenoh router, the replay, the learner and N actors (a star: every service
-# is a Zenoh client of the router). From this folder:
+# is a Zenoh client of the router), on a locked bus: mutual TLS on every link and access control at the router.
+# From this folder:
 #
-#   docker compose up -d --build --scale actor=4      # or Debian's docker-compose 1.29, same arguments
-#   docker compose exec learner mac status --connect tcp/router:7447 --run compose --once
-#   docker compose stop                                # actors, then learner (checkpoint), then replay (snapshot)
+#   mac certs --out certs --actors 8 --run compose --host router     # once: the CA and one identity per service
+#   docker compose up -d --build --scale actor=4                     # at most as many actors as certificates
+#   mac status --connect tls/127.0.0.1:7447 --run compose --certs certs --once   # the operator identity
+#   docker compose stop                          # actors, then learner (checkpoint), then replay (snapshot)
 #
 # Podman (podman-compose) and hosts without a registry: deploy/README.md. Services always start with --resume:
 # after a restart or `up` again, the learner continues from its checkpoint and the replay from its snapshot, both
 # in the `runs` volume. The router's port is published on 127.0.0.1 only unless MAC_PUBLISH_ADDR opens it (actors
-# on other hosts: deploy/README.md). Run settings: config/mac.toml; router settings: zenoh/router.json5.
+# on other hosts: deploy/README.md). Certificates: MAC_CERTS (default ./certs), mounted read-only at /certs-in;
+# deploy/entrypoint.sh gives each container its own identity only. Run settings: config/mac.toml.
 
 x-mac-service: &mac-service
   image: ${MAC_IMAGE:-mac-squeeze:latest}
@@ -20,20 +23,18 @@ x-mac-service: &mac-service
       BASE: ${MAC_BASE:-python:3.11-slim}
   # No `init: true`: the image's entrypoint is tini, PID 1, which forwards SIGTERM to the service.
   restart: unless-stopped
-  environment:
-    MUJOCO_GL: egl
-    OMP_NUM_THREADS: "1"
 
 services:
   router:
-    image: ${ZENOH_IMAGE:-eclipse/zenoh:1.10.2}  # the zenohd matching eclipse-zenoh 1.10 of the services
-    init: true
-    restart: unless-stopped
-    command: ["-c", "/etc/zenoh/router.json5"]
+    <<: *mac-service
+    # `mac router` in the project image: mutual TLS as identity `router`, the access rules of `mac certs --run`
+    # (certs/acl.json), listening on every interface inside the compose network only.
+    command: ["mac", "router", "--listen", "tls/0.0.0.0:7447", "--certs", "/run/mac/certs"]
     environment:
-      RUST_LOG: ${RUST_LOG:-info}
+      MAC_IDENTITY: router
+      RUST_LOG: ${RUST_LOG:-warn}
     volumes:
-      - ./zenoh:/etc/zenoh:ro
+      - ${MAC_CERTS:-./certs}:/certs-in:ro
     ports:
       # On this host's loopback only. For actors on other hosts open it on one interface explicitly, e.g.
       # MAC_PUBLISH_ADDR=10.0.0.5 (or 0.0.0.0 for all); MAC_PUBLISH_PORT picks the host port.
@@ -41,38 +42,51 @@ services:
 
   replay:
     <<: *mac-service
-    command: ["python", "-m", "services.replay", "--config", "/etc/mac/mac.toml",
-              "--connect", "tcp/router:7447", "--id", "0", "--resume"]
+    # Connects to the config's `listen` (tls/router:7447) with the config's [bus] settings.
+    command: ["python", "-m", "services.replay", "--config", "/etc/mac/mac.toml", "--id", "0", "--resume"]
+    environment:
+      MAC_IDENTITY: replay
+      MUJOCO_GL: egl
+      OMP_NUM_THREADS: "1"
     depends_on: [router]
     stop_grace_period: 180s  # the final snapshot of a full 500 000-transition buffer takes a while
     volumes:
       - ./config:/etc/mac:ro
+      - ${MAC_CERTS:-./certs}:/certs-in:ro
       - runs:/runs
 
   learner:
     <<: *mac-service
-    command: ["python", "-m", "services.learner", "--config", "/etc/mac/mac.toml",
-              "--connect", "tcp/router:7447", "--id", "0", "--resume"]
+    command: ["python", "-m", "services.learner", "--config", "/etc/mac/mac.toml", "--id", "0", "--resume"]
+    environment:
+      MAC_IDENTITY: learner
+      MUJOCO_GL: egl
+      OMP_NUM_THREADS: "1"
     depends_on: [router, replay]
     stop_grace_period: 60s
     volumes:
       - ./config:/etc/mac:ro
+      - ${MAC_CERTS:-./certs}:/certs-in:ro
       - runs:/runs
 
   actor:
-    # No container_name and no published port: `--scale actor=N` starts N of these, each with its own id.
+    # No container_name and no published port: `--scale actor=N` starts N of these. Each claims a free actor
+    # certificate (a lock in the shared `claims` volume) and takes that certificate's id as its own.
     <<: *mac-service
     # Setting the entrypoint drops the image's CMD: extra actor arguments go in `command:`.
-    entrypoint: ["tini", "--", "sh", "/opt/mac/deploy/actor-entrypoint.sh"]
+    entrypoint: ["tini", "--", "sh", "/opt/mac/deploy/entrypoint.sh", "sh", "/opt/mac/deploy/actor-entrypoint.sh"]
     environment:
+      MAC_IDENTITY: actor
       MUJOCO_GL: egl
       OMP_NUM_THREADS: "1"
       MAC_CONFIG: /etc/mac/mac.toml
-      MAC_CONNECT: tcp/router:7447
     depends_on: [router, replay, learner]
     stop_grace_period: 30s
     volumes:
       - ./config:/etc/mac:ro
+      - ${MAC_CERTS:-./certs}:/certs-in:ro
+      - claims:/claims
 
 volumes:
   runs: {}
+  claims: {}

@@ -3,8 +3,10 @@
 `mac up` runs its own router inside the supervisor. This is the router by itself::
 
     mac router                                             # tcp/127.0.0.1:7447, loopback only
-    mac router --config deploy/zenoh/router.json5          # the compose router's settings
     mac router --listen tcp/127.0.0.1:7500
+    mac router --listen tls/0.0.0.0:7447 --certs certs     # the compose stack's router: mutual TLS as `router`,
+                                                           # access rules from certs/acl.json (mac certs --run)
+    mac router --config zenohd.json5                       # a zenohd-style JSON5 file
 
 Multicast scouting is always off (clients are given the router's endpoint). Services are Zenoh
 clients: when the router is killed and started again on the same endpoint they reconnect by
@@ -65,7 +67,7 @@ def router(
     listen: Annotated[list[str] | None, typer.Option(help=f"Endpoint to listen on (repeatable); replaces the "
                                                           f"config's. Default: {DEFAULT_ENDPOINT}.")] = None,
     config: Annotated[Path | None, typer.Option("--config", "-c", help="Zenoh router config (JSON5), e.g. "
-                                                "deploy/zenoh/router.json5 (-c as for zenohd).")] = None,
+                                                "zenohd.json5 (-c as for zenohd).")] = None,
     certs: Annotated[Path | None, typer.Option(help="Certificates from mac certs: mutual TLS as the router "
                                                     "identity (listen on tls/ endpoints).")] = None,
     acl: Annotated[Path | None, typer.Option(help="Access control (JSON), as `mac certs --run R` writes acl.json; "

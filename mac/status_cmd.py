@@ -19,11 +19,17 @@ from mac.supervisor import read_state
 
 
 def operator_settings(run_path: Path, certs: Path | None) -> dict:
-    """Session settings of the operator identity for a run (TLS files when the run's bus is secure)."""
+    """Session settings of the operator identity for a run (TLS files when the run's bus is secure).
+
+    A run started elsewhere (the compose stack, another host) has no folder here: `certs` alone then means
+    its bus is secure, with the operator identity in that folder."""
     saved = run_path / "config.toml"
-    if not saved.exists():
+    if saved.exists():
+        cfg = load_config(saved, {"bus.certs": str(certs)} if certs else None)
+    elif certs:
+        cfg = load_config(None, {"bus.secure": True, "bus.certs": str(certs), "listen": "tls/127.0.0.1:7447"})
+    else:
         return {}
-    cfg = load_config(saved, {"bus.certs": str(certs)} if certs else None)
     try:
         return bus_settings(cfg, "operator")
     except Exception as exc:  # CertError: a clear message, not a traceback

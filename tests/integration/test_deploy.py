@@ -1,8 +1,8 @@
 """deploy/: the compose file validates, its configs load, and services on "other hosts" train through a lone router.
 
-The multi-host test stays on loopback: a standalone router (deploy/router.py, with the compose router's own
-settings file) on a free 127.0.0.1 port, and the replay, the learner and an actor as separate processes that
-know the router only from --connect, as they would on other machines.
+The multi-host test stays on loopback: a standalone router (`mac router`) on a free 127.0.0.1 port, and the
+replay, the learner and an actor as separate processes that know the router only from --connect, as they would
+on other machines.
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -26,7 +27,7 @@ from tests.integration.conftest import ROOT, StatsWatch, wait_until, write_confi
 
 DEPLOY = ROOT / "deploy"
 SERVICES = {"router", "replay", "learner", "actor"}
-ROUTER_ENDPOINT = "tcp/router:7447"  # what every service in the compose network connects to
+ROUTER_ENDPOINT = "tls/router:7447"  # what every service in the compose network connects to
 
 
 # ------------------------------------------------------------------------------------------------ helpers
@@ -112,10 +113,9 @@ def _published(port) -> tuple[str, int]:
     return (parts[0] if len(parts) == 3 else ""), int(parts[-1])
 
 
-@pytest.mark.parametrize("files", [["docker-compose.yml"], ["docker-compose.yml", "docker-compose.pyrouter.yml"],
-                                   ["docker-compose.yml", "docker-compose.pyrouter.yml", "docker-compose.podman.yml"]],
-                         ids=["zenohd-router", "python-router", "podman"])
-def test_compose_file_validates_and_wires_the_star(files):
+@pytest.mark.parametrize("files", [["docker-compose.yml"], ["docker-compose.yml", "docker-compose.podman.yml"]],
+                         ids=["compose", "podman"])
+def test_compose_file_validates_and_wires_a_locked_star(files):
     tools = _compose_tools()
     if not tools:
         pytest.skip("neither Debian's docker-compose nor the `docker compose` plugin is installed "
@@ -131,70 +131,78 @@ def test_compose_file_validates_and_wires_the_star(files):
         assert set(services) == SERVICES
         for name, svc in services.items():
             assert svc.get("restart") == "unless-stopped", name
+            assert Path(svc["build"]["context"]).resolve() == ROOT
+            assert (ROOT / svc["build"]["dockerfile"]).is_file()
+            assert svc["build"]["args"]["BASE"] == "python:3.11-slim"  # a registry's base unless MAC_BASE says
+            assert not svc.get("init"), "tini is the image's PID 1: no second init"
+            # Every service gets the certificates read-only and is told which identity is its own.
+            assert _mounts(svc).get("/certs-in") == str(DEPLOY / "certs"), name
+            assert any(v.endswith(":/certs-in:ro") or (isinstance(v, dict) and v.get("read_only"))
+                       for v in svc["volumes"] if "certs-in" in str(v)), f"{name} must mount the certificates :ro"
+            assert svc["environment"]["MAC_IDENTITY"] == name, name
 
         router = services["router"]
-        assert _mounts(router).get("/etc/zenoh") == str(DEPLOY / "zenoh")
-        assert "/etc/zenoh/router.json5" in router["command"]
+        # `mac router` in the project image: mutual TLS as `router`, the access rules next to its certificate.
+        assert router["command"][:2] == ["mac", "router"], router["command"]
+        assert router["command"][router["command"].index("--listen") + 1] == "tls/0.0.0.0:7447"
+        assert router["command"][router["command"].index("--certs") + 1] == run_config.bus.certs
         published = [_published(p) for p in router.get("ports", [])]
         # Published, but on this host's loopback unless MAC_PUBLISH_ADDR opens it.
         assert published == [("127.0.0.1", 7447)], router.get("ports")
-        if files == ["docker-compose.yml"]:
-            assert router["image"].startswith("eclipse/zenoh")
-        else:
-            # The project image's tini, then router.py, which takes zenohd's `-c FILE` (the base file's command).
-            assert router["entrypoint"][-2:] == ["python", "deploy/router.py"], router["entrypoint"]
-            assert router["command"] == ["-c", "/etc/zenoh/router.json5"]
-            assert not router.get("init"), "tini is the image's PID 1 already"
 
         for name in ("replay", "learner"):
             svc = services[name]
             command = svc["command"]
             assert command[:3] == ["python", "-m", f"services.{name}"], command
-            assert command[command.index("--connect") + 1] == ROUTER_ENDPOINT
+            assert "--connect" not in command, "services connect to the config's `listen` (tls/router:7447)"
             assert command[command.index("--config") + 1] == "/etc/mac/mac.toml"
             assert "--resume" in command  # restarts continue from the checkpoint / snapshot in the volume
             mounts = _mounts(svc)
             assert mounts.get("/etc/mac") == str(DEPLOY / "config")
             assert run_config.run_dir in mounts, f"{name} must keep {run_config.run_dir} in a volume: {mounts}"
             assert not mounts[run_config.run_dir].startswith("/"), "the run dir is a named volume"
-            assert Path(svc["build"]["context"]).resolve() == ROOT
-            assert (ROOT / svc["build"]["dockerfile"]).is_file()
-            assert svc["build"]["args"]["BASE"] == "python:3.11-slim"  # a registry's base unless MAC_BASE says
-            assert not svc.get("init"), "tini is the image's PID 1: no second init"
 
         actor = services["actor"]
         assert "container_name" not in actor and not actor.get("ports"), "a fixed name or port blocks --scale"
-        assert actor["entrypoint"][-1].endswith("deploy/actor-entrypoint.sh")
         assert actor["entrypoint"][:2] == ["tini", "--"], "PID 1 forwards SIGTERM to the actor"
+        assert actor["entrypoint"][-3].endswith("deploy/entrypoint.sh")
+        assert actor["entrypoint"][-1].endswith("deploy/actor-entrypoint.sh")
         if "docker-compose.podman.yml" in files:
             assert int(actor["deploy"]["replicas"]) == 2  # podman-compose 1.0.3 ignores --scale
-        assert actor["environment"]["MAC_CONNECT"] == ROUTER_ENDPOINT
+        assert "MAC_CONNECT" not in actor["environment"]
         assert actor["environment"]["MAC_CONFIG"] == "/etc/mac/mac.toml"
         assert _mounts(actor).get("/etc/mac") == str(DEPLOY / "config")
-        assert "runs" in cfg.get("volumes", {})
+        assert not _mounts(actor).get("/claims", "/").startswith("/"), "the actors' claims are a shared named volume"
+        assert {"runs", "claims"} <= set(cfg.get("volumes", {}))
 
 
 # ------------------------------------------------------------------------------------------------ configs
-def test_run_config_and_zenoh_configs_agree():
+def test_run_config_and_zenoh_client_config_agree(tmp_path):
+    from common.certs import load_identity, make_certs
+
     config = load_config(DEPLOY / "config" / "mac.toml")
     assert config.listen == ROUTER_ENDPOINT and config.run_dir == "/runs"
+    assert config.bus.secure and config.bus.access_control and config.bus.certs == "/run/mac/certs"
     assert config.actor.vae_path == "" and tuple(config.env.depth_shape) == (64, 112)  # the shipped VAE
 
-    router, client = _json5(DEPLOY / "zenoh" / "router.json5"), _json5(DEPLOY / "zenoh" / "client.json5")
-    for name, doc in (("router", router), ("client", client)):
-        assert doc["scouting"]["multicast"]["enabled"] is False, name
-        # Zenoh's own JSON5 reader takes the file as it is, comments and all.
-        parsed = zenoh.Config.from_file(str(DEPLOY / "zenoh" / f"{name}.json5"))
-        assert json.loads(parsed.get_json("scouting/multicast/enabled")) is False
-        assert json.loads(parsed.get_json("mode")) == name
-    port = ROUTER_ENDPOINT.rsplit(":", 1)[1]
-    assert router["listen"]["endpoints"] == [f"tcp/0.0.0.0:{port}"]
-    assert client["connect"]["endpoints"] == [ROUTER_ENDPOINT]
-    # client.json5 states what common.bus builds in code for every service session.
-    built = bus.zenoh_config(mode="client", connect=[ROUTER_ENDPOINT])
-    for key in ("mode", "connect/endpoints", "scouting/multicast/enabled", "scouting/gossip/enabled"):
-        assert json.loads(built.get_json(key)) == json.loads(
-            zenoh.Config.from_file(str(DEPLOY / "zenoh" / "client.json5")).get_json(key)), key
+    client = _json5(DEPLOY / "zenoh" / "client.json5")
+    assert client["scouting"]["multicast"]["enabled"] is False
+    # Zenoh's own JSON5 reader takes the file as it is, comments and all.
+    parsed = zenoh.Config.from_file(str(DEPLOY / "zenoh" / "client.json5"))
+    assert json.loads(parsed.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(parsed.get_json("mode")) == "client"
+    # client.json5 states what common.bus builds in code for a secure operator session (files in certs/).
+    make_certs(tmp_path / "certs", 0)
+    tls = load_identity(tmp_path / "certs", "operator").tls
+    built = bus.zenoh_config(mode="client", connect=["tls/127.0.0.1:7447"], tls=tls)
+    for key in ("mode", "connect/endpoints", "scouting/multicast/enabled", "scouting/gossip/enabled",
+                "transport/link/protocols", "transport/link/tls/enable_mtls",
+                "transport/link/tls/verify_name_on_connect"):
+        assert json.loads(built.get_json(key)) == json.loads(parsed.get_json(key)), key
+    for key in ("root_ca_certificate", "connect_certificate", "connect_private_key", "listen_certificate",
+                "listen_private_key"):
+        here = Path(json.loads(built.get_json(f"transport/link/tls/{key}"))).relative_to(tmp_path)
+        assert json.loads(parsed.get_json(f"transport/link/tls/{key}")) == str(here), key
 
 
 def _entrypoint(**env) -> subprocess.CompletedProcess:
@@ -207,7 +215,6 @@ def _actor_id(out: subprocess.CompletedProcess) -> str:
     assert out.returncode == 0, out.stderr
     words = out.stdout.split()
     assert words[:3] == ["python", "-m", "services.actor"]
-    assert words[words.index("--connect") + 1] == ROUTER_ENDPOINT
     return words[words.index("--id") + 1]
 
 
@@ -219,9 +226,79 @@ def test_actor_entrypoint_gives_each_replica_an_integer_id():
     assert _actor_id(_entrypoint(HOSTNAME=hosts[0])) == ids[0], "a restarted container keeps its id"
     assert _actor_id(_entrypoint(HOSTNAME=hosts[0], ACTOR_ID="7")) == "7"
     assert _actor_id(_entrypoint(ACTOR_ID="007")) == "7"
+    words = _entrypoint(ACTOR_ID="3", MAC_CONNECT="tls/10.0.0.5:7447").stdout.split()
+    assert words[words.index("--connect") + 1] == "tls/10.0.0.5:7447"
+    assert "--connect" not in _entrypoint(ACTOR_ID="3").stdout.split(), "default: the config's listen"
     for bad in ("x7", "-1", "1000000"):
         out = _entrypoint(ACTOR_ID=bad)
         assert out.returncode == 2 and "ACTOR_ID" in out.stderr, (bad, out)
+
+
+# ------------------------------------------------------------------------ the image's root entry point
+CLAIMANT = "echo id=$ACTOR_ID; ls \"$MAC_CERTS_DIR\"; " \
+           "cat \"$MAC_CERTS_IN/ca.key\" >/dev/null 2>&1 && echo CA-KEY-READ; " \
+           "cat \"$MAC_CERTS_DIR/actor-$ACTOR_ID.key\" >/dev/null && echo own-key-read; exec sleep 60"
+
+
+@pytest.mark.skipif(os.geteuid() != 0 or not shutil.which("setpriv") or not shutil.which("flock"),
+                    reason="deploy/entrypoint.sh drops root with setpriv and claims with flock: run as root")
+def test_entrypoint_hands_each_actor_one_free_identity_and_drops_root():
+    from common.certs import make_certs
+
+    tmp_path = Path(tempfile.mkdtemp(prefix="mac-entrypoint-"))  # pytest's tmp_path is 0700: nobody cannot enter
+    tmp_path.chmod(0o755)
+    certs = tmp_path / "certs"
+    make_certs(certs, 2, run="compose")
+    procs: list[subprocess.Popen] = []
+
+    def start(n: int, **env) -> subprocess.Popen:
+        full = {"PATH": os.environ["PATH"], "MAC_IDENTITY": "actor", "MAC_CERTS_IN": str(certs),
+                "MAC_CERTS_DIR": str(tmp_path / f"held-{n}"), "MAC_CLAIMS": str(tmp_path / "claims"),
+                "MAC_USER": "nobody", **env}
+        p = subprocess.Popen(["sh", str(DEPLOY / "entrypoint.sh"), "sh", "-c", CLAIMANT], env=full,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        procs.append(p)
+        return p
+
+    def first_lines(p: subprocess.Popen, n: int) -> list[str]:
+        return [p.stdout.readline().strip() for _ in range(n)]
+
+    try:
+        a, b = start(0), None
+        assert first_lines(a, 5) == ["id=0", "actor-0.key", "actor-0.pem", "ca.pem", "own-key-read"]
+        b = start(1)
+        assert first_lines(b, 5) == ["id=1", "actor-1.key", "actor-1.pem", "ca.pem", "own-key-read"]
+        # No third identity: a clear refusal, not a shared one.
+        c = start(2)
+        assert c.wait(timeout=30) == 2 and "in use" in c.stderr.read()
+        # A pinned id that a live actor holds is refused too.
+        d = start(3, ACTOR_ID="1")
+        assert d.wait(timeout=30) == 2 and "actor-1 is in use" in d.stderr.read()
+        # kill -9 frees the identity at once: a restarted container takes it again.
+        a.kill()
+        a.wait(timeout=30)
+        e = start(4)
+        assert first_lines(e, 1) == ["id=0"]
+        held = tmp_path / "held-4"
+        assert (held / "actor-0.key").stat().st_uid == 65534 and (held / "actor-0.key").stat().st_mode & 0o077 == 0
+        assert sorted(os.listdir(held)) == ["actor-0.key", "actor-0.pem", "ca.pem"], "its own identity only"
+        # The router gets its pair and the access rules; an unknown identity is a clear error.
+        r = subprocess.run(["sh", str(DEPLOY / "entrypoint.sh"), "ls", str(tmp_path / "held-r")],
+                           env={"PATH": os.environ["PATH"], "MAC_IDENTITY": "router", "MAC_CERTS_IN": str(certs),
+                                "MAC_CERTS_DIR": str(tmp_path / "held-r"), "MAC_USER": "nobody"},
+                           capture_output=True, text=True, timeout=30)
+        assert r.returncode == 0 and r.stdout.split() == ["acl.json", "ca.pem", "router.key", "router.pem"], r
+        r = subprocess.run(["sh", str(DEPLOY / "entrypoint.sh"), "true"],
+                           env={"PATH": os.environ["PATH"], "MAC_IDENTITY": "nobody-known", "MAC_CERTS_IN": str(certs),
+                                "MAC_CERTS_DIR": str(tmp_path / "held-x"), "MAC_USER": "nobody"},
+                           capture_output=True, text=True, timeout=30)
+        assert r.returncode == 2 and "nobody-known.pem is missing" in r.stderr
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait(timeout=30)
+        shutil.rmtree(tmp_path)
 
 
 # ------------------------------------------------------------------------------------ services elsewhere
@@ -233,8 +310,7 @@ def test_services_on_other_hosts_train_through_a_standalone_router(tmp_path, end
     # The actor uses the shipped VAE (no vae_path), as a deployed actor does.
     config = write_config(tmp_path, bus.free_tcp_endpoint(), run=run, actor={"vae_path": ""})
     with open(tmp_path / "router.log", "ab") as log:
-        router = subprocess.Popen([sys.executable, str(DEPLOY / "router.py"), "--config",
-                                   str(DEPLOY / "zenoh" / "router.json5"), "--listen", endpoint],
+        router = subprocess.Popen([sys.executable, "-m", "mac.cli", "router", "--listen", endpoint],
                                   cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
     services.procs.append(router)  # killed at teardown if the test fails half-way
     wait_until(lambda: router.poll() is not None or _port_open(endpoint), 30, "the router to listen")
@@ -244,10 +320,7 @@ def test_services_on_other_hosts_train_through_a_standalone_router(tmp_path, end
     learner = services.start("learner", config, endpoint)
     actor = services.start("actor", config, endpoint, sid="7")
 
-    # Watch through a session built from deploy/zenoh/client.json5, pointed at this router.
-    client = zenoh.Config.from_file(str(DEPLOY / "zenoh" / "client.json5"))
-    client.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    with zenoh.open(client) as session:
+    with bus.open_session(mode="client", connect=[endpoint]) as session:
         watch = StatsWatch(session, run)
         try:
             watch.wait(lambda w: w.get("actor", "7")["env_steps"] > 0 and w.get("replay")["size"] > 0

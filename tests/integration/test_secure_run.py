@@ -33,6 +33,14 @@ def test_a_secure_run_trains_and_only_certified_identities_get_in(tmp_path, endp
                    and s["actors"] and s["actors"][0].get("env_steps", 0) > 0, 180, "training over mutual TLS")
         s = status()
         assert s["replay"]["rejected"] == 0 and s["replay"]["lost"] == 0
+        # From a host without the run's folder (the compose stack, another machine): --certs alone says the bus
+        # is secure and where the operator identity is; without it there is no session.
+        away = ("status", "--run", "sec", "--run-dir", str(tmp_path / "elsewhere"), "--connect", tls, "--json",
+                "--once", "--wait", "3")
+        out = mac(*away, "--certs", str(certs))
+        assert out.returncode == 0, out.stderr[-2000:]
+        assert json.loads(out.stdout.strip().splitlines()[-1])["learner"]["updates"] > 0
+        assert mac(*away).returncode == 1
         # plain TCP on the same port, or TLS without a certificate: no session
         with pytest.raises(Exception):  # noqa: B017  (zenoh raises its own ZError)
             bus.open_session(mode="client", connect=[endpoint])
