@@ -64,6 +64,7 @@ COPY pyproject.toml README.md ./
 COPY common common
 COPY services services
 COPY mac mac
+COPY benchmarks benchmarks
 COPY models models
 # deploy/ file by file: deploy/local (a torch wheel, a CA bundle) stays out of this image.
 COPY deploy/entrypoint.sh deploy/actor-entrypoint.sh deploy/

@@ -157,7 +157,7 @@ fi
 # time): an image labelled with it is current, and the build (half a minute even when every layer is cached, as
 # podman hashes the 1.4 GB venv it copies) is skipped.
 inputs=$( { podman image inspect --format '{{.Id}}' "$MAC_BASE"; echo "$MAC_BASE"
-            find pyproject.toml README.md common services mac models deploy/Dockerfile deploy/Dockerfile.dockerignore \
+            find pyproject.toml README.md common services mac benchmarks models deploy/Dockerfile deploy/Dockerfile.dockerignore \
                  deploy/entrypoint.sh deploy/actor-entrypoint.sh deploy/config deploy/zenoh deploy/local/ca-certificates.crt \
                  -type f -not -name '*.pyc' -not -path '*/__pycache__/*' 2>/dev/null | LC_ALL=C sort | xargs sha256sum
             stat -c '%n %s %Y' deploy/local/*.whl 2>/dev/null; } | sha256sum | cut -c 1-16)

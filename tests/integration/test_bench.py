@@ -6,11 +6,13 @@ import json
 
 import pytest
 
+from benchmarks.figures import TINY, run_bench
 from common.config import load_config
-from mac.bench import TINY, plot, run_bench
+from mac.bench import plot
 
 REQUIRED = ("actor_overhead_ratio", "learner_ratio", "replay_inserts_per_s", "replay_samples_per_s",
-            "vs_sb3_steps_ratio", "durability_ratio", "security_ratio")
+            "vs_sb3_steps_ratio", "durability_ratio", "security_ratio", "system_limit_steps_per_s",
+            "system_efficiency")
 
 
 @pytest.mark.slow
@@ -21,6 +23,13 @@ def test_bench_tiny_budget(tmp_path):
     assert results["bare_actor_steps_per_s"] > 0 and results["actor_service_steps_per_s"] > 0
     assert results["bare_learner_updates_per_s"] > 0 and results["learner_service_updates_per_s"] > 0
     assert results["sb3"]["env_steps_per_s"] > 0 and results["sb3"]["updates_per_s"] > 0
+    # The limit is the cores over the three unavoidable costs of a step, each measured in this run.
+    parts, lim = results["bare_parts"], results["system_limit"]
+    per_step = parts["env_step_ms"] + parts["encode_ms_per_image"] + \
+        1e3 / results["bare_learner_updates_per_s"] * lim["updates_per_env_step"]
+    assert lim["steps_per_s"] == pytest.approx(lim["cores"] * 1e3 / per_step)
+    best = max(s["env_steps_per_s"] for s in results["scaling"])
+    assert results["system_efficiency"] == pytest.approx(best / lim["steps_per_s"])
     assert [s["actors"] for s in results["scaling"]] == [1]
     s = results["scaling"][0]
     assert s["env_steps_per_s"] > 0 and s["updates_per_s"] > 0 and s["policy_lag_mean"] is not None

@@ -83,7 +83,7 @@ def test_a_stopping_learner_never_repeats_a_version(tmp_path, endpoint, router, 
     time.sleep(1.0)  # the last broadcasts
     sub.undeclare()
     assert len(seen) >= 5
-    assert all(b > a for a, b in zip(seen, seen[1:])), seen
+    assert all(b > a for a, b in zip(seen, seen[1:], strict=False)), seen
 
 
 def _valid_batch(n: int, first_episode: int) -> protocol.TransitionBatch:

@@ -101,13 +101,13 @@ def test_shipped_model_matches_env_default():
 
 
 def test_short_training_lowers_validation_loss():
-    from mac.vae_cmd import collect_depth, train_vae
+    from common.nets.vae_train import collect_depth, train_vae
 
-    depth, settings = collect_depth(320, seed=7, per_scene=8, progress=False)
+    depth, settings = collect_depth(320, seed=7, per_scene=8)
     assert depth.shape == (320, 1, 64, 112) and depth.dtype == np.float32
     assert 0.0 <= depth.min() and depth.max() <= 1.0 and settings["images"] == 320
     torch.set_num_threads(1)
-    model, hist = train_vae(depth, epochs=2, per_scene=settings["per_scene"], progress=False)
+    model, hist = train_vae(depth, epochs=2, per_scene=settings["per_scene"])
     assert hist["val_images"] == 32 and hist["train_images"] == 288  # 4 whole scenes held out
     assert hist["val_loss"][-1] < hist["initial_val_loss"]
     assert model.latent_dim == 64 and not model.training

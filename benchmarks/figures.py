@@ -1,0 +1,468 @@
+"""MAC's throughput side by side with bare in-process loops and Stable-Baselines3 DDPG (`mac bench` prints it).
+
+    from benchmarks.figures import FULL, run_bench
+    results = run_bench(load_config(None), FULL, progress=lambda phase: print(phase))
+
+Every figure is measured in this one run, so ratios compare like with like on a noisy machine:
+1. actor: bare loop (env step + encode + actor forward) vs the actor service publishing to a replay
+2. learner: bare DDPG updates on an in-memory batch vs the learner fed by the replay over Zenoh
+3. replay: ingest from several publishers, and sampled batches of 64 per second, at 10 k and 500 k
+4. SB3 DDPG on the same env, encoder, nets, hyperparameters and update-to-data ratio
+5. scaling: the whole system with 1, 2 and 4 actors
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from common import bus, protocol
+from common.config import RunConfig, to_toml
+from common.protocol import ACT_DIM, OBS_DIM
+from common.stats import number
+
+log = logging.getLogger("benchmarks")
+
+
+# ----------------------------------------------------------------------------- bare loops
+def _encoded_env(config: RunConfig):
+    import gymnasium as gym
+
+    from common.nets.vae import DepthEncoder
+
+    env = gym.make("mac/SqueezeDrone-v0", morphology=config.env.morphology, depth_shape=config.env.depth_shape,
+                   max_episode_steps=config.env.max_episode_steps)
+    encoder = DepthEncoder.load(config.actor.vae_path or None)
+    return env, encoder
+
+
+def bare_actor_steps_per_s(config: RunConfig, steps: int) -> float:
+    """The actor service's own core (env step + encode + actor forward + noise + transition rows) in
+    one process: what the actor service does minus the bus."""
+    import torch
+
+    from common.nets.policy import Actor
+    from services.actor.core import ActorCore, Noise
+
+    torch.set_num_threads(1)
+    env, encoder = _encoded_env(config)
+    actor = Actor(OBS_DIM, ACT_DIM, tuple(config.learner.hidden))
+    rng = np.random.default_rng(0)
+    ac = config.actor
+    core = ActorCore([env], encoder.policy_obs, actor, Noise(ac.noise, ac.noise_sigma, ac.ou_theta, 1, rng), rng,
+                     n_step=ac.n_step, gamma=config.learner.gamma)
+    core.load_weights(1, {k: v.numpy() for k, v in actor.state_dict().items()})  # act with the net, not uniformly
+    core.reset([0])
+    for _ in range(10):
+        core.step()
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        core.step()
+    rate = steps / (time.perf_counter() - t0)
+    core.close()
+    return rate
+
+
+def bare_env_and_encode(config: RunConfig, steps: int, batch: int = 64) -> dict:
+    """The two costs of an env step that no actor can avoid: the env step alone (physics, controller, depth
+    render; exploration-sized actions, resets included) and encoding, per image, in batches of `batch`."""
+    import torch
+
+    torch.set_num_threads(1)
+    env, encoder = _encoded_env(config)
+    rng = np.random.default_rng(0)
+    obs, _ = env.reset(seed=0)
+    frames = [obs]
+    for _ in range(10):
+        env.step(np.zeros(ACT_DIM, np.float32))
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        obs, _, term, trunc, _ = env.step(rng.normal(0.0, config.actor.noise_sigma, ACT_DIM).astype(np.float32))
+        if len(frames) < batch:
+            frames.append(obs)
+        if term or trunc:
+            obs, _ = env.reset()
+    env_s = (time.perf_counter() - t0) / steps
+    images = (frames * (batch // len(frames) + 1))[:batch]
+    encoder.policy_obs(images)
+    reps = max(3, steps // batch)
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        encoder.policy_obs(images)
+    encode_s = (time.perf_counter() - t0) / (reps * batch)
+    env.close()
+    return {"env_step_ms": 1e3 * env_s, "encode_ms_per_image": 1e3 * encode_s, "encode_batch": batch}
+
+
+def system_limit(config: RunConfig, parts: dict, bare_updates_per_s: float, cores: int | None = None) -> dict:
+    """The arithmetic limit of the whole system on `cores` cores: every env step needs one env step, one
+    encoded image and (update-to-data ratio) updates, and nothing else is free either:
+    limit = cores / (env step + encode per image + update time x updates per env step)."""
+    cores = cores or len(os.sched_getaffinity(0))
+    updates_per_step = config.replay.samples_per_insert / config.learner.batch_size
+    per_step_ms = parts["env_step_ms"] + parts["encode_ms_per_image"] + 1e3 / bare_updates_per_s * updates_per_step
+    return {"cores": cores, "updates_per_env_step": updates_per_step, "per_step_ms": per_step_ms,
+            "steps_per_s": cores * 1e3 / per_step_ms}
+
+
+def decode_us_per_batch(rows: int = 64, calls: int = 500) -> float:
+    """Microseconds to decode one transition message of `rows` rows (validation and CRC included)."""
+    payload = protocol.encode_transitions("a0", synthetic_batch(rows))
+    for _ in range(50):
+        protocol.decode_transitions(payload, OBS_DIM, ACT_DIM)
+    t0 = time.perf_counter()
+    for _ in range(calls):
+        protocol.decode_transitions(payload, OBS_DIM, ACT_DIM)
+    return (time.perf_counter() - t0) / calls * 1e6
+
+
+def synthetic_batch(n: int, seed: int = 0) -> protocol.TransitionBatch:
+    rng = np.random.default_rng(seed)
+    b = protocol.TransitionBatch.zeros(n)
+    b.obs[:] = rng.normal(size=b.obs.shape)
+    b.next_obs[:] = rng.normal(size=b.obs.shape)
+    b.action[:] = rng.uniform(-1, 1, b.action.shape)
+    b.reward[:] = rng.normal(size=n)
+    b.episode_id[:] = np.arange(n)
+    return b
+
+
+def bare_learner_updates_per_s(config: RunConfig, updates: int) -> float:
+    import torch
+
+    from services.learner.ddpg import DDPG, DDPGConfig
+
+    torch.set_num_threads(config.learner.torch_threads)
+    torch.set_flush_denormal(True)  # as the learner service does
+    ddpg = DDPG(OBS_DIM, ACT_DIM, DDPGConfig(batch_size=64), device=config.learner.device, seed=0)
+    batch = synthetic_batch(64)
+    for _ in range(10):
+        ddpg.update(batch)
+    t0 = time.perf_counter()
+    for _ in range(updates):
+        ddpg.update(batch)
+    return updates / (time.perf_counter() - t0)
+
+
+# ------------------------------------------------------------------------- service runs
+class ServiceRun:
+    """Some of the run's services as real processes behind a router in this process."""
+
+    def __init__(self, base: RunConfig, layout: list[tuple[str, str]], tmp: Path, name: str, secure: bool = False,
+                 **sections):
+        from mac.supervisor import Supervisor
+
+        listen = bus.free_tls_endpoint() if secure else bus.free_tcp_endpoint()
+        cfg = replace(base, run=name, run_dir=str(tmp), listen=listen, stats_interval_s=0.5,
+                      bus=replace(base.bus, secure=secure, certs=""))
+        if secure:  # mutual TLS and default-deny access control, certificates in the run folder
+            from common.certs import make_certs
+
+            make_certs(cfg.cert_dir, [sid for s, sid in layout if s == "actor"], run=name)
+        for section, values in sections.items():
+            cfg = replace(cfg, **{section: replace(getattr(cfg, section), **values)})
+        cfg.path.mkdir(parents=True, exist_ok=True)
+        self.config_file = cfg.paths.config
+        self.config_file.write_text(to_toml(cfg))
+        self.config = cfg
+        self.sup = Supervisor(cfg, self.config_file, resume=False, layout=layout)
+
+    def __enter__(self) -> ServiceRun:
+        self.sup.start()
+        deadline = time.monotonic() + 120
+        while not self.sup.all_alive():
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"services did not come up; logs in {self.config.path / 'logs'}")
+            time.sleep(0.1)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.sup.stop()
+
+    def stats(self, service: str, sid: str = "0") -> dict:
+        return self.sup.snapshot_stats().get((service, sid), {})
+
+    def wait(self, predicate, timeout: float = 120.0) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if predicate():
+                return
+            time.sleep(0.1)
+        raise RuntimeError("benchmark condition not reached in time")
+
+    def window(self, seconds: float, fields: dict) -> dict:
+        """Rates over a window (fields: name -> (service, id, counter)), from the counters and the
+        publish times of two stats messages at least `seconds` apart, so a window no longer than the
+        stats interval cannot read the same message twice."""
+        def read():
+            out = {}
+            for k, (s, i, c) in fields.items():
+                st = self.stats(s, i)
+                out[k] = (float(number(st, c)), float(number(st, "time")))
+            return out
+
+        a = read()
+        time.sleep(seconds)
+        self.wait(lambda: all(read()[k][1] >= a[k][1] + seconds for k in fields), seconds + 30)
+        b = read()
+        return {k: (b[k][0] - a[k][0]) / (b[k][1] - a[k][1]) for k in fields}
+
+
+def actor_service_steps_per_s(base: RunConfig, tmp: Path, seconds: float) -> float:
+    no_limit = {"error_buffer": 1e12, "snapshot_interval_s": 0.0}
+    with ServiceRun(base, [("replay", "0"), ("actor", "0")], tmp, "bench-actor", replay=no_limit) as run:
+        run.wait(lambda: number(run.stats("actor"), "env_steps") > 20)
+        return run.window(seconds, {"steps": ("actor", "0", "env_steps")})["steps"]
+
+
+def fill_replay(run: ServiceRun, total: int, batch: int = 256) -> None:
+    """Publish `total` synthetic transitions and wait until the replay holds them (the session stays
+    open until then: closing it right after the last put could drop what is still queued)."""
+    import zenoh
+
+    keys = protocol.Keys(run.config.run)
+    start = int(number(run.stats("replay"), "total_inserted"))
+    n = -(-total // batch)
+    with bus.open_session(mode="client", connect=[run.config.listen]) as s:
+        pub = s.declare_publisher(keys.transitions("fill"), congestion_control=zenoh.CongestionControl.BLOCK)
+        bus.wait_matched(pub, keys.transitions("fill"))  # else the first puts can be lost: a stalled bench
+        payload = protocol.encode_transitions("fill", synthetic_batch(batch))
+        for _ in range(n):
+            pub.put(payload)
+        run.wait(lambda: number(run.stats("replay"), "total_inserted") >= start + n * batch, 300)
+
+
+def learner_service_updates_per_s(base: RunConfig, tmp: Path, seconds: float) -> dict:
+    no_limit = {"error_buffer": 1e12, "min_size_to_sample": 1000, "snapshot_interval_s": 0.0}
+    with ServiceRun(base, [("replay", "0")], tmp, "bench-learner", replay=no_limit,
+                    learner={"checkpoint_interval_s": 0.0}) as run:
+        fill_replay(run, 10_000)
+        run.sup.add_child("learner", "0")
+        run.wait(lambda: number(run.stats("learner"), "updates") > 50)
+        return run.window(seconds, {"updates": ("learner", "0", "updates")})
+
+
+def replay_figures(base: RunConfig, tmp: Path, seconds: float, stored: int, publishers: int = 3,
+                   durable_log: bool = True) -> dict:
+    """Ingest from `publishers` threads, then sampled batches of 64 with 16 queries in flight.
+    `durable_log=False`: the replay without its append-only log (what durability costs)."""
+    no_limit = {"error_buffer": 1e15, "min_size_to_sample": 64, "snapshot_interval_s": 0.0,
+                "capacity": max(stored, 10_000), "log": durable_log}
+    name = f"bench-replay-{stored}" + ("" if durable_log else "-nolog")
+    with ServiceRun(base, [("replay", "0")], tmp, name, replay=no_limit) as run:
+        fill_replay(run, stored)
+        # Ingest: publishers stream batches of 256 for `seconds`.
+        stop = threading.Event()
+
+        def publish(i):
+            keys = protocol.Keys(run.config.run)
+            with bus.open_session(mode="client", connect=[run.config.listen]) as s:
+                import zenoh
+
+                pub = s.declare_publisher(keys.transitions(f"p{i}"),
+                                          congestion_control=zenoh.CongestionControl.BLOCK)
+                payload = protocol.encode_transitions(f"p{i}", synthetic_batch(256, i))
+                while not stop.is_set():
+                    pub.put(payload)
+
+        threads = [threading.Thread(target=publish, args=(i,), daemon=True) for i in range(publishers)]
+        for t in threads:
+            t.start()
+        time.sleep(0.5)
+        ingest = run.window(seconds, {"inserts": ("replay", "0", "total_inserted")})["inserts"]
+        stop.set()
+        for t in threads:
+            t.join(10)
+        batches = _sample_rate(run.config.listen, run.config.run, seconds)
+    return {"inserts_per_s": ingest, "sampled_batches_per_s": batches}
+
+
+def _sample_rate(endpoint: str, run: str, seconds: float, in_flight: int = 16) -> float:
+    import zenoh
+
+    keys = protocol.Keys(run)
+    done = threading.Semaphore(0)
+    got = [0]
+    with bus.open_session(mode="client", connect=[endpoint]) as s:
+        q = s.declare_querier(keys.replay_sample, timeout=5.0)
+        payload = protocol.encode_sample_request(64, 1)
+
+        def on_reply(reply):
+            if reply.ok is not None:
+                protocol.decode_sample_reply(reply.ok.payload.to_bytes(), OBS_DIM, ACT_DIM)
+                got[0] += 1
+
+        def issue():
+            q.get(handler=zenoh.handlers.Callback(on_reply, done.release, indirect=False), payload=payload)
+
+        for _ in range(in_flight):
+            issue()
+        t0 = time.monotonic()
+        start_count = None
+        while time.monotonic() - t0 < seconds + 0.5:
+            done.acquire(timeout=5.0)
+            if start_count is None and time.monotonic() - t0 > 0.5:
+                start_count, t_start = got[0], time.monotonic()
+            issue()
+        rate = (got[0] - (start_count or 0)) / (time.monotonic() - t_start)
+        for _ in range(in_flight):
+            done.acquire(timeout=5.0)
+        q.undeclare()
+    return rate
+
+
+def system_figures(base: RunConfig, tmp: Path, actors: int, seconds: float, secure: bool = False) -> dict:
+    """The whole program (replay, learner, N actors) at its configured update-to-data ratio
+    (`secure`: over mutual TLS with access control)."""
+    layout = [("replay", "0"), ("learner", "0")] + [("actor", str(i)) for i in range(actors)]
+    # A narrow limiter window, so that the measured window runs at the configured update-to-data ratio.
+    rc = base.replay
+    narrow = max(rc.samples_per_insert * base.actor.publish_batch * 2, 4 * base.learner.batch_size)
+    with ServiceRun(base, layout, tmp, f"bench-system-{actors}" + ("-tls" if secure else ""), secure=secure,
+                    replay={"snapshot_interval_s": 0.0, "error_buffer": narrow, "min_size_to_sample": 500},
+                    learner={"checkpoint_interval_s": 0.0}) as run:
+        run.wait(lambda: number(run.stats("learner"), "updates") > 20, 240)
+        fields = {f"a{i}": ("actor", str(i), "env_steps") for i in range(actors)}
+        fields.update(updates=("learner", "0", "updates"), inserts=("replay", "0", "total_inserted"),
+                      sampled=("replay", "0", "total_sampled"))
+        w = run.window(seconds, fields)
+        lrn = run.stats("learner")
+        return {
+            "actors": actors,
+            "env_steps_per_s": sum(w[f"a{i}"] for i in range(actors)),
+            "updates_per_s": w["updates"],
+            "replay_inserts_per_s": w["inserts"],
+            "replay_samples_per_s": w["sampled"],
+            "policy_lag_mean": lrn.get("lag_mean"),
+            "policy_lag_max": lrn.get("lag_max"),
+        }
+
+
+# ------------------------------------------------------------------------------------ SB3
+def sb3_figures(config: RunConfig, steps: int, learning_starts: int) -> dict:
+    """SB3 DDPG on the same frozen-encoder observation, nets, hyperparameters and update-to-data ratio."""
+    import gymnasium as gym
+    import torch
+    from stable_baselines3 import DDPG as SB3DDPG
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.noise import NormalActionNoise
+
+    torch.set_num_threads(1)
+    env, encoder = _encoded_env(config)
+
+    class Encoded(gym.ObservationWrapper):
+        def __init__(self, env):
+            super().__init__(env)
+            self.observation_space = gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32)
+
+        def observation(self, obs):
+            return encoder.policy_obs([obs])[0]
+
+    lc = config.learner
+    utd = config.replay.samples_per_insert / lc.batch_size  # updates per env step
+    train_freq = max(1, round(1 / utd)) if utd <= 1 else 1
+    gradient_steps = max(1, round(utd)) if utd > 1 else 1
+
+    class Clock(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            self.t0 = None
+
+        def _on_step(self) -> bool:
+            if self.num_timesteps == learning_starts:
+                self.t0 = time.perf_counter()
+            return True
+
+    model = SB3DDPG(
+        "MlpPolicy", Encoded(env), learning_rate=lc.actor_lr, buffer_size=config.replay.capacity,
+        learning_starts=learning_starts, batch_size=lc.batch_size, tau=lc.tau, gamma=lc.gamma,
+        train_freq=train_freq, gradient_steps=gradient_steps,
+        action_noise=NormalActionNoise(np.zeros(ACT_DIM), config.actor.noise_sigma * np.ones(ACT_DIM)),
+        policy_kwargs=dict(net_arch=list(lc.hidden)), seed=0, device=lc.device, verbose=0,
+    )
+    # SB3 has one learning-rate schedule for both nets (speed does not depend on it); the critic's
+    # weight decay is Table 1's, as in MAC's learner.
+    for group in model.critic.optimizer.param_groups:
+        group["weight_decay"] = lc.critic_weight_decay
+    clock = Clock()
+    model.learn(total_timesteps=learning_starts + steps, callback=clock)
+    elapsed = time.perf_counter() - clock.t0
+    env.close()
+    return {"env_steps_per_s": steps / elapsed, "updates_per_s": steps * utd / elapsed,
+            "train_freq": train_freq, "gradient_steps": gradient_steps}
+
+
+# ---------------------------------------------------------------------------------- budgets
+@dataclass(frozen=True)
+class Budget:
+    window_s: float  # measuring window of each service figure
+    steps: int  # bare-loop steps / updates, SB3 steps after learning starts
+    stored: tuple[int, int]  # replay sizes for the "does cost grow with size" pair
+    actor_counts: tuple[int, ...]
+    name: str
+
+
+FULL = Budget(15.0, 1500, (10_000, 500_000), (1, 2, 4), "full")
+QUICK = Budget(8.0, 600, (10_000, 100_000), (1, 2, 4), "quick")  # 4 s windows did not repeat
+TINY = Budget(1.0, 20, (1_000, 4_000), (1,), "tiny")  # the benchmark's own tests
+
+
+def run_bench(config: RunConfig, budget: Budget, progress=None) -> dict:
+    window, steps = budget.window_s, budget.steps
+    small, large = budget.stored
+    tmp = Path(tempfile.mkdtemp(prefix="mac-bench-"))
+    results: dict = {"budget": budget.name, "date": time.strftime("%Y-%m-%d"), "window_s": window,
+                     "replay_sizes": [small, large]}
+    phases = [
+        ("bare actor", lambda: results.update(bare_actor_steps_per_s=bare_actor_steps_per_s(config, steps))),
+        ("actor service", lambda: results.update(
+            actor_service_steps_per_s=actor_service_steps_per_s(config, tmp, window))),
+        ("bare env + encode", lambda: results.update(bare_parts=bare_env_and_encode(config, steps))),
+        ("decode", lambda: results.update(decode_us_per_batch64=decode_us_per_batch(64))),
+        ("bare learner", lambda: results.update(
+            bare_learner_updates_per_s=bare_learner_updates_per_s(config, steps))),
+        ("learner service", lambda: results.update(
+            learner_service_updates_per_s=learner_service_updates_per_s(config, tmp, window)["updates"])),
+        ("replay small", lambda: results.update(replay_small=replay_figures(config, tmp, window / 2, small))),
+        ("replay small, no log", lambda: results.update(
+            replay_small_nolog=replay_figures(config, tmp, window / 2, small, durable_log=False))),
+        ("replay large", lambda: results.update(replay_large=replay_figures(config, tmp, window / 2, large))),
+        ("sb3", lambda: results.update(sb3=sb3_figures(config, steps, min(200, 10 * steps)))),
+    ]
+    for n in budget.actor_counts:
+        phases.append((f"system x{n}", lambda n=n: results.setdefault("scaling", []).append(
+            system_figures(config, tmp, n, window))))
+    # What security costs: the same system (the largest actor count) over mutual TLS + access control.
+    phases.append(("system over mTLS", lambda: results.update(
+        secure=system_figures(config, tmp, max(budget.actor_counts), window, secure=True))))
+    for name, fn in phases:
+        if progress is not None:
+            progress(name)
+        log.info("bench: %s", name)
+        fn()
+    best = max(results["scaling"], key=lambda r: r["env_steps_per_s"])
+    limit = system_limit(config, results["bare_parts"], results["bare_learner_updates_per_s"])
+    plain = max(results["scaling"], key=lambda r: r["actors"])  # the same actor count as the secure run
+    results.update(
+        actor_overhead_ratio=results["actor_service_steps_per_s"] / results["bare_actor_steps_per_s"],
+        learner_ratio=results["learner_service_updates_per_s"] / results["bare_learner_updates_per_s"],
+        replay_inserts_per_s=min(results["replay_small"]["inserts_per_s"], results["replay_large"]["inserts_per_s"]),
+        replay_samples_per_s=min(results["replay_small"]["sampled_batches_per_s"],
+                                 results["replay_large"]["sampled_batches_per_s"]),
+        vs_sb3_steps_ratio=best["env_steps_per_s"] / results["sb3"]["env_steps_per_s"],
+        durability_ratio=results["replay_small"]["inserts_per_s"] / results["replay_small_nolog"]["inserts_per_s"],
+        security_ratio=results["secure"]["env_steps_per_s"] / plain["env_steps_per_s"],
+        security_ingest_ratio=results["secure"]["replay_inserts_per_s"] / plain["replay_inserts_per_s"],
+        best_actors=best["actors"],
+        system_limit=limit,
+        system_limit_steps_per_s=limit["steps_per_s"],
+        system_efficiency=best["env_steps_per_s"] / limit["steps_per_s"],
+    )
+    return results
