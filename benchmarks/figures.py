@@ -137,11 +137,11 @@ def synthetic_batch(n: int, seed: int = 0) -> protocol.TransitionBatch:
 def bare_learner_updates_per_s(config: RunConfig, updates: int) -> float:
     import torch
 
-    from services.learner.ddpg import DDPG, DDPGConfig
+    from services.learner.ddpg import DDPG
 
     torch.set_num_threads(config.learner.torch_threads)
     torch.set_flush_denormal(True)  # as the learner service does
-    ddpg = DDPG(OBS_DIM, ACT_DIM, DDPGConfig(batch_size=64), device=config.learner.device, seed=0)
+    ddpg = DDPG(OBS_DIM, ACT_DIM, config.learner.algorithm(), device=config.learner.device, seed=0)
     batch = synthetic_batch(64)
     for _ in range(10):
         ddpg.update(batch)

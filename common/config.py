@@ -16,6 +16,60 @@ from typing import Any, get_type_hints
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 
+ADAM_IMPLS = ("fused", "foreach", "for-loop")
+ALGOS = ("ddpg", "td3")
+
+
+@dataclass(frozen=True)
+class DDPGConfig:
+    """DDPG / TD3 hyperparameters, declared once. The pure core (services/learner/ddpg.py) takes exactly
+    this; `[learner]` and `[teacher]` extend it (their TOML keys are these names, with their own defaults)
+    and hand the core `section.algorithm()`. Defaults: the paper's Table 1."""
+
+    actor_lr: float = 2.5e-4
+    critic_lr: float = 2.5e-3
+    tau: float = 0.01  # Polyak: target <- (1 - tau) * target + tau * online (paper: 0.99 kept)
+    gamma: float = 0.95
+    critic_weight_decay: float = 1e-4  # L2 on the critic, through Adam's weight_decay
+    batch_size: int = 64  # what the learner asks the replay for; update() takes any n
+    hidden: tuple[int, int] = (400, 300)
+    # "fused" | "foreach" | "for-loop". On CPU, 1 thread, 400-300 nets: fused ~300 updates/s,
+    # foreach ~250, for-loop ~240 (CPU foreach kernels loop per tensor; fused is one kernel).
+    adam_impl: str = "fused"
+    algo: str = "ddpg"  # "ddpg" | "td3"
+    policy_noise: float = 0.2  # TD3 target smoothing noise (action units)
+    noise_clip: float = 0.5
+    policy_delay: int = 2  # TD3: critic updates per actor / target update
+    critic_layer_norm: bool = False
+
+    def __post_init__(self) -> None:
+        if self.algo not in ALGOS:
+            raise ValueError(f"algo: expected one of {ALGOS}, got {self.algo!r}")
+        if self.policy_delay < 1:
+            raise ValueError(f"policy_delay: expected >= 1, got {self.policy_delay}")
+        if self.policy_noise < 0 or self.noise_clip < 0:
+            raise ValueError(f"policy_noise and noise_clip: expected >= 0, got {self.policy_noise}, {self.noise_clip}")
+        for name in ("actor_lr", "critic_lr"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
+        if not 0 < self.tau <= 1:
+            raise ValueError(f"tau: expected in (0, 1], got {self.tau}")
+        if not 0 <= self.gamma <= 1:
+            raise ValueError(f"gamma: expected in [0, 1], got {self.gamma}")
+        if self.critic_weight_decay < 0:
+            raise ValueError(f"critic_weight_decay: expected >= 0, got {self.critic_weight_decay}")
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size: expected >= 1, got {self.batch_size}")
+        if not self.hidden or min(self.hidden) < 1:
+            raise ValueError(f"hidden: expected positive layer sizes, got {self.hidden}")
+        if self.adam_impl not in ADAM_IMPLS:
+            raise ValueError(f"adam_impl: expected one of {ADAM_IMPLS}, got {self.adam_impl!r}")
+
+    def algorithm(self) -> DDPGConfig:
+        """Only the algorithm's settings, as the core takes them (a section's other keys left out)."""
+        return DDPGConfig(**{f.name: getattr(self, f.name) for f in fields(DDPGConfig)})
+
+
 @dataclass(frozen=True)
 class EnvConfig:
     """The env and its task rules (reward terms, start curriculum); see `SqueezeDroneEnv`."""
@@ -51,24 +105,25 @@ class EnvConfig:
 
 
 @dataclass(frozen=True)
-class TeacherConfig:
+class TeacherConfig(DDPGConfig):
     """The privileged teacher: TD3/DDPG on the env's state vector, no rendering, one process."""
 
+    # The algorithm (DDPGConfig's keys) with the teacher's defaults: TD3 as in Fujimoto et al.
+    actor_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    tau: float = 0.005
+    gamma: float = 0.99
+    critic_weight_decay: float = 0.0
+    batch_size: int = 256
+    hidden: tuple[int, int] = (256, 256)
+    algo: str = "td3"
+    critic_layer_norm: bool = True
     steps: int = 150_000  # env steps, all envs together
     n_envs: int = 8
     warmup_steps: int = 5_000  # uniform random actions first
     updates_per_step: float = 1.0
-    batch_size: int = 256
     capacity: int = 500_000
-    algo: str = "td3"
-    gamma: float = 0.99
     n_step: int = 3
-    actor_lr: float = 3e-4
-    critic_lr: float = 3e-4
-    tau: float = 0.005
-    critic_weight_decay: float = 0.0
-    critic_layer_norm: bool = True
-    hidden: tuple[int, int] = (256, 256)
     noise_sigma: float = 0.2
     eval_every: int = 25_000
     eval_episodes: int = 30
@@ -103,19 +158,9 @@ class ReplayConfig:
 
 
 @dataclass(frozen=True)
-class LearnerConfig:
-    actor_lr: float = 2.5e-4  # Table 1
-    critic_lr: float = 2.5e-3
-    tau: float = 0.01
-    gamma: float = 0.95
-    critic_weight_decay: float = 1e-4
-    batch_size: int = 64
-    hidden: tuple[int, int] = (400, 300)
-    algo: str = "ddpg"  # "ddpg" (the paper) or "td3" (twin critics, target smoothing, delayed actor)
-    policy_noise: float = 0.2  # TD3 target smoothing noise
-    noise_clip: float = 0.5
-    policy_delay: int = 2
-    critic_layer_norm: bool = False
+class LearnerConfig(DDPGConfig):
+    """The learner service: the algorithm (DDPGConfig's keys, Table 1 defaults) plus how it is fed and heard."""
+
     device: str = "cpu"
     prefetch: int = 4  # sample queries in flight
     batches_per_query: int = 4  # batches of batch_size carried by one sample query
@@ -323,7 +368,10 @@ def _build(cls, data: dict, prefix: str):
             kwargs[f.name] = _build(hint, value, f"{prefix}{f.name}.")
         else:
             kwargs[f.name] = _coerce(value, hint, prefix + f.name)
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except ValueError as exc:  # a section's own checks (DDPGConfig's): name the field in full
+        raise ConfigError(f"{prefix}{exc}") from None
 
 
 def _coerce(value, hint, name: str):
@@ -417,25 +465,18 @@ def _validate(c: RunConfig) -> None:
         (request <= r.max_sample_batch,
          f"learner.batch_size x learner.batches_per_query = {request} exceeds replay.max_sample_batch = "
          f"{r.max_sample_batch} (at most {MAX_BATCH}, the protocol's limit)"),
-        choice("learner.algo", lr.algo, ("ddpg", "td3")),
-        rng("learner.gamma", lr.gamma, 0.0, 1.0),
-        (0.0 < lr.tau <= 1.0, f"learner.tau = {lr.tau} is out of range; allowed: (0, 1]"),
         rng("learner.batch_size", lr.batch_size, 1, MAX_BATCH),
         rng("learner.prefetch", lr.prefetch, 1, 64),
         rng("learner.batches_per_query", lr.batches_per_query, 1, 64),
         rng("learner.publish_every", lr.publish_every, 1),
-        rng("learner.policy_delay", lr.policy_delay, 1),
         (lr.checkpoint_interval_s == 0 or lr.checkpoint_interval_s >= 1.0,
          f"learner.checkpoint_interval_s = {lr.checkpoint_interval_s} is out of range; allowed: 0 (off) or >= 1"),
         rng("learner.log_every", lr.log_every, 1),
         (lr.device in ("cpu", "cuda") or lr.device.startswith("cuda:"),
          f"learner.device = {lr.device!r} is not allowed; cpu, cuda or cuda:N"),
-        (min(lr.hidden) >= 1, f"learner.hidden = {list(lr.hidden)} must be positive layer sizes"),
-        choice("teacher.algo", t.algo, ("ddpg", "td3")),
         rng("teacher.n_step", t.n_step, 1, MAX_N_STEPS),
         rng("teacher.n_envs", t.n_envs, 1, 256),
         rng("teacher.steps", t.steps, 1),
-        rng("teacher.gamma", t.gamma, 0.0, 1.0),
         rng("teacher.batch_size", t.batch_size, 1),
         rng("teacher.eval_episodes", t.eval_episodes, 1),
         rng("teacher.eval_every", t.eval_every, 1),

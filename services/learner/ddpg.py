@@ -18,61 +18,14 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
 import torch
 
+from common.config import DDPGConfig
 from common.nets.policy import Actor, Critic, actor_weights_numpy
 from common.protocol import MAX_N_STEPS
-
-ADAM_IMPLS = ("fused", "foreach", "for-loop")
-ALGOS = ("ddpg", "td3")
-
-
-@dataclass(frozen=True)
-class DDPGConfig:
-    """DDPG hyperparameters; defaults are the paper's Table 1."""
-
-    actor_lr: float = 2.5e-4
-    critic_lr: float = 2.5e-3
-    tau: float = 0.01  # Polyak: target <- (1 - tau) * target + tau * online (paper: 0.99 kept)
-    gamma: float = 0.95
-    critic_weight_decay: float = 1e-4  # L2 on the critic, through Adam's weight_decay
-    batch_size: int = 64  # what the learner asks the replay for; update() takes any n
-    hidden: tuple[int, ...] = (400, 300)
-    # "fused" | "foreach" | "for-loop". On CPU, 1 thread, 400-300 nets: fused ~300 updates/s,
-    # foreach ~250, for-loop ~240 (CPU foreach kernels loop per tensor; fused is one kernel).
-    adam_impl: str = "fused"
-    algo: str = "ddpg"  # "ddpg" | "td3"
-    policy_noise: float = 0.2  # TD3 target smoothing noise (action units)
-    noise_clip: float = 0.5
-    policy_delay: int = 2  # TD3: critic updates per actor / target update
-    critic_layer_norm: bool = False
-
-    def __post_init__(self) -> None:
-        if self.algo not in ALGOS:
-            raise ValueError(f"algo: expected one of {ALGOS}, got {self.algo!r}")
-        if self.policy_delay < 1:
-            raise ValueError(f"policy_delay: expected >= 1, got {self.policy_delay}")
-        if self.policy_noise < 0 or self.noise_clip < 0:
-            raise ValueError(f"policy_noise and noise_clip: expected >= 0, got {self.policy_noise}, {self.noise_clip}")
-        for name in ("actor_lr", "critic_lr"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
-        if not 0 < self.tau <= 1:
-            raise ValueError(f"tau: expected in (0, 1], got {self.tau}")
-        if not 0 <= self.gamma <= 1:
-            raise ValueError(f"gamma: expected in [0, 1], got {self.gamma}")
-        if self.critic_weight_decay < 0:
-            raise ValueError(f"critic_weight_decay: expected >= 0, got {self.critic_weight_decay}")
-        if self.batch_size < 1:
-            raise ValueError(f"batch_size: expected >= 1, got {self.batch_size}")
-        if not self.hidden or min(self.hidden) < 1:
-            raise ValueError(f"hidden: expected positive layer sizes, got {self.hidden}")
-        if self.adam_impl not in ADAM_IMPLS:
-            raise ValueError(f"adam_impl: expected one of {ADAM_IMPLS}, got {self.adam_impl!r}")
 
 
 class Batch(Protocol):

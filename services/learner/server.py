@@ -26,7 +26,7 @@ from common.persist import Persister, clean_temp, load_generations, previous
 from common.protocol import ACT_DIM, OBS_DIM
 from common.service import RateMeter, ServiceShell
 from common.stats import StatsBoard, number
-from services.learner.ddpg import DDPG, DDPGConfig
+from services.learner.ddpg import DDPG
 
 log = logging.getLogger(__name__)
 
@@ -380,14 +380,8 @@ def run(config: RunConfig, connect: list[str], service_id: str = "0", resume: bo
     torch.set_num_threads(lc.torch_threads)
     # Denormal floats (tiny Adam moments late in training) slow CPU math by ~10 %: flush them to 0.
     torch.set_flush_denormal(True)
-    ddpg_config = DDPGConfig(
-        actor_lr=lc.actor_lr, critic_lr=lc.critic_lr, tau=lc.tau, gamma=lc.gamma,
-        critic_weight_decay=lc.critic_weight_decay, batch_size=lc.batch_size, hidden=tuple(lc.hidden),
-        algo=lc.algo, policy_noise=lc.policy_noise, noise_clip=lc.noise_clip, policy_delay=lc.policy_delay,
-        critic_layer_norm=lc.critic_layer_norm,
-    )
     with ServiceShell("learner", service_id, config, connect) as shell:
-        ddpg = DDPG(config.obs_dim, ACT_DIM, ddpg_config, device=lc.device, seed=config.seed)
+        ddpg = DDPG(config.obs_dim, ACT_DIM, lc.algorithm(), device=lc.device, seed=config.seed)
         sampler = PrefetchSampler(shell, lc.batch_size, lc.prefetch, lc.batches_per_query, obs_dim=config.obs_dim)
         server = LearnerServer(
             shell, ddpg, sampler, publish_every=lc.publish_every, checkpoint_file=config.paths.checkpoint,

@@ -30,7 +30,7 @@ from common.nets.policy_file import save_policy
 from common.nstep import NStepAssembler, rows_to_batch
 from common.protocol import ACT_DIM
 from common.sim.env import STATE_DIM
-from services.learner.ddpg import DDPG, DDPGConfig
+from services.learner.ddpg import DDPG
 
 log = logging.getLogger(__name__)
 
@@ -45,10 +45,7 @@ class TeacherTrainer:
     def __init__(self, env: EnvConfig, config: TeacherConfig, seed: int = 0, out: Path | None = None):
         self.env_config, self.config, self.seed, self.out = env, config, seed, out
         c = config
-        self.ddpg = DDPG(STATE_DIM, ACT_DIM, DDPGConfig(
-            actor_lr=c.actor_lr, critic_lr=c.critic_lr, tau=c.tau, gamma=c.gamma,
-            critic_weight_decay=c.critic_weight_decay, batch_size=c.batch_size, hidden=tuple(c.hidden),
-            algo=c.algo, critic_layer_norm=c.critic_layer_norm), seed=seed)
+        self.ddpg = DDPG(STATE_DIM, ACT_DIM, c.algorithm(), seed=seed)
         self.buffer = ReplayBuffer(c.capacity, STATE_DIM, ACT_DIM)
         self.rng = np.random.default_rng([seed, 7])
         self.envs = [make_state_env(env) for _ in range(c.n_envs)]

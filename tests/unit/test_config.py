@@ -44,3 +44,21 @@ def test_bad_configs_say_what_is_wrong(tmp_path, text, match):
     f.write_text(text)
     with pytest.raises(ConfigError, match=match):
         load_config(f)
+
+
+def test_the_algorithm_settings_are_declared_once():
+    """[learner] and [teacher] extend DDPGConfig: same keys, own defaults; the core gets exactly DDPGConfig."""
+    from dataclasses import fields
+
+    from common.config import DDPGConfig, LearnerConfig, TeacherConfig
+
+    algo_keys = {f.name for f in fields(DDPGConfig)}
+    for section in (LearnerConfig, TeacherConfig):
+        assert algo_keys <= {f.name for f in fields(section)}, section
+    cfg = load_config(None, {"learner.gamma": 0.9, "learner.publish_every": 7, "teacher.tau": 0.02})
+    core = cfg.learner.algorithm()
+    assert type(core) is DDPGConfig and core.gamma == 0.9 and core.algo == "ddpg"  # Table 1 otherwise
+    assert cfg.teacher.algorithm().tau == 0.02 and cfg.teacher.algorithm().algo == "td3"
+    for key, bad in (("learner.gamma", 2.0), ("teacher.algo", "sac"), ("learner.hidden", [0, 3])):
+        with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+            load_config(None, {key: bad})
