@@ -8,7 +8,7 @@ Every figure is measured in this one run, so ratios compare like with like on a 
 2. learner: bare DDPG updates on an in-memory batch vs the learner fed by the replay over Zenoh
 3. replay: ingest from several publishers, and sampled batches of 64 per second, at 10 k and 500 k
 4. SB3 DDPG on the same env, encoder, nets, hyperparameters and update-to-data ratio
-5. scaling: the whole system with 1, 2 and 4 actors
+5. scaling: the whole system with 1, 2 and 4 actors, and with several envs per actor (batched encoding)
 """
 
 from __future__ import annotations
@@ -318,14 +318,17 @@ def _sample_rate(endpoint: str, run: str, seconds: float, in_flight: int = 16) -
     return rate
 
 
-def system_figures(base: RunConfig, tmp: Path, actors: int, seconds: float, secure: bool = False) -> dict:
-    """The whole program (replay, learner, N actors) at its configured update-to-data ratio
-    (`secure`: over mutual TLS with access control)."""
+def system_figures(base: RunConfig, tmp: Path, actors: int, seconds: float, secure: bool = False,
+                   envs_per_actor: int | None = None) -> dict:
+    """The whole program (replay, learner, N actors of `envs_per_actor` envs each, default the config's) at
+    its configured update-to-data ratio (`secure`: over mutual TLS with access control)."""
+    envs = envs_per_actor or base.actor.envs_per_actor
     layout = [("replay", "0"), ("learner", "0")] + [("actor", str(i)) for i in range(actors)]
     # A narrow limiter window, so that the measured window runs at the configured update-to-data ratio.
     rc = base.replay
     narrow = max(rc.samples_per_insert * base.actor.publish_batch * 2, 4 * base.learner.batch_size)
-    with ServiceRun(base, layout, tmp, f"bench-system-{actors}" + ("-tls" if secure else ""), secure=secure,
+    name = f"bench-system-{actors}x{envs}" + ("-tls" if secure else "")
+    with ServiceRun(base, layout, tmp, name, secure=secure, actor={"envs_per_actor": envs},
                     replay={"snapshot_interval_s": 0.0, "error_buffer": narrow, "min_size_to_sample": 500},
                     learner={"checkpoint_interval_s": 0.0}) as run:
         run.wait(lambda: number(run.stats("learner"), "updates") > 20, 240)
@@ -336,6 +339,7 @@ def system_figures(base: RunConfig, tmp: Path, actors: int, seconds: float, secu
         lrn = run.stats("learner")
         return {
             "actors": actors,
+            "envs_per_actor": envs,
             "env_steps_per_s": sum(w[f"a{i}"] for i in range(actors)),
             "updates_per_s": w["updates"],
             "replay_inserts_per_s": w["inserts"],
@@ -405,13 +409,13 @@ class Budget:
     window_s: float  # measuring window of each service figure
     steps: int  # bare-loop steps / updates, SB3 steps after learning starts
     stored: tuple[int, int]  # replay sizes for the "does cost grow with size" pair
-    actor_counts: tuple[int, ...]
+    layouts: tuple[tuple[int, int], ...]  # whole-system runs: (actors, envs per actor)
     name: str
 
 
-FULL = Budget(15.0, 1500, (10_000, 500_000), (1, 2, 4), "full")
-QUICK = Budget(8.0, 600, (10_000, 100_000), (1, 2, 4), "quick")  # 4 s windows did not repeat
-TINY = Budget(1.0, 20, (1_000, 4_000), (1,), "tiny")  # the benchmark's own tests
+FULL = Budget(15.0, 1500, (10_000, 500_000), ((1, 1), (2, 1), (4, 1), (2, 2), (2, 4)), "full")
+QUICK = Budget(8.0, 600, (10_000, 100_000), ((1, 1), (2, 1), (4, 1), (2, 2)), "quick")  # 4 s windows did not repeat
+TINY = Budget(1.0, 20, (1_000, 4_000), ((1, 1),), "tiny")  # the benchmark's own tests
 
 
 def run_bench(config: RunConfig, budget: Budget, progress=None) -> dict:
@@ -436,12 +440,13 @@ def run_bench(config: RunConfig, budget: Budget, progress=None) -> dict:
         ("replay large", lambda: results.update(replay_large=replay_figures(config, tmp, window / 2, large))),
         ("sb3", lambda: results.update(sb3=sb3_figures(config, steps, min(200, 10 * steps)))),
     ]
-    for n in budget.actor_counts:
-        phases.append((f"system x{n}", lambda n=n: results.setdefault("scaling", []).append(
-            system_figures(config, tmp, n, window))))
+    for n, envs in budget.layouts:
+        phases.append((f"system {n}x{envs}", lambda n=n, envs=envs: results.setdefault("scaling", []).append(
+            system_figures(config, tmp, n, window, envs_per_actor=envs))))
+    one_env = [n for n, envs in budget.layouts if envs == 1]
     # What security costs: the same system (the largest actor count) over mutual TLS + access control.
     phases.append(("system over mTLS", lambda: results.update(
-        secure=system_figures(config, tmp, max(budget.actor_counts), window, secure=True))))
+        secure=system_figures(config, tmp, max(one_env), window, secure=True, envs_per_actor=1))))
     for name, fn in phases:
         if progress is not None:
             progress(name)
@@ -449,7 +454,8 @@ def run_bench(config: RunConfig, budget: Budget, progress=None) -> dict:
         fn()
     best = max(results["scaling"], key=lambda r: r["env_steps_per_s"])
     limit = system_limit(config, results["bare_parts"], results["bare_learner_updates_per_s"])
-    plain = max(results["scaling"], key=lambda r: r["actors"])  # the same actor count as the secure run
+    plain = next(r for r in results["scaling"]  # the same layout as the secure run
+                 if r["actors"] == results["secure"]["actors"] and r["envs_per_actor"] == 1)
     results.update(
         actor_overhead_ratio=results["actor_service_steps_per_s"] / results["bare_actor_steps_per_s"],
         learner_ratio=results["learner_service_updates_per_s"] / results["bare_learner_updates_per_s"],
@@ -461,6 +467,7 @@ def run_bench(config: RunConfig, budget: Budget, progress=None) -> dict:
         security_ratio=results["secure"]["env_steps_per_s"] / plain["env_steps_per_s"],
         security_ingest_ratio=results["secure"]["replay_inserts_per_s"] / plain["replay_inserts_per_s"],
         best_actors=best["actors"],
+        best_envs_per_actor=best["envs_per_actor"],
         system_limit=limit,
         system_limit_steps_per_s=limit["steps_per_s"],
         system_efficiency=best["env_steps_per_s"] / limit["steps_per_s"],

@@ -35,9 +35,8 @@ def _print_table(r: dict) -> None:
               f"{r['replay_small_nolog']['inserts_per_s']:,.0f}", f"{r['durability_ratio']:.2f}")
     t.add_row(f"system env steps/s: mTLS + access control vs plain TCP ({r['secure']['actors']} actors)",
               f"{r['secure']['env_steps_per_s']:.0f}",
-              f"{max(r['scaling'], key=lambda x: x['actors'])['env_steps_per_s']:.0f}",
-              f"{r['security_ratio']:.2f}")
-    t.add_row(f"env steps/s: MAC ({r['best_actors']} actors) vs SB3 DDPG",
+              f"{r['secure']['env_steps_per_s'] / r['security_ratio']:.0f}", f"{r['security_ratio']:.2f}")
+    t.add_row(f"env steps/s: MAC ({r['best_actors']} actors x {r['best_envs_per_actor']} envs) vs SB3 DDPG",
               f"{max(s['env_steps_per_s'] for s in r['scaling']):.0f}", f"{r['sb3']['env_steps_per_s']:.0f}",
               f"{r['vs_sb3_steps_ratio']:.2f}")
     lim = r["system_limit"]
@@ -46,7 +45,7 @@ def _print_table(r: dict) -> None:
               f"{lim['per_step_ms']:.2f} ms a step)", f"{max(s['env_steps_per_s'] for s in r['scaling']):.0f}",
               f"{r['system_limit_steps_per_s']:.0f}", f"{r['system_efficiency']:.2f}")
     for s in r["scaling"]:
-        t.add_row(f"system, {s['actors']} actor(s): steps/s | updates/s | lag mean",
+        t.add_row(f"system, {s['actors']} actor(s) x {s['envs_per_actor']} env(s): steps/s | updates/s | lag mean",
                   f"{s['env_steps_per_s']:.0f}", f"{s['updates_per_s']:.0f}", _f(s["policy_lag_mean"]))
     Console().print(t)
 
@@ -67,12 +66,12 @@ def plot(r: dict, path: Path) -> None:
     axes[0].bar(list(ratios), list(ratios.values()), color=["tab:blue", "tab:orange", "tab:green"])
     axes[0].axhline(0.9, ls="--", c="gray", lw=1)
     axes[0].set_title("ratios (goal: >= 0.9, >= 0.9, >= 2)")
-    n = [s["actors"] for s in r["scaling"]]
+    n = [f"{s['actors']}x{s['envs_per_actor']}" for s in r["scaling"]]
     axes[1].plot(n, [s["env_steps_per_s"] for s in r["scaling"]], "o-", label="env steps/s")
     axes[1].plot(n, [s["updates_per_s"] for s in r["scaling"]], "s-", label="updates/s")
+    axes[1].axhline(r["system_limit_steps_per_s"], ls=":", c="gray", label="limit of the cores")
     axes[1].axhline(r["sb3"]["env_steps_per_s"], ls="--", c="tab:red", label="SB3 env steps/s")
-    axes[1].set_xlabel("actors")
-    axes[1].set_xticks(n)
+    axes[1].set_xlabel("actors x envs per actor")
     axes[1].legend()
     axes[1].set_title("scaling on this machine")
     keys = ("replay_small", "replay_large")
@@ -102,7 +101,7 @@ def bench(
     cfg = load_config(config)
     budget = QUICK if quick else FULL
     with Progress(transient=True) as progress:
-        task = progress.add_task("bench", total=11 + len(budget.actor_counts))
+        task = progress.add_task("bench", total=11 + len(budget.layouts))
         results = run_bench(cfg, budget, progress=lambda name: progress.update(task, advance=1, description=name))
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)

@@ -30,7 +30,7 @@ def test_bench_tiny_budget(tmp_path):
     assert lim["steps_per_s"] == pytest.approx(lim["cores"] * 1e3 / per_step)
     best = max(s["env_steps_per_s"] for s in results["scaling"])
     assert results["system_efficiency"] == pytest.approx(best / lim["steps_per_s"])
-    assert [s["actors"] for s in results["scaling"]] == [1]
+    assert [(s["actors"], s["envs_per_actor"]) for s in results["scaling"]] == [(1, 1)]
     s = results["scaling"][0]
     assert s["env_steps_per_s"] > 0 and s["updates_per_s"] > 0 and s["policy_lag_mean"] is not None
     json.dumps(results)  # the --json output is plain JSON
