@@ -95,8 +95,14 @@ def status(
     wait: Annotated[float, typer.Option(help="Seconds to gather stats before the first print.")] = 3.0,
     certs: Annotated[Path | None, typer.Option(help="A secure run's certificates (default: the run's own); "
                                                     "status connects as the operator identity.")] = None,
+    experiment: Annotated[Path | None, typer.Option(help="An experiment's folder (mac experiment's --out, e.g. "
+                                                         "results/main): each run's phase and held-out figures, "
+                                                         "from its files; no bus.")] = None,
 ) -> None:
-    """Per-service figures of a running run: actors, replay, learner."""
+    """Per-service figures of a running run (actors, replay, learner), or the runs of an experiment."""
+    if experiment is not None:
+        _experiment_status(experiment, as_json, once)
+        return
     run = pick_run(run, run_dir)
     if connect is None:
         state = read_state(run_dir / run)
@@ -138,3 +144,51 @@ def status(
                     live.update(_table(summarize(board, run)))
         except KeyboardInterrupt:
             pass
+
+
+def _experiment_table(rows: list[dict], title: str):
+    from rich.table import Table
+
+    t = Table(title=title)
+    for col in ("run", "state", "phase", "progress", "held-out success", "age / wall"):
+        t.add_column(col, justify="left" if col in ("run", "state", "phase") else "right")
+    for r in rows:
+        run = f"{r['body']} s{r['seed']}"
+        if r["state"] == "done":
+            t.add_row(run, "done", "", "", f"teacher {r['teacher_success']:.2f}, student {r['student_success']:.2f}",
+                      f"{r['wall_min']:.1f} min")
+        elif r["state"] in ("running", "interrupted"):
+            of = r.get("of") or 0
+            done = f"{r.get('steps', 0):,}/{of:,}" if of else ""
+            held = "-" if r.get("heldout_success") is None else f"{r['heldout_success']:.2f} at {r['heldout_at']}"
+            t.add_row(run, r["state"], r.get("phase", "?"), done, held, f"{r['age_s']:.0f} s ago")
+        else:
+            t.add_row(run, r["state"], "", "", "", "")
+    return t
+
+
+def _experiment_status(folder: Path, as_json: bool, once: bool) -> None:
+    from services.learner.experiment import experiment_status
+
+    def rows() -> list[dict]:
+        try:
+            return experiment_status(folder)
+        except (OSError, ValueError, KeyError) as exc:
+            raise typer.BadParameter(str(exc), param_hint="--experiment") from None
+
+    if as_json:
+        typer.echo(json.dumps(rows()))
+        return
+    from rich.console import Console
+    from rich.live import Live
+
+    if once:
+        Console().print(_experiment_table(rows(), f"experiment {folder}"))
+        return
+    try:
+        with Live(_experiment_table(rows(), f"experiment {folder}"), refresh_per_second=1) as live:
+            while True:
+                time.sleep(2.0)
+                live.update(_experiment_table(rows(), f"experiment {folder}"))
+    except KeyboardInterrupt:
+        pass

@@ -6,6 +6,8 @@ Layout of `out` (results/NAME)::
     runs/<body>-s<seed>/teacher/   teacher.pt, evals.json, curve.json      (TeacherTrainer)
     runs/<body>-s<seed>/student/   student.pt, distill.json                 (Distiller)
     runs/<body>-s<seed>/done.json  the run's final figures; present = never redone
+    runs/<body>-s<seed>/progress.json  where a run in flight is (phase, steps, latest held-out success);
+                                   `mac status --experiment results/NAME` reads these (experiment_status)
     summary.json, report.md, *.png, squeeze.gif, <body>.pt (best seed's student)
 
 A run without done.json is redone (from its teacher when teacher/done.json shows that one finished),
@@ -18,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import os
 import shutil
 import time
 from collections.abc import Callable
@@ -53,10 +56,51 @@ class ExperimentPlan:
         return [(b, s) for b in self.bodies for s in range(self.seeds)]
 
 
+class ProgressFile:
+    """`progress.json` of one run in flight, rewritten at most every `every_s` seconds (and at each phase
+    change) through a temporary file, so a reader never sees half of it."""
+
+    def __init__(self, folder: Path, every_s: float = 5.0):
+        self.path, self.every_s = folder / "progress.json", every_s
+        self.state: dict = {"pid": os.getpid(), "started": time.time()}
+        self._last = 0.0
+
+    def update(self, force: bool = False, **fields) -> None:
+        if fields.get("phase") not in (None, self.state.get("phase")):
+            force = True
+        self.state.update(fields)
+        now = time.monotonic()
+        if not force and now - self._last < self.every_s:
+            return
+        self._last = now
+        self.state["time"] = time.time()
+        tmp = self.path.with_name(f".progress.json.{os.getpid()}.tmp")
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            tmp.write_text(json.dumps(self.state))
+            os.replace(tmp, self.path)
+        except OSError as exc:  # progress is for watching only: never worth the run
+            log.warning("could not write %s: %s", self.path, exc)
+
+
 def run_one(cfg: RunConfig, plan: ExperimentPlan, body: str, seed: int, folder: Path,
             progress: Callable[[str], None] = lambda _m: None) -> dict:
     """Teacher, then student, for one body and seed; writes folder/done.json and returns it."""
     t0 = time.monotonic()
+    watch = ProgressFile(folder)
+
+    def on_teacher(done: int, st: dict, trainer) -> None:
+        evals = trainer.evals
+        watch.update(phase="teacher", steps=done, of=plan.teacher_steps, train_success=st["train_success"],
+                     heldout_success=evals[-1]["eval"]["success_rate"] if evals else None,
+                     heldout_at=evals[-1]["steps"] if evals else None)
+        progress(f"{body} s{seed} teacher {done:,}/{plan.teacher_steps:,} train success {st['train_success']:.2f}")
+
+    def on_round(r: int, rec: dict) -> None:
+        watch.update(phase="student", steps=r, of=plan.distill_rounds, heldout_success=rec["eval"]["success_rate"],
+                     heldout_at=f"round {r}", force=True)
+        progress(f"{body} s{seed} student round {r}/{plan.distill_rounds} success {rec['eval']['success_rate']:.2f}")
+
     env = dataclasses.replace(cfg.env, morphology=body)
     teacher_cfg = dataclasses.replace(cfg.teacher, steps=plan.teacher_steps, eval_episodes=plan.eval_episodes,
                                       eval_seed=plan.eval_seed)
@@ -65,8 +109,7 @@ def run_one(cfg: RunConfig, plan: ExperimentPlan, body: str, seed: int, folder: 
         tdone = json.loads(teacher_done.read_text())
     else:
         trainer = TeacherTrainer(env, teacher_cfg, seed=seed, out=folder / "teacher")
-        trainer.train(lambda done, st: progress(f"{body} s{seed} teacher {done:,}/{plan.teacher_steps:,} "
-                                                f"train success {st['train_success']:.2f}"))
+        trainer.train(lambda done, st: on_teacher(done, st, trainer))
         tdone = {"steps": trainer.steps, "wall_s": time.monotonic() - t0,
                  "evals": [{"steps": e["steps"], **e["eval"]} for e in trainer.evals]}
         teacher_done.write_text(json.dumps(tdone, indent=1))
@@ -75,9 +118,9 @@ def run_one(cfg: RunConfig, plan: ExperimentPlan, body: str, seed: int, folder: 
     d = Distiller(teacher, {"morphology": body, "max_episode_steps": env.max_episode_steps}, seed=seed,
                   out=folder / "student", eval_episodes=plan.eval_episodes, eval_seed=plan.eval_seed,
                   vae_path=cfg.actor.vae_path or None, proprio=plan.proprio)
-    d.run(plan.distill_rounds, plan.distill_steps,
-          lambda r, rec: progress(f"{body} s{seed} student round {r}/{plan.distill_rounds} "
-                                  f"success {rec['eval']['success_rate']:.2f}"))
+    watch.update(phase="student", steps=0, of=plan.distill_rounds, heldout_success=None, heldout_at=None)
+    d.run(plan.distill_rounds, plan.distill_steps, on_round)
+    watch.update(phase="final evaluation", steps=0, of=0)
     # the final figures at the evaluation time limit of the paper's episodes (1 000 steps)
     student_eval = evaluate_policy(folder / "student" / "student.pt", body, plan)
     teacher_eval = evaluate_policy(folder / "teacher" / "teacher.pt", body, plan)
@@ -91,7 +134,49 @@ def run_one(cfg: RunConfig, plan: ExperimentPlan, body: str, seed: int, folder: 
         "student_rounds": [{"round": h["round"], "env_steps": h["env_steps"], **h["eval"]} for h in d.history],
     }
     (folder / "done.json").write_text(json.dumps(done, indent=1))
+    watch.path.unlink(missing_ok=True)
     return done
+
+
+def experiment_status(out: Path) -> list[dict]:
+    """Every run of the experiment in `out`: finished (its held-out figures), in flight (its progress file,
+    with `alive` false when the process that wrote it is gone) or not started. Reads files only."""
+    plan_file = out / "plan.json"
+    if not plan_file.exists():
+        raise FileNotFoundError(f"{out} holds no experiment (no plan.json); start one with mac experiment")
+    plan = json.loads(plan_file.read_text())
+    rows = []
+    for body in plan["bodies"]:
+        for seed in range(plan["seeds"]):
+            folder = out / "runs" / f"{body}-s{seed}"
+            row: dict = {"body": body, "seed": seed}
+            if (folder / "done.json").exists():
+                done = json.loads((folder / "done.json").read_text())
+                row.update(state="done", teacher_success=done["teacher"]["success_rate"],
+                           student_success=done["student"]["success_rate"], wall_min=done["wall_s"] / 60)
+            elif (folder / "progress.json").exists():
+                try:
+                    prog = json.loads((folder / "progress.json").read_text())
+                except (OSError, json.JSONDecodeError):
+                    prog = {}
+                row.update(state="running" if _alive(prog.get("pid")) else "interrupted", **prog)
+                row["age_s"] = time.time() - prog.get("time", time.time())
+            else:
+                row["state"] = "waiting"
+            rows.append(row)
+    return rows
+
+
+def _alive(pid) -> bool:
+    if not isinstance(pid, int) or pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def evaluate_policy(path: Path, body: str, plan: ExperimentPlan, keep_trace: bool = False):

@@ -54,3 +54,35 @@ def test_tiny_experiment_writes_everything_and_resumes(tmp_path):
     assert kept.stat().st_mtime_ns == kept_mtime
     assert (redo / "done.json").exists() and not (redo / "partial-marker").exists()
     assert (redo / "teacher" / "teacher.pt").stat().st_mtime_ns == teacher_mtime  # its finished teacher kept
+
+    # mac status --experiment: every run finished, none left in flight
+    st = subprocess.run([sys.executable, "-m", "mac.cli", "status", "--experiment", str(out), "--json"],
+                        capture_output=True, text=True, timeout=120)
+    assert st.returncode == 0, st.stderr[-2000:]
+    rows = json.loads(st.stdout.strip().splitlines()[-1])
+    assert [(r["body"], r["state"]) for r in rows] == [("squeezable", "done"), ("fixed", "done")]
+    assert not list(out.glob("runs/*/progress.json")), "a finished run leaves no progress file"
+
+
+def test_status_of_an_experiment_in_flight(tmp_path):
+    """A run's progress file says where it is; a dead writer shows as interrupted, a missing run as waiting."""
+    from services.learner.experiment import ProgressFile, experiment_status
+
+    out = tmp_path / "exp"
+    (out / "runs").mkdir(parents=True)
+    (out / "plan.json").write_text(json.dumps({"bodies": ["squeezable", "fixed"], "seeds": 2}))
+    live = ProgressFile(out / "runs" / "squeezable-s0", every_s=60.0)
+    live.update(phase="teacher", steps=4000, of=80_000, train_success=0.2, heldout_success=None, heldout_at=None)
+    live.update(steps=8000)  # within every_s: not written yet
+    assert json.loads(live.path.read_text())["steps"] == 4000
+    live.update(phase="student", steps=1, of=5, heldout_success=0.5, heldout_at="round 1")  # a new phase: written
+    dead = ProgressFile(out / "runs" / "fixed-s0")
+    dead.state["pid"] = 2**22 + 12345  # above pid_max's default range: no such process
+    dead.update(phase="teacher", steps=100, of=200, force=True)
+    rows = {(r["body"], r["seed"]): r for r in experiment_status(out)}
+    assert rows[("squeezable", 0)]["state"] == "running" and rows[("squeezable", 0)]["phase"] == "student"
+    assert rows[("squeezable", 0)]["heldout_success"] == 0.5
+    assert rows[("fixed", 0)]["state"] == "interrupted"
+    assert rows[("squeezable", 1)]["state"] == rows[("fixed", 1)]["state"] == "waiting"
+    with pytest.raises(FileNotFoundError, match="no plan.json"):
+        experiment_status(tmp_path)
