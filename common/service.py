@@ -204,3 +204,21 @@ def service_main(name: str, run: Callable[..., None], argv: list[str] | None = N
     bus.init_zenoh_logging()  # Zenoh's own errors (RUST_LOG overrides the level)
     config = load_config(args.config)
     run(config, connect=args.connect or [config.listen], service_id=args.id, resume=args.resume)
+
+
+def pid_alive(pid) -> bool:
+    """Whether process `pid` runs (a zombie, exited but not yet reaped, counts as gone)."""
+    if not isinstance(pid, int) or isinstance(pid, bool) or pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    # A zombie (exited, not yet reaped) counts as gone.
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split(")")[-1].split()[0] != "Z"
+    except OSError:
+        return True

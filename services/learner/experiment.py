@@ -31,6 +31,7 @@ import numpy as np
 from common.config import RunConfig, to_toml
 from common.evaluate import evaluate, wilson_interval
 from common.nets.policy_file import load_policy
+from common.service import pid_alive
 from services.learner.distill import Distiller
 from services.learner.teacher import TeacherTrainer
 
@@ -159,7 +160,7 @@ def experiment_status(out: Path) -> list[dict]:
                     prog = json.loads((folder / "progress.json").read_text())
                 except (OSError, json.JSONDecodeError):
                     prog = {}
-                row.update(state="running" if _alive(prog.get("pid")) else "interrupted", **prog)
+                row.update(state="running" if pid_alive(prog.get("pid")) else "interrupted", **prog)
                 row["age_s"] = time.time() - prog.get("time", time.time())
             else:
                 row["state"] = "waiting"
@@ -167,15 +168,6 @@ def experiment_status(out: Path) -> list[dict]:
     return rows
 
 
-def _alive(pid) -> bool:
-    if not isinstance(pid, int) or pid <= 0:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
     return True
 
 
