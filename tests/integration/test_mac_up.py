@@ -11,7 +11,7 @@ import sys
 import pytest
 import torch
 
-from mac.run_cmd import _pid_alive
+from common.service import pid_alive
 from mac.supervisor import read_state
 from tests.integration.conftest import ROOT, wait_until, write_config
 
@@ -35,7 +35,7 @@ def test_up_foreground_until_max_steps(tmp_path, endpoint):
     run = tmp_path / "runs" / "fg"
     state = read_state(run)
     assert state["status"] == "stopped"
-    assert all(not _pid_alive(s["pid"]) for s in state["services"].values() if s["pid"])
+    assert all(not pid_alive(s["pid"]) for s in state["services"].values() if s["pid"])
     assert (run / "learner" / "checkpoint.pt").exists() and (run / "replay" / "replay.npz").exists()
     assert (run / "config.toml").exists()
     assert "reached --max-steps 300" in out.stderr
@@ -77,7 +77,7 @@ def test_detached_run_status_kill_restart_down_resume(tmp_path, endpoint):
     assert down.returncode == 0, down.stderr
     state = read_state(run)
     pids = [state["supervisor_pid"]] + [s["pid"] for s in state["services"].values() if s["pid"]]
-    assert not any(_pid_alive(p) for p in pids)
+    assert not any(pid_alive(p) for p in pids)
     ckpt = torch.load(run / "learner" / "checkpoint.pt", weights_only=False)
     updates = ckpt["ddpg"]["updates"]
     assert updates > 0
