@@ -419,6 +419,7 @@ TINY = Budget(1.0, 20, (1_000, 4_000), ((1, 1),), "tiny")  # the benchmark's own
 
 
 def run_bench(config: RunConfig, budget: Budget, progress=None) -> dict:
+    """Every figure of `budget`; `progress(phase_name, phases)` is called as each of the phases begins."""
     window, steps = budget.window_s, budget.steps
     small, large = budget.stored
     tmp = Path(tempfile.mkdtemp(prefix="mac-bench-"))
@@ -449,7 +450,7 @@ def run_bench(config: RunConfig, budget: Budget, progress=None) -> dict:
         secure=system_figures(config, tmp, max(one_env), window, secure=True, envs_per_actor=1))))
     for name, fn in phases:
         if progress is not None:
-            progress(name)
+            progress(name, len(phases))
         log.info("bench: %s", name)
         fn()
     best = max(results["scaling"], key=lambda r: r["env_steps_per_s"])

@@ -477,7 +477,6 @@ def _validate(c: RunConfig) -> None:
         rng("teacher.n_step", t.n_step, 1, MAX_N_STEPS),
         rng("teacher.n_envs", t.n_envs, 1, 256),
         rng("teacher.steps", t.steps, 1),
-        rng("teacher.batch_size", t.batch_size, 1),
         rng("teacher.eval_episodes", t.eval_episodes, 1),
         rng("teacher.eval_every", t.eval_every, 1),
         rng("supervisor.restart_backoff_s", sv.restart_backoff_s, 0.0),

@@ -101,8 +101,13 @@ def bench(
     cfg = load_config(config)
     budget = QUICK if quick else FULL
     with Progress(transient=True) as progress:
-        task = progress.add_task("bench", total=11 + len(budget.layouts))
-        results = run_bench(cfg, budget, progress=lambda name: progress.update(task, advance=1, description=name))
+        task = progress.add_task("bench", total=None)
+
+        def advance(name: str, phases: int) -> None:
+            progress.update(task, total=phases, description=name)
+            progress.advance(task)
+
+        results = run_bench(cfg, budget, progress=advance)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         (out / "bench.json").write_text(json.dumps(results, indent=2))

@@ -107,8 +107,8 @@ class VelocityController:
         self.inertia = np.asarray(inertia, dtype=float)
         self.mixer = mixer
         self.gains = gains or ControllerGains()
-        # Plain floats: the controller runs 10 times per env step on 3-vectors (numpy's per-call overhead
-        # made it 4x slower).
+        # Plain floats: the controller runs 5 times per env step on 3-vectors (numpy's per-call overhead
+        # made it about 3x slower).
         self._kvp = tuple(float(k) for k in self.gains.vel_p)
         self._kvi = tuple(float(k) for k in self.gains.vel_i)
         self._kap = tuple(float(k) * float(i) for k, i in zip(self.gains.att_p, self.inertia, strict=True))

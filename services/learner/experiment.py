@@ -31,6 +31,7 @@ import numpy as np
 from common.config import RunConfig, to_toml
 from common.evaluate import evaluate, wilson_interval
 from common.nets.policy_file import load_policy
+from common.persist import atomic_write
 from common.service import pid_alive
 from services.learner.distill import Distiller
 from services.learner.teacher import TeacherTrainer
@@ -59,7 +60,7 @@ class ExperimentPlan:
 
 class ProgressFile:
     """`progress.json` of one run in flight, rewritten at most every `every_s` seconds (and at each phase
-    change) through a temporary file, so a reader never sees half of it."""
+    change) with `atomic_write`, so a reader never sees half of it (no fsync: it is for watching only)."""
 
     def __init__(self, folder: Path, every_s: float = 5.0):
         self.path, self.every_s = folder / "progress.json", every_s
@@ -75,11 +76,9 @@ class ProgressFile:
             return
         self._last = now
         self.state["time"] = time.time()
-        tmp = self.path.with_name(f".progress.json.{os.getpid()}.tmp")
+        text = json.dumps(self.state)
         try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            tmp.write_text(json.dumps(self.state))
-            os.replace(tmp, self.path)
+            atomic_write(self.path, lambda tmp: tmp.write_text(text), keep_previous=False, fsync=False)
         except OSError as exc:  # progress is for watching only: never worth the run
             log.warning("could not write %s: %s", self.path, exc)
 
@@ -140,8 +139,8 @@ def run_one(cfg: RunConfig, plan: ExperimentPlan, body: str, seed: int, folder: 
 
 
 def experiment_status(out: Path) -> list[dict]:
-    """Every run of the experiment in `out`: finished (its held-out figures), in flight (its progress file,
-    with `alive` false when the process that wrote it is gone) or not started. Reads files only."""
+    """Every run of the experiment in `out`: "done" (its held-out figures), "running" (its progress file),
+    "interrupted" (a progress file whose writer is gone) or "waiting". Reads files only."""
     plan_file = out / "plan.json"
     if not plan_file.exists():
         raise FileNotFoundError(f"{out} holds no experiment (no plan.json); start one with mac experiment")
@@ -166,9 +165,6 @@ def experiment_status(out: Path) -> list[dict]:
                 row["state"] = "waiting"
             rows.append(row)
     return rows
-
-
-    return True
 
 
 def evaluate_policy(path: Path, body: str, plan: ExperimentPlan, keep_trace: bool = False):
