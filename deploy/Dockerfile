@@ -43,7 +43,7 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     MUJOCO_GL=egl \
     PYOPENGL_PLATFORM=egl \
     OMP_NUM_THREADS=1 \
-    LP_NUM_THREADS=1
+    LP_NUM_THREADS=0
 
 # EGL through glvnd + Mesa (llvmpipe renders on the CPU: no GPU or X server needed) and tini as PID 1.
 # The local base (Dockerfile.base) has them already; python:3.11-slim gets them here.

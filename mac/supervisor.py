@@ -116,7 +116,7 @@ class Supervisor:
         # Restarted learner / replay always resume from their own last checkpoint / snapshot.
         cmd = service_command(child.service, self.config_file, self.config.listen, child.id,
                               resume=self.resume or child.restarts > 0)
-        # common.sim picks EGL and one llvmpipe thread; MAC_PARENT_PID: the child dies with this process.
+        # common.sim picks EGL and in-thread llvmpipe rendering; MAC_PARENT_PID: the child dies with this process.
         env = {"OMP_NUM_THREADS": "1", **os.environ, PARENT_ENV: str(os.getpid())}
         env.pop(runlock.FD_ENV, None)
         fds = (self.lock_fd,) if self.lock_fd is not None else ()

@@ -201,6 +201,25 @@ def test_rgb_render():
     e.close()
 
 
+def test_depth_without_multisampling_matches_the_multisampled_render():
+    """Depth renders without MSAA (cheaper); the chase-camera env keeps 4x. The pixels must agree."""
+    plain, msaa = SqueezeDroneEnv(), SqueezeDroneEnv(render_mode="rgb_array")
+    assert plain.model.vis.quality.offsamples == 0 and msaa.model.vis.quality.offsamples == 4
+    rng = np.random.default_rng(0)
+    a, _ = plain.reset(seed=5)
+    b, _ = msaa.reset(seed=5)
+    frames = 0
+    for _ in range(40):
+        np.testing.assert_array_equal(a["depth"], b["depth"])
+        frames += 1
+        act = rng.normal(0.0, 0.3, 5).astype(np.float32)
+        a, *_ = plain.step(act)
+        b, *_ = msaa.step(act)
+    assert frames == 40 and a["depth"].std() > 0.01
+    plain.close()
+    msaa.close()
+
+
 def test_registered_after_import_gymnasium_alone():
     import subprocess
     import sys
