@@ -7,13 +7,27 @@ keyword arguments at its edge; core classes never see this object.
 from __future__ import annotations
 
 import dataclasses
-import math
+import functools
 import tomllib
 from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
-from typing import Any, get_type_hints
+from typing import Annotated, Any, get_type_hints
+
+from pydantic import BeforeValidator, ConfigDict, TypeAdapter, ValidationError
+from pydantic_core import ErrorDetails
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+def _split_text(value):
+    """A pair written as text, "400x300" or "64,112" (CLI options, hand-written files): its parts."""
+    if isinstance(value, str):
+        return [v for v in value.replace("x", ",").split(",") if v.strip()]
+    return value
+
+
+IntPair = Annotated[tuple[int, int], BeforeValidator(_split_text)]
+FloatPair = Annotated[tuple[float, float], BeforeValidator(_split_text)]
 
 
 ADAM_IMPLS = ("fused", "foreach", "for-loop")
@@ -32,7 +46,7 @@ class DDPGConfig:
     gamma: float = 0.95
     critic_weight_decay: float = 1e-4  # L2 on the critic, through Adam's weight_decay
     batch_size: int = 64  # what the learner asks the replay for; update() takes any n
-    hidden: tuple[int, int] = (400, 300)
+    hidden: IntPair = (400, 300)
     # "fused" | "foreach" | "for-loop". On CPU, 1 thread, 400-300 nets: fused ~300 updates/s,
     # foreach ~250, for-loop ~240 (CPU foreach kernels loop per tensor; fused is one kernel).
     adam_impl: str = "fused"
@@ -75,8 +89,8 @@ class EnvConfig:
     """The env and its task rules (reward terms, start curriculum); see `SqueezeDroneEnv`."""
 
     morphology: str = "squeezable"  # "squeezable", "fixed" (welded at X) or "fixed-h" (welded at H)
-    depth_shape: tuple[int, int] = (64, 112)
-    gap_width: tuple[float, float] = (0.5, 0.5)  # (min, max) metres
+    depth_shape: IntPair = (64, 112)
+    gap_width: FloatPair = (0.5, 0.5)  # (min, max) metres
     max_episode_steps: int = 1000
     progress_weight: float = 10.0
     success_bonus: float = 100.0
@@ -115,7 +129,7 @@ class TeacherConfig(DDPGConfig):
     gamma: float = 0.99
     critic_weight_decay: float = 0.0
     batch_size: int = 256
-    hidden: tuple[int, int] = (256, 256)
+    hidden: IntPair = (256, 256)
     algo: str = "td3"
     critic_layer_norm: bool = True
     steps: int = 150_000  # env steps, all envs together
@@ -193,6 +207,10 @@ class SupervisorConfig:
 
 @dataclass(frozen=True)
 class RunConfig:
+    # How load_config validates (pydantic): unknown keys and non-finite floats refused. The sections
+    # (plain dataclasses without a config of their own) inherit it.
+    __pydantic_config__ = ConfigDict(extra="forbid", allow_inf_nan=False)
+
     run: str = "default"
     run_dir: str = "runs"
     seed: int = 0
@@ -335,7 +353,7 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
             else:
                 data[section] = values
     _merge(data, overrides or {})
-    config = _build(RunConfig, data, "")
+    config = _build(data)
     _validate(config)
     return config
 
@@ -351,54 +369,32 @@ def _merge(data: dict[str, Any], dotted: dict[str, Any]) -> None:
         node[leaf] = value
 
 
-def _build(cls, data: dict, prefix: str):
-    if not isinstance(data, dict):
-        raise ConfigError(f"[{prefix.rstrip('.')}] must be a table, got {type(data).__name__}")
-    hints = get_type_hints(cls)
-    known = {f.name for f in fields(cls)}
-    unknown = set(data) - known
-    if unknown:
-        raise ConfigError(f"unknown config keys {sorted(prefix + k for k in unknown)}; known: {sorted(known)}")
-    kwargs = {}
-    for f in fields(cls):
-        if f.name not in data:
-            continue
-        hint, value = hints[f.name], data[f.name]
-        if is_dataclass(hint):
-            kwargs[f.name] = _build(hint, value, f"{prefix}{f.name}.")
-        else:
-            kwargs[f.name] = _coerce(value, hint, prefix + f.name)
-    try:
-        return cls(**kwargs)
-    except ValueError as exc:  # a section's own checks (DDPGConfig's): name the field in full
-        raise ConfigError(f"{prefix}{exc}") from None
+@functools.cache
+def _adapter() -> TypeAdapter[RunConfig]:
+    """RunConfig's validator, built on first use (about 0.1 s: not at import)."""
+    return TypeAdapter(RunConfig)
 
 
-def _coerce(value, hint, name: str):
-    origin = getattr(hint, "__origin__", None)
-    if origin is tuple:
-        if isinstance(value, str):
-            value = [v for v in value.replace("x", ",").split(",") if v.strip()]
-        if not isinstance(value, list | tuple) or len(value) != len(hint.__args__):
-            raise ConfigError(f"{name}: expected {len(hint.__args__)} values, got {value!r}")
-        return tuple(_coerce(v, t, name) for v, t in zip(value, hint.__args__, strict=True))
+def _build(data: dict[str, Any]) -> RunConfig:
+    """The typed config from nested dicts; every wrong key or value, one per line, named in full."""
     try:
-        if hint is bool:
-            if isinstance(value, str):
-                return value.lower() in ("1", "true", "yes", "on")
-            return bool(value)
-        if hint is int:
-            if isinstance(value, float) and not value.is_integer():
-                raise ValueError("not an integer")
-            return int(value)
-        if hint is float:
-            out = float(value)
-            if not math.isfinite(out):
-                raise ValueError("not finite")
-            return out
-        return str(value)
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(f"{name}: expected {hint.__name__}, got {value!r}") from exc
+        return _adapter().validate_python(data)
+    except ValidationError as exc:
+        raise ConfigError("\n".join(_describe(err) for err in exc.errors())) from None
+
+
+def _describe(err: ErrorDetails) -> str:
+    """One of pydantic's errors as a line: the field's dotted path, the value given, what is expected."""
+    loc = err["loc"]
+    path = "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in loc).lstrip(".")
+    if err["type"] == "value_error":  # a section's own checks (DDPGConfig's): the message starts with the field
+        return f"{path}.{err['ctx']['error']}"
+    if err["type"] == "unexpected_keyword_argument":
+        section = RunConfig
+        for name in loc[:-1]:
+            section = get_type_hints(section)[name]
+        return f"{path} = {err['input']!r}: unknown config key; known: {sorted(f.name for f in fields(section))}"
+    return f"{path} = {err['input']!r}: {err['msg']}"
 
 
 def required_error_buffer(samples_per_insert: float, insert_batch: int, sample_batch: int) -> float:

@@ -26,7 +26,7 @@ def test_toml_then_overrides_and_round_trip(tmp_path):
 
 
 @pytest.mark.parametrize("text, match", [
-    ("actorz = 2\n", "unknown config keys"),
+    ("actorz = 2\n", "actorz = 2: unknown config key; known: "),
     ("[learner]\nbatch_size = 1.5\n", "learner.batch_size"),
     ("[env]\nmorphology = \"wobbly\"\n", "morphology"),
     ("[learner]\ndevice = \"tpu\"\n", "device"),
@@ -62,3 +62,47 @@ def test_the_algorithm_settings_are_declared_once():
     for key, bad in (("learner.gamma", 2.0), ("teacher.algo", "sac"), ("learner.hidden", [0, 3])):
         with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
             load_config(None, {key: bad})
+
+
+def test_an_unknown_key_is_named_with_its_section():
+    with pytest.raises(ConfigError, match=r"learner\.gama = 0\.9: unknown config key; known: \[.*'gamma'"):
+        load_config(None, {"learner.gama": 0.9})
+
+
+def test_a_wrong_type_names_the_dotted_field_and_the_value():
+    with pytest.raises(ConfigError, match=r"^actor\.n_step = 'three': Input should be a valid integer"):
+        load_config(None, {"actor.n_step": "three"})
+    with pytest.raises(ConfigError, match=r"^env = 5: Input should be a dictionary"):
+        load_config(None, {"env": 5})
+
+
+def test_every_bad_field_is_reported_one_per_line():
+    with pytest.raises(ConfigError) as info:
+        load_config(None, {"env.proprio": "maybe", "learner.batch_size": 1.5, "teacher.gamma": 2.0, "bogus": 1})
+    lines = sorted(str(info.value).splitlines())  # in the order pydantic meets them
+    assert len(lines) == 4, lines
+    assert lines[0].startswith("bogus = 1: unknown config key")
+    assert lines[1].startswith("env.proprio = 'maybe': Input should be a valid boolean")
+    assert lines[2].startswith("learner.batch_size = 1.5: Input should be a valid integer")
+    assert lines[3] == "teacher.gamma: expected in [0, 1], got 2.0"  # the section's own check, named in full
+
+
+def test_text_forms_from_the_command_line_are_accepted():
+    c = load_config(None, {"env.depth_shape": "128x224", "env.gap_width": "0.4, 0.6", "learner.hidden": "64,32",
+                           "env.proprio": "yes", "replay.log": "off", "actors": 3.0, "seed": "7"})
+    assert (c.env.depth_shape, c.env.gap_width, c.learner.hidden) == ((128, 224), (0.4, 0.6), (64, 32))
+    assert c.env.proprio is True and c.replay.log is False
+    assert c.actors == 3 and type(c.actors) is int and c.seed == 7
+    with pytest.raises(ConfigError, match=r"env\.depth_shape = \['64', '112', '3'\]: Tuple should have at most 2"):
+        load_config(None, {"env.depth_shape": "64x112x3"})
+
+
+@pytest.mark.parametrize("key, bad, match", [
+    ("actors", 3.5, r"actors = 3\.5: Input should be a valid integer, got a number with a fractional part"),
+    ("learner.gamma", float("nan"), r"learner\.gamma = nan: Input should be a finite number"),
+    ("replay.samples_per_insert", "inf", r"replay\.samples_per_insert = 'inf': Input should be a finite number"),
+    ("env.gap_width", [0.5, float("inf")], r"env\.gap_width\[1\] = inf: Input should be a finite number"),
+])
+def test_fractional_ints_and_non_finite_floats_are_refused(key, bad, match):
+    with pytest.raises(ConfigError, match=match):
+        load_config(None, {key: bad})
