@@ -1,7 +1,7 @@
 """MAC's throughput side by side with bare in-process loops and Stable-Baselines3 DDPG (`mac bench` prints it).
 
     from benchmarks.figures import FULL, run_bench
-    results = run_bench(load_config(None), FULL, progress=lambda phase: print(phase))
+    results = run_bench(load_config(None), FULL, progress=lambda phase, phases: print(phase))
 
 Every figure is measured in this one run, so ratios compare like with like on a noisy machine:
 1. actor: bare loop (env step + encode + actor forward) vs the actor service publishing to a replay
@@ -9,6 +9,9 @@ Every figure is measured in this one run, so ratios compare like with like on a 
 3. replay: ingest from several publishers, and sampled batches of 64 per second, at 10 k and 500 k
 4. SB3 DDPG on the same env, encoder, nets, hyperparameters and update-to-data ratio
 5. scaling: the whole system with 1, 2 and 4 actors, and with several envs per actor (batched encoding)
+6. what durability and security cost: the replay with its log on vs off, the whole system over mutual TLS
+   vs plain TCP, each pair taken in turns (A B A B) so that the machine's drift falls on both sides
+7. the system limit: the bare env step, encode and update, measured before and after the system runs
 """
 
 from __future__ import annotations
@@ -342,6 +345,8 @@ def system_figures(base: RunConfig, tmp: Path, actors: int, seconds: float, secu
             "envs_per_actor": envs,
             "env_steps_per_s": sum(w[f"a{i}"] for i in range(actors)),
             "updates_per_s": w["updates"],
+            # what the limiter held over the window (configured: samples_per_insert / batch_size)
+            "updates_per_env_step": w["updates"] / max(1e-9, sum(w[f"a{i}"] for i in range(actors))),
             "replay_inserts_per_s": w["inserts"],
             "replay_samples_per_s": w["sampled"],
             "policy_lag_mean": lrn.get("lag_mean"),
@@ -411,62 +416,105 @@ class Budget:
     stored: tuple[int, int]  # replay sizes for the "does cost grow with size" pair
     layouts: tuple[tuple[int, int], ...]  # whole-system runs: (actors, envs per actor)
     name: str
+    rounds: int = 2  # A/B figures (log on/off, mTLS/TCP) are measured A B A B ... this many times each
 
 
 FULL = Budget(15.0, 1500, (10_000, 500_000), ((1, 1), (2, 1), (4, 1), (2, 2), (2, 4)), "full")
-QUICK = Budget(8.0, 600, (10_000, 100_000), ((1, 1), (2, 1), (4, 1), (2, 2)), "quick")  # 4 s windows did not repeat
-TINY = Budget(1.0, 20, (1_000, 4_000), ((1, 1),), "tiny")  # the benchmark's own tests
+# Quick: 10 s windows (4 s ones did not repeat) over the layouts that matter here, two actors with one env and
+# with four batched envs (the best layout on 2 cores); 1 x 1 and 4 x 1 are left to the full run.
+QUICK = Budget(10.0, 1500, (10_000, 100_000), ((2, 1), (2, 4)), "quick")
+TINY = Budget(1.0, 20, (1_000, 4_000), ((1, 1),), "tiny", rounds=1)  # the benchmark's own tests
+
+
+def _mean(records: list[dict]) -> dict:
+    """Field-wise mean of figure records (floats averaged, anything else taken from the first)."""
+    out = dict(records[0])
+    for k, v in out.items():
+        if isinstance(v, float):
+            vals = [r[k] for r in records if r.get(k) is not None]
+            out[k] = sum(vals) / len(vals)
+    return out
+
+
+def alternated(measure_a, measure_b, rounds: int) -> tuple[list[dict], list[dict]]:
+    """A, B, A, B, ...: `rounds` records of each. The machine's speed drifts by more than the difference
+    being measured; taken in turns, the drift falls on both sides alike."""
+    a, b = [], []
+    for _ in range(rounds):
+        a.append(measure_a())
+        b.append(measure_b())
+    return a, b
 
 
 def run_bench(config: RunConfig, budget: Budget, progress=None) -> dict:
     """Every figure of `budget`; `progress(phase_name, phases)` is called as each of the phases begins."""
-    window, steps = budget.window_s, budget.steps
+    window, steps, rounds = budget.window_s, budget.steps, budget.rounds
     small, large = budget.stored
     tmp = Path(tempfile.mkdtemp(prefix="mac-bench-"))
     results: dict = {"budget": budget.name, "date": time.strftime("%Y-%m-%d"), "window_s": window,
-                     "replay_sizes": [small, large]}
+                     "replay_sizes": [small, large], "rounds": rounds}
+    bare: dict = {"parts": [], "updates": []}  # measured before and after the system runs
+
+    def bare_parts():
+        bare["parts"].append(bare_env_and_encode(config, steps))
+        bare["updates"].append(bare_learner_updates_per_s(config, steps))
+
+    def durability():
+        log_on, log_off = alternated(lambda: replay_figures(config, tmp, window / 2, small),
+                                     lambda: replay_figures(config, tmp, window / 2, small, durable_log=False), rounds)
+        results.update(replay_small=_mean(log_on), replay_small_nolog=_mean(log_off),
+                       durability_runs={"log": log_on, "no_log": log_off})
+
+    one_env = max(n for n, envs in budget.layouts if envs == 1)
+
+    def security():
+        plain, secure = alternated(
+            lambda: system_figures(config, tmp, one_env, window, envs_per_actor=1),
+            lambda: system_figures(config, tmp, one_env, window, secure=True, envs_per_actor=1), rounds)
+        results.update(secure=_mean(secure), secure_plain=_mean(plain), security_runs={"tcp": plain, "tls": secure})
+
     phases = [
         ("bare actor", lambda: results.update(bare_actor_steps_per_s=bare_actor_steps_per_s(config, steps))),
         ("actor service", lambda: results.update(
             actor_service_steps_per_s=actor_service_steps_per_s(config, tmp, window))),
-        ("bare env + encode", lambda: results.update(bare_parts=bare_env_and_encode(config, steps))),
+        ("bare env + encode, bare learner", bare_parts),
         ("decode", lambda: results.update(decode_us_per_batch64=decode_us_per_batch(64))),
-        ("bare learner", lambda: results.update(
-            bare_learner_updates_per_s=bare_learner_updates_per_s(config, steps))),
         ("learner service", lambda: results.update(
             learner_service_updates_per_s=learner_service_updates_per_s(config, tmp, window)["updates"])),
-        ("replay small", lambda: results.update(replay_small=replay_figures(config, tmp, window / 2, small))),
-        ("replay small, no log", lambda: results.update(
-            replay_small_nolog=replay_figures(config, tmp, window / 2, small, durable_log=False))),
+        (f"replay small, log on / off x {rounds}", durability),
         ("replay large", lambda: results.update(replay_large=replay_figures(config, tmp, window / 2, large))),
         ("sb3", lambda: results.update(sb3=sb3_figures(config, steps, min(200, 10 * steps)))),
     ]
     for n, envs in budget.layouts:
         phases.append((f"system {n}x{envs}", lambda n=n, envs=envs: results.setdefault("scaling", []).append(
             system_figures(config, tmp, n, window, envs_per_actor=envs))))
-    one_env = [n for n, envs in budget.layouts if envs == 1]
-    # What security costs: the same system (the largest actor count) over mutual TLS + access control.
-    phases.append(("system over mTLS", lambda: results.update(
-        secure=system_figures(config, tmp, max(one_env), window, secure=True, envs_per_actor=1))))
+    # What security costs: the same system over mutual TLS + access control and over plain TCP, in turns.
+    phases.append((f"system {one_env}x1 over TCP / mTLS x {rounds}", security))
+    phases.append(("bare env + encode, bare learner (again)", bare_parts))
     for name, fn in phases:
         if progress is not None:
             progress(name, len(phases))
         log.info("bench: %s", name)
         fn()
     best = max(results["scaling"], key=lambda r: r["env_steps_per_s"])
-    limit = system_limit(config, results["bare_parts"], results["bare_learner_updates_per_s"])
-    plain = next(r for r in results["scaling"]  # the same layout as the secure run
-                 if r["actors"] == results["secure"]["actors"] and r["envs_per_actor"] == 1)
+    tls, tcp = results["secure"], results["secure_plain"]
+    # The limit from the bare costs before and after the system runs (the machine drifts meanwhile).
+    parts, updates = _mean(bare["parts"]), sum(bare["updates"]) / len(bare["updates"])
+    limit = system_limit(config, parts, updates)
     results.update(
+        bare_parts=parts,
+        bare_parts_runs=bare["parts"],
+        bare_learner_updates_per_s=updates,
+        bare_learner_runs=bare["updates"],
         actor_overhead_ratio=results["actor_service_steps_per_s"] / results["bare_actor_steps_per_s"],
-        learner_ratio=results["learner_service_updates_per_s"] / results["bare_learner_updates_per_s"],
+        learner_ratio=results["learner_service_updates_per_s"] / updates,
         replay_inserts_per_s=min(results["replay_small"]["inserts_per_s"], results["replay_large"]["inserts_per_s"]),
         replay_samples_per_s=min(results["replay_small"]["sampled_batches_per_s"],
                                  results["replay_large"]["sampled_batches_per_s"]),
         vs_sb3_steps_ratio=best["env_steps_per_s"] / results["sb3"]["env_steps_per_s"],
         durability_ratio=results["replay_small"]["inserts_per_s"] / results["replay_small_nolog"]["inserts_per_s"],
-        security_ratio=results["secure"]["env_steps_per_s"] / plain["env_steps_per_s"],
-        security_ingest_ratio=results["secure"]["replay_inserts_per_s"] / plain["replay_inserts_per_s"],
+        security_ratio=tls["env_steps_per_s"] / tcp["env_steps_per_s"],
+        security_ingest_ratio=tls["replay_inserts_per_s"] / tcp["replay_inserts_per_s"],
         best_actors=best["actors"],
         best_envs_per_actor=best["envs_per_actor"],
         system_limit=limit,

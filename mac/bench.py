@@ -31,11 +31,13 @@ def _print_table(r: dict) -> None:
     for key, size in zip(("replay_small", "replay_large"), r["replay_sizes"], strict=True):
         t.add_row(f"replay at {size:,}: inserts/s | batches of 64/s", f"{r[key]['inserts_per_s']:,.0f}",
                   f"{r[key]['sampled_batches_per_s']:,.0f}", "")
-    t.add_row("replay ingest/s: durable log on vs off (same size)", f"{r['replay_small']['inserts_per_s']:,.0f}",
+    t.add_row(f"replay ingest/s: durable log on vs off (same size, {r['rounds']} runs each, in turns)",
+              f"{r['replay_small']['inserts_per_s']:,.0f}",
               f"{r['replay_small_nolog']['inserts_per_s']:,.0f}", f"{r['durability_ratio']:.2f}")
-    t.add_row(f"system env steps/s: mTLS + access control vs plain TCP ({r['secure']['actors']} actors)",
+    t.add_row(f"system env steps/s: mTLS + access control vs plain TCP ({r['secure']['actors']} actors, "
+              f"{r['rounds']} runs each, in turns)",
               f"{r['secure']['env_steps_per_s']:.0f}",
-              f"{r['secure']['env_steps_per_s'] / r['security_ratio']:.0f}", f"{r['security_ratio']:.2f}")
+              f"{r['secure_plain']['env_steps_per_s']:.0f}", f"{r['security_ratio']:.2f}")
     t.add_row(f"env steps/s: MAC ({r['best_actors']} actors x {r['best_envs_per_actor']} envs) vs SB3 DDPG",
               f"{max(s['env_steps_per_s'] for s in r['scaling']):.0f}", f"{r['sb3']['env_steps_per_s']:.0f}",
               f"{r['vs_sb3_steps_ratio']:.2f}")
@@ -61,11 +63,13 @@ def plot(r: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 4, figsize=(17, 4))
-    ratios = {"actor overhead": r["actor_overhead_ratio"], "learner": r["learner_ratio"],
-              "vs SB3 steps": r["vs_sb3_steps_ratio"]}
-    axes[0].bar(list(ratios), list(ratios.values()), color=["tab:blue", "tab:orange", "tab:green"])
-    axes[0].axhline(0.9, ls="--", c="gray", lw=1)
-    axes[0].set_title("ratios (goal: >= 0.9, >= 0.9, >= 2)")
+    ratios = {"actor\noverhead": (r["actor_overhead_ratio"], 0.9), "learner": (r["learner_ratio"], 0.9),
+              "system vs\nlimit": (r["system_efficiency"], 0.85), "vs SB3\nsteps": (r["vs_sb3_steps_ratio"], 3.0)}
+    axes[0].bar(list(ratios), [v for v, _ in ratios.values()],
+                color=["tab:blue", "tab:orange", "tab:olive", "tab:green"])
+    axes[0].scatter(list(ratios), [g for _, g in ratios.values()], marker="_", s=600, c="k", zorder=3, label="goal")
+    axes[0].legend()
+    axes[0].set_title("ratios against their goals")
     n = [f"{s['actors']}x{s['envs_per_actor']}" for s in r["scaling"]]
     axes[1].plot(n, [s["env_steps_per_s"] for s in r["scaling"]], "o-", label="env steps/s")
     axes[1].plot(n, [s["updates_per_s"] for s in r["scaling"]], "s-", label="updates/s")
