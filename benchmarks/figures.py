@@ -253,8 +253,8 @@ def learner_service_updates_per_s(base: RunConfig, tmp: Path, seconds: float) ->
 
 
 def replay_figures(base: RunConfig, tmp: Path, seconds: float, stored: int, publishers: int = 3,
-                   durable_log: bool = True) -> dict:
-    """Ingest from `publishers` threads, then sampled batches of 64 with 16 queries in flight.
+                   durable_log: bool = True, sample: bool = True) -> dict:
+    """Ingest from `publishers` threads, then (`sample`) sampled batches of 64 with 16 queries in flight.
     `durable_log=False`: the replay without its append-only log (what durability costs)."""
     no_limit = {"error_buffer": 1e15, "min_size_to_sample": 64, "snapshot_interval_s": 0.0,
                 "capacity": max(stored, 10_000), "log": durable_log}
@@ -283,6 +283,8 @@ def replay_figures(base: RunConfig, tmp: Path, seconds: float, stored: int, publ
         stop.set()
         for t in threads:
             t.join(10)
+        if not sample:
+            return {"inserts_per_s": ingest}
         batches = _sample_rate(run.config.listen, run.config.run, seconds)
     return {"inserts_per_s": ingest, "sampled_batches_per_s": batches}
 
@@ -415,15 +417,22 @@ class Budget:
     steps: int  # bare-loop steps / updates, SB3 steps after learning starts
     stored: tuple[int, int]  # replay sizes for the "does cost grow with size" pair
     layouts: tuple[tuple[int, int], ...]  # whole-system runs: (actors, envs per actor)
+    secure_layout: tuple[int, int]  # the layout measured over mutual TLS against plain TCP (one of `layouts`)
     name: str
-    rounds: int = 2  # A/B figures (log on/off, mTLS/TCP) are measured A B A B ... this many times each
+    rounds: int = 2  # A/B figures (log on/off, TCP/mTLS) are measured A B A B ... this many times each
+
+    def __post_init__(self) -> None:
+        if self.secure_layout not in self.layouts:
+            raise ValueError(f"secure_layout {self.secure_layout} must be one of the layouts {self.layouts}")
+        if self.rounds < 1:
+            raise ValueError(f"rounds: expected >= 1, got {self.rounds}")
 
 
-FULL = Budget(15.0, 1500, (10_000, 500_000), ((1, 1), (2, 1), (4, 1), (2, 2), (2, 4)), "full")
-# Quick: 10 s windows (4 s ones did not repeat) over the layouts that matter here, two actors with one env and
-# with four batched envs (the best layout on 2 cores); 1 x 1 and 4 x 1 are left to the full run.
-QUICK = Budget(10.0, 1500, (10_000, 100_000), ((2, 1), (2, 4)), "quick")
-TINY = Budget(1.0, 20, (1_000, 4_000), ((1, 1),), "tiny", rounds=1)  # the benchmark's own tests
+FULL = Budget(15.0, 1500, (10_000, 500_000), ((1, 1), (2, 1), (4, 1), (2, 2), (2, 4)), (2, 4), "full")
+# Quick: 10 s windows (4 s ones did not repeat) and the layout that matters here, two actors of four batched
+# envs (the best on 2 cores); the others are left to the full run.
+QUICK = Budget(10.0, 1000, (10_000, 100_000), ((2, 4),), (2, 4), "quick")
+TINY = Budget(1.0, 20, (1_000, 4_000), ((1, 1),), (1, 1), "tiny", rounds=1)  # the benchmark's own tests
 
 
 def _mean(records: list[dict]) -> dict:
@@ -434,16 +443,6 @@ def _mean(records: list[dict]) -> dict:
             vals = [r[k] for r in records if r.get(k) is not None]
             out[k] = sum(vals) / len(vals)
     return out
-
-
-def alternated(measure_a, measure_b, rounds: int) -> tuple[list[dict], list[dict]]:
-    """A, B, A, B, ...: `rounds` records of each. The machine's speed drifts by more than the difference
-    being measured; taken in turns, the drift falls on both sides alike."""
-    a, b = [], []
-    for _ in range(rounds):
-        a.append(measure_a())
-        b.append(measure_b())
-    return a, b
 
 
 def run_bench(config: RunConfig, budget: Budget, progress=None) -> dict:
@@ -459,19 +458,27 @@ def run_bench(config: RunConfig, budget: Budget, progress=None) -> dict:
         bare["parts"].append(bare_env_and_encode(config, steps))
         bare["updates"].append(bare_learner_updates_per_s(config, steps))
 
-    def durability():
-        log_on, log_off = alternated(lambda: replay_figures(config, tmp, window / 2, small),
-                                     lambda: replay_figures(config, tmp, window / 2, small, durable_log=False), rounds)
-        results.update(replay_small=_mean(log_on), replay_small_nolog=_mean(log_off),
-                       durability_runs={"log": log_on, "no_log": log_off})
+    def durability():  # log on, off, on, off, ...: the machine's drift falls on both sides alike
+        on, off = [], []
+        for k in range(rounds):
+            on.append(replay_figures(config, tmp, window / 2, small, sample=k == 0))
+            off.append(replay_figures(config, tmp, window / 2, small, durable_log=False, sample=False))
+        results.update(replay_small={**on[0], "inserts_per_s": _mean(on)["inserts_per_s"]},
+                       replay_small_nolog=_mean(off), durability_runs={"log": on, "no_log": off})
 
-    one_env = max(n for n, envs in budget.layouts if envs == 1)
+    n_sec, envs_sec = budget.secure_layout
+    layouts = sorted(budget.layouts, key=lambda layout: layout == budget.secure_layout)  # that one last
 
-    def security():
-        plain, secure = alternated(
-            lambda: system_figures(config, tmp, one_env, window, envs_per_actor=1),
-            lambda: system_figures(config, tmp, one_env, window, secure=True, envs_per_actor=1), rounds)
-        results.update(secure=_mean(secure), secure_plain=_mean(plain), security_runs={"tcp": plain, "tls": secure})
+    def system(n: int, envs: int, secure: bool = False) -> dict:
+        return system_figures(config, tmp, n, window, secure=secure, envs_per_actor=envs)
+
+    def security():  # TCP (the last layout run), TLS, TCP, TLS, ...
+        tcp = [next(r for r in results["scaling"] if (r["actors"], r["envs_per_actor"]) == budget.secure_layout)]
+        tls = [system(n_sec, envs_sec, secure=True)]
+        for _ in range(rounds - 1):
+            tcp.append(system(n_sec, envs_sec))
+            tls.append(system(n_sec, envs_sec, secure=True))
+        results.update(secure=_mean(tls), secure_plain=_mean(tcp), security_runs={"tcp": tcp, "tls": tls})
 
     phases = [
         ("bare actor", lambda: results.update(bare_actor_steps_per_s=bare_actor_steps_per_s(config, steps))),
@@ -481,21 +488,22 @@ def run_bench(config: RunConfig, budget: Budget, progress=None) -> dict:
         ("decode", lambda: results.update(decode_us_per_batch64=decode_us_per_batch(64))),
         ("learner service", lambda: results.update(
             learner_service_updates_per_s=learner_service_updates_per_s(config, tmp, window)["updates"])),
-        (f"replay small, log on / off x {rounds}", durability),
+        (f"replay small, log on / off, {rounds} each", durability),
         ("replay large", lambda: results.update(replay_large=replay_figures(config, tmp, window / 2, large))),
         ("sb3", lambda: results.update(sb3=sb3_figures(config, steps, min(200, 10 * steps)))),
     ]
-    for n, envs in budget.layouts:
+    for n, envs in layouts:
         phases.append((f"system {n}x{envs}", lambda n=n, envs=envs: results.setdefault("scaling", []).append(
-            system_figures(config, tmp, n, window, envs_per_actor=envs))))
+            system(n, envs))))
     # What security costs: the same system over mutual TLS + access control and over plain TCP, in turns.
-    phases.append((f"system {one_env}x1 over TCP / mTLS x {rounds}", security))
+    phases.append((f"system {n_sec}x{envs_sec} over mTLS / TCP, {rounds} each", security))
     phases.append(("bare env + encode, bare learner (again)", bare_parts))
     for name, fn in phases:
         if progress is not None:
             progress(name, len(phases))
         log.info("bench: %s", name)
         fn()
+    results["scaling"].sort(key=lambda r: budget.layouts.index((r["actors"], r["envs_per_actor"])))
     best = max(results["scaling"], key=lambda r: r["env_steps_per_s"])
     tls, tcp = results["secure"], results["secure_plain"]
     # The limit from the bare costs before and after the system runs (the machine drifts meanwhile).

@@ -112,3 +112,42 @@ def evaluate(act: Callable[[list], np.ndarray], make_env: Callable[[], object], 
         env.close()
     done.sort(key=lambda e: e.seed)
     return EvalResult(done)
+
+
+@dataclass
+class Flight:
+    """One recorded episode: its last info, return, steps and chase-camera frames (every `frame_every`-th)."""
+
+    info: dict
+    ret: float
+    steps: int
+    frames: list = field(default_factory=list)
+
+
+def fly(env, act: Callable[[object], np.ndarray], seed: int, frame_every: int = 1, max_steps: int | None = None,
+        options: dict | None = None) -> Flight:
+    """Fly one episode of `env` with `act(obs) -> action` (a render_mode="rgb_array" env when frames are
+    wanted; frame_every 0 records none). Stops at termination, truncation or `max_steps`."""
+    obs, info = env.reset(seed=seed, options=options)
+    frames = [env.render()] if frame_every else []
+    ret, steps = 0.0, 0
+    while max_steps is None or steps < max_steps:
+        obs, reward, term, trunc, info = env.step(act(obs))
+        ret += float(reward)
+        steps += 1
+        if frame_every and steps % frame_every == 0:
+            frames.append(env.render())
+        if term or trunc:
+            break
+    return Flight(info, ret, steps, frames)
+
+
+def write_video(path, frames: list, fps: float = 10.0, shrink: int = 1) -> None:
+    """An mp4 (or a looping .gif) of RGB frames, each shrunk by `shrink` in both directions."""
+    import imageio.v2 as imageio
+
+    frames = [f[::shrink, ::shrink] for f in frames] if shrink > 1 else frames
+    if str(path).endswith(".gif"):
+        imageio.mimwrite(path, frames, duration=1.0 / fps, loop=0)
+    else:
+        imageio.mimwrite(path, frames, fps=fps)

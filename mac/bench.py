@@ -34,8 +34,8 @@ def _print_table(r: dict) -> None:
     t.add_row(f"replay ingest/s: durable log on vs off (same size, {r['rounds']} runs each, in turns)",
               f"{r['replay_small']['inserts_per_s']:,.0f}",
               f"{r['replay_small_nolog']['inserts_per_s']:,.0f}", f"{r['durability_ratio']:.2f}")
-    t.add_row(f"system env steps/s: mTLS + access control vs plain TCP ({r['secure']['actors']} actors, "
-              f"{r['rounds']} runs each, in turns)",
+    t.add_row(f"system env steps/s: mTLS + access control vs plain TCP ({r['secure']['actors']} actors x "
+              f"{r['secure']['envs_per_actor']} envs, {r['rounds']} runs each, in turns)",
               f"{r['secure']['env_steps_per_s']:.0f}",
               f"{r['secure_plain']['env_steps_per_s']:.0f}", f"{r['security_ratio']:.2f}")
     t.add_row(f"env steps/s: MAC ({r['best_actors']} actors x {r['best_envs_per_actor']} envs) vs SB3 DDPG",

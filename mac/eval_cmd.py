@@ -101,25 +101,16 @@ def _evaluate_scripted(make, episodes: int, seed: int, morphology: str):
 
 
 def _video(path: Path, morphology, obs_mode, gap_width, max_steps, seed, pol, proprio: bool) -> None:
-    import imageio.v2 as imageio
-
+    from common.evaluate import fly, write_video
     from common.sim.scripted import ScriptedPilot
 
     env = _env_factory(morphology, obs_mode, gap_width, max_steps, render=True, proprio=proprio)()
-    obs, _ = env.reset(seed=seed, options={"start": "normal"})
-    pilot = ScriptedPilot(env.unwrapped, squeeze=morphology == "squeezable") if pol is None else None
-    frames = [env.render()]
-    for _ in range(max_steps):
-        a = pilot.act() if pilot is not None else pol.act([obs])[0]
-        obs, _, term, trunc, _ = env.step(a)
-        frames.append(env.render())
-        if term or trunc:
-            break
-    env.close()
-    frames = frames[::2]
-    if path.suffix == ".gif":
-        frames = [f[::2, ::2] for f in frames]
-        imageio.mimwrite(path, frames, duration=0.1, loop=0)
+    if pol is None:
+        pilot = ScriptedPilot(env.unwrapped, squeeze=morphology == "squeezable")
+        act = lambda _obs: pilot.act()  # noqa: E731  (the pilot reads the env's own state)
     else:
-        imageio.mimwrite(path, frames, fps=10)
-    log.info("wrote %s (%d frames)", path, len(frames))
+        act = lambda obs: pol.act([obs])[0]  # noqa: E731
+    flight = fly(env, act, seed, frame_every=2, max_steps=max_steps, options={"start": "normal"})
+    env.close()
+    write_video(path, flight.frames, shrink=2 if path.suffix == ".gif" else 1)
+    log.info("wrote %s (%d frames)", path, len(flight.frames))

@@ -23,6 +23,7 @@ def sim(
     """Fly episodes and print each one's outcome (steps, return, success, gap passage, collision)."""
     import gymnasium as gym
 
+    from common.evaluate import fly, write_video
     from common.sim.scripted import ScriptedPilot
 
     if policy not in ("scripted", "random"):
@@ -33,31 +34,26 @@ def sim(
     )
     pilot = ScriptedPilot(env.unwrapped, squeeze=morphology == "squeezable")
     rng = np.random.default_rng(seed)
+
+    def act(obs):
+        return pilot.act(obs) if policy == "scripted" else rng.uniform(-1, 1, 5).astype(np.float32)
+
     frames: list[np.ndarray] = []
     successes = 0
     for k in range(episodes):
-        obs, info = env.reset(seed=seed + k)
-        ret, steps = 0.0, 0
-        while True:
-            action = pilot.act(obs) if policy == "scripted" else rng.uniform(-1, 1, 5).astype(np.float32)
-            obs, reward, terminated, truncated, info = env.step(action)
-            ret += reward
-            steps += 1
-            if video and steps % 2 == 0:
-                frames.append(env.render())
-            if terminated or truncated:
-                break
+        flight = fly(env, act, seed + k, frame_every=2 if video else 0)
+        frames += flight.frames
+        info = flight.info
         successes += int(info["is_success"])
         outcome = "success" if info["is_success"] else "collision" if info["collision"] else (
             "left hallway" if info["out_of_bounds"] else "time limit")
         typer.echo(
-            f"episode {k}: {outcome:12s} steps={steps:4d} return={ret:8.2f} gap_passed={info['gap_passed']} "
-            f"xi={info['xi']:.2f} distance_to_person={info['distance_to_person']:.2f} m"
+            f"episode {k}: {outcome:12s} steps={flight.steps:4d} return={flight.ret:8.2f} "
+            f"gap_passed={info['gap_passed']} xi={info['xi']:.2f} "
+            f"distance_to_person={info['distance_to_person']:.2f} m"
         )
     typer.echo(f"{successes}/{episodes} episodes reached the person ({morphology}, {policy} policy)")
     env.close()
     if video and frames:
-        import imageio.v2 as imageio
-
-        imageio.mimwrite(video, frames, fps=10)
+        write_video(video, frames)
         log.info("wrote %s (%d frames)", video, len(frames))

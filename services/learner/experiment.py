@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from common.config import RunConfig, to_toml
-from common.evaluate import evaluate, wilson_interval
+from common.evaluate import evaluate, fly, wilson_interval, write_video
 from common.nets.policy_file import load_policy
 from common.persist import atomic_write
 from common.service import pid_alive
@@ -371,29 +371,22 @@ def make_plots(out: Path, plan: ExperimentPlan, runs: list[dict]) -> list[str]:
 
 def make_gif(policy_path: Path, body: str, plan: ExperimentPlan, path: Path) -> None:
     import gymnasium as gym
-    import imageio.v2 as imageio
 
     pol = load_policy(policy_path)
     max_steps = min(plan.eval_max_steps, 400)
     env = gym.make("mac/SqueezeDrone-v0", morphology=body, obs_mode=pol.obs_mode, render_mode="rgb_array",
                    proprio=bool(pol.env.get("proprio", False)),
                    max_episode_steps=max_steps)
-    best_frames: list = []
+    best = None
     for k in range(min(plan.eval_episodes, 5)):  # the first held-out scene it passes, else the first one
-        obs, _ = env.reset(seed=plan.eval_seed + k, options={"start": "normal"})
-        frames = [env.render()]
-        for _ in range(max_steps):
-            obs, _, term, trunc, info = env.step(pol.act([obs])[0])
-            frames.append(env.render())
-            if term or trunc:
-                break
-        if not best_frames or info["gap_passed"]:
-            best_frames = frames
-        if info["gap_passed"]:
+        flight = fly(env, lambda obs: pol.act([obs])[0], plan.eval_seed + k, frame_every=3, max_steps=max_steps,
+                     options={"start": "normal"})
+        if best is None or flight.info["gap_passed"]:
+            best = flight
+        if flight.info["gap_passed"]:
             break
     env.close()
-    small = [f[::3, ::3] for f in best_frames[::3]]
-    imageio.mimwrite(path, small, duration=0.15, loop=0)
+    write_video(path, best.frames, fps=1 / 0.15, shrink=3)
 
 
 def write_report(out: Path, plan: ExperimentPlan, summary: dict, plots: list[str]) -> None:
