@@ -323,6 +323,19 @@ def _sample_rate(endpoint: str, run: str, seconds: float, in_flight: int = 16) -
     return rate
 
 
+def _idle_cores(since: tuple[int, int] | None = None):
+    """Idle CPU (idle + iowait) from /proc/stat: the counters now, or the idle cores since `since`."""
+    try:
+        with open("/proc/stat") as f:
+            t = [int(x) for x in f.readline().split()[1:9]]
+    except OSError:  # not Linux
+        return None
+    now = (t[3] + t[4], sum(t))
+    if since is None:
+        return now
+    return len(os.sched_getaffinity(0)) * (now[0] - since[0]) / max(1, now[1] - since[1])
+
+
 def system_figures(base: RunConfig, tmp: Path, actors: int, seconds: float, secure: bool = False,
                    envs_per_actor: int | None = None) -> dict:
     """The whole program (replay, learner, N actors of `envs_per_actor` envs each, default the config's) at
@@ -340,7 +353,9 @@ def system_figures(base: RunConfig, tmp: Path, actors: int, seconds: float, secu
         fields = {f"a{i}": ("actor", str(i), "env_steps") for i in range(actors)}
         fields.update(updates=("learner", "0", "updates"), inserts=("replay", "0", "total_inserted"),
                       sampled=("replay", "0", "total_sampled"))
+        idle0 = _idle_cores()
         w = run.window(seconds, fields)
+        idle = _idle_cores(idle0) if idle0 else None
         lrn = run.stats("learner")
         return {
             "actors": actors,
@@ -351,6 +366,7 @@ def system_figures(base: RunConfig, tmp: Path, actors: int, seconds: float, secu
             "updates_per_env_step": w["updates"] / max(1e-9, sum(w[f"a{i}"] for i in range(actors))),
             "replay_inserts_per_s": w["inserts"],
             "replay_samples_per_s": w["sampled"],
+            "idle_cores": idle,  # the machine's, over about the window: what no process used
             "policy_lag_mean": lrn.get("lag_mean"),
             "policy_lag_max": lrn.get("lag_max"),
         }
