@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import logging
 import os
+import shutil
 import tempfile
 import threading
 import time
@@ -379,6 +380,7 @@ def sb3_figures(config: RunConfig, steps: int, learning_starts: int) -> dict:
     import torch
     from stable_baselines3 import DDPG as SB3DDPG
     from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.logger import Logger
     from stable_baselines3.common.noise import NormalActionNoise
 
     torch.set_num_threads(1)
@@ -418,6 +420,7 @@ def sb3_figures(config: RunConfig, steps: int, learning_starts: int) -> dict:
     # weight decay is Table 1's, as in MAC's learner.
     for group in model.critic.optimizer.param_groups:
         group["weight_decay"] = lc.critic_weight_decay
+    model.set_logger(Logger(None, []))  # SB3's default logger makes a folder in /tmp for every model
     clock = Clock()
     model.learn(total_timesteps=learning_starts + steps, callback=clock)
     elapsed = time.perf_counter() - clock.t0
@@ -514,11 +517,14 @@ def run_bench(config: RunConfig, budget: Budget, progress=None) -> dict:
     # What security costs: the same system over mutual TLS + access control and over plain TCP, in turns.
     phases.append((f"system {n_sec}x{envs_sec} over mTLS / TCP, {rounds} each", security))
     phases.append(("bare env + encode, bare learner (again)", bare_parts))
-    for name, fn in phases:
-        if progress is not None:
-            progress(name, len(phases))
-        log.info("bench: %s", name)
-        fn()
+    try:
+        for name, fn in phases:
+            if progress is not None:
+                progress(name, len(phases))
+            log.info("bench: %s", name)
+            fn()
+    finally:  # the replay floods leave gigabytes of log there
+        shutil.rmtree(tmp, ignore_errors=True)
     results["scaling"].sort(key=lambda r: budget.layouts.index((r["actors"], r["envs_per_actor"])))
     best = max(results["scaling"], key=lambda r: r["env_steps_per_s"])
     tls, tcp = results["secure"], results["secure_plain"]

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import tempfile
+from pathlib import Path
 
 import pytest
 
@@ -17,7 +19,11 @@ REQUIRED = ("actor_overhead_ratio", "learner_ratio", "replay_inserts_per_s", "re
 
 @pytest.mark.slow
 def test_bench_tiny_budget(tmp_path):
+    temp = Path(tempfile.gettempdir())
+    before = {p: set(temp.glob(p)) for p in ("mac-bench-*", "SB3-*")}
     results = run_bench(load_config(None), TINY)
+    for pattern, old in before.items():  # its run folders (replay logs: gigabytes) and SB3's logger folders
+        assert set(temp.glob(pattern)) <= old, pattern
     for key in REQUIRED:
         assert results[key] > 0, key
     assert results["bare_actor_steps_per_s"] > 0 and results["actor_service_steps_per_s"] > 0
