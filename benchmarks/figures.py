@@ -324,17 +324,14 @@ def _sample_rate(endpoint: str, run: str, seconds: float, in_flight: int = 16) -
     return rate
 
 
-def _idle_cores(since: tuple[int, int] | None = None):
-    """Idle CPU (idle + iowait) from /proc/stat: the counters now, or the idle cores since `since`."""
+def _cpu_counters() -> tuple[int, int] | None:
+    """(idle + iowait, all) jiffies of the machine from /proc/stat; None where there is none (not Linux)."""
     try:
         with open("/proc/stat") as f:
             t = [int(x) for x in f.readline().split()[1:9]]
-    except OSError:  # not Linux
+    except OSError:
         return None
-    now = (t[3] + t[4], sum(t))
-    if since is None:
-        return now
-    return len(os.sched_getaffinity(0)) * (now[0] - since[0]) / max(1, now[1] - since[1])
+    return t[3] + t[4], sum(t)
 
 
 def system_figures(base: RunConfig, tmp: Path, actors: int, seconds: float, secure: bool = False,
@@ -354,20 +351,24 @@ def system_figures(base: RunConfig, tmp: Path, actors: int, seconds: float, secu
         fields = {f"a{i}": ("actor", str(i), "env_steps") for i in range(actors)}
         fields.update(updates=("learner", "0", "updates"), inserts=("replay", "0", "total_inserted"),
                       sampled=("replay", "0", "total_sampled"))
-        idle0 = _idle_cores()
+        before = _cpu_counters()
         w = run.window(seconds, fields)
-        idle = _idle_cores(idle0) if idle0 else None
+        after = _cpu_counters()
+        # the machine's idle cores over about the window: what no process used
+        idle = (len(os.sched_getaffinity(0)) * (after[0] - before[0]) / max(1, after[1] - before[1])
+                if before and after else None)
         lrn = run.stats("learner")
+        steps = sum(w[f"a{i}"] for i in range(actors))
         return {
             "actors": actors,
             "envs_per_actor": envs,
-            "env_steps_per_s": sum(w[f"a{i}"] for i in range(actors)),
+            "env_steps_per_s": steps,
             "updates_per_s": w["updates"],
             # what the limiter held over the window (configured: samples_per_insert / batch_size)
-            "updates_per_env_step": w["updates"] / max(1e-9, sum(w[f"a{i}"] for i in range(actors))),
+            "updates_per_env_step": w["updates"] / max(1e-9, steps),
             "replay_inserts_per_s": w["inserts"],
             "replay_samples_per_s": w["sampled"],
-            "idle_cores": idle,  # the machine's, over about the window: what no process used
+            "idle_cores": idle,
             "policy_lag_mean": lrn.get("lag_mean"),
             "policy_lag_max": lrn.get("lag_max"),
         }
@@ -455,7 +456,8 @@ TINY = Budget(1.0, 20, (1_000, 4_000), ((1, 1),), (1, 1), "tiny", rounds=1)  # t
 
 
 def _mean(records: list[dict]) -> dict:
-    """Field-wise mean of figure records (floats averaged, anything else taken from the first)."""
+    """Field-wise mean of figure records: floats averaged over the records that have them, anything else
+    taken from the first."""
     out = dict(records[0])
     for k, v in out.items():
         if isinstance(v, float):
@@ -482,8 +484,8 @@ def run_bench(config: RunConfig, budget: Budget, progress=None) -> dict:
         for k in range(rounds):
             on.append(replay_figures(config, tmp, window / 2, small, sample=k == 0))
             off.append(replay_figures(config, tmp, window / 2, small, durable_log=False, sample=False))
-        results.update(replay_small={**on[0], "inserts_per_s": _mean(on)["inserts_per_s"]},
-                       replay_small_nolog=_mean(off), durability_runs={"log": on, "no_log": off})
+        results.update(replay_small=_mean(on), replay_small_nolog=_mean(off),
+                       durability_runs={"log": on, "no_log": off})
 
     n_sec, envs_sec = budget.secure_layout
     layouts = sorted(budget.layouts, key=lambda layout: layout == budget.secure_layout)  # that one last

@@ -105,11 +105,11 @@ def _video(path: Path, morphology, obs_mode, gap_width, max_steps, seed, pol, pr
     from common.sim.scripted import ScriptedPilot
 
     env = _env_factory(morphology, obs_mode, gap_width, max_steps, render=True, proprio=proprio)()
-    if pol is None:
-        pilot = ScriptedPilot(env.unwrapped, squeeze=morphology == "squeezable")
-        act = lambda _obs: pilot.act()  # noqa: E731  (the pilot reads the env's own state)
-    else:
-        act = lambda obs: pol.act([obs])[0]  # noqa: E731
+    pilot = ScriptedPilot(env.unwrapped, squeeze=morphology == "squeezable") if pol is None else None
+
+    def act(obs):  # the scripted pilot reads the env's own state
+        return pilot.act() if pilot is not None else pol.act([obs])[0]
+
     flight = fly(env, act, seed, frame_every=2, max_steps=max_steps, options={"start": "normal"})
     env.close()
     write_video(path, flight.frames, shrink=2 if path.suffix == ".gif" else 1)
