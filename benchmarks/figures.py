@@ -27,10 +27,11 @@ from pathlib import Path
 
 import numpy as np
 
-from common import bus, protocol
+from common.agent.spec import OBS_DIM
+from common.agent.types import ACT_DIM
 from common.config import RunConfig, to_toml
-from common.protocol import ACT_DIM, OBS_DIM
 from common.stats import number
+from common.wire import bus, protocol
 
 log = logging.getLogger("benchmarks")
 
@@ -52,8 +53,8 @@ def bare_actor_steps_per_s(config: RunConfig, steps: int) -> float:
     one process: what the actor service does minus the bus."""
     import torch
 
+    from common.agent.actor import ActorCore, Noise
     from common.nets.policy import Actor
-    from services.actor.core import ActorCore, Noise
 
     torch.set_num_threads(1)
     env, encoder = _encoded_env(config)
@@ -129,7 +130,7 @@ def decode_us_per_batch(rows: int = 64, calls: int = 500) -> float:
 
 def synthetic_batch(n: int, seed: int = 0) -> protocol.TransitionBatch:
     rng = np.random.default_rng(seed)
-    b = protocol.TransitionBatch.zeros(n)
+    b = protocol.TransitionBatch.zeros(n, OBS_DIM)
     b.obs[:] = rng.normal(size=b.obs.shape)
     b.next_obs[:] = rng.normal(size=b.obs.shape)
     b.action[:] = rng.uniform(-1, 1, b.action.shape)
@@ -141,7 +142,7 @@ def synthetic_batch(n: int, seed: int = 0) -> protocol.TransitionBatch:
 def bare_learner_updates_per_s(config: RunConfig, updates: int) -> float:
     import torch
 
-    from services.learner.ddpg import DDPG
+    from common.agent.learner import DDPG
 
     torch.set_num_threads(config.learner.torch_threads)
     torch.set_flush_denormal(True)  # as the learner service does
@@ -161,13 +162,13 @@ class ServiceRun:
 
     def __init__(self, base: RunConfig, layout: list[tuple[str, str]], tmp: Path, name: str, secure: bool = False,
                  **sections):
-        from mac.supervisor import Supervisor
+        from common.runtime.supervisor import Supervisor
 
         listen = bus.free_tls_endpoint() if secure else bus.free_tcp_endpoint()
         cfg = replace(base, run=name, run_dir=str(tmp), listen=listen, stats_interval_s=0.5,
                       bus=replace(base.bus, secure=secure, certs=""))
         if secure:  # mutual TLS and default-deny access control, certificates in the run folder
-            from common.certs import make_certs
+            from common.wire.certs import make_certs
 
             make_certs(cfg.cert_dir, [sid for s, sid in layout if s == "actor"], run=name)
         for section, values in sections.items():

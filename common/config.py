@@ -36,7 +36,7 @@ ALGOS = ("ddpg", "td3")
 
 @dataclass(frozen=True)
 class DDPGConfig:
-    """DDPG / TD3 hyperparameters, declared once. The pure core (services/learner/ddpg.py) takes exactly
+    """DDPG / TD3 hyperparameters, declared once. The pure core (common/agent/learner.py) takes exactly
     this; `[learner]` and `[teacher]` extend it (their TOML keys are these names, with their own defaults)
     and hand the core `section.algorithm()`. Defaults: the paper's Table 1."""
 
@@ -241,16 +241,10 @@ class RunConfig:
 
     @property
     def obs_dim(self) -> int:
-        """The policy input's size: the env's state vector, or the VAE latent + xi (+ proprioception)."""
-        from common.protocol import OBS_DIM
+        """The policy input's size (`common.agent.spec.ObsSpec`)."""
+        from common.agent.spec import ObsSpec
 
-        if self.env.obs_mode == "state":
-            from common.sim.env import STATE_DIM
-
-            return STATE_DIM
-        from common.sim.env import PROPRIO_FIELDS
-
-        return OBS_DIM + (len(PROPRIO_FIELDS) if self.env.proprio else 0)
+        return ObsSpec.of(self.env).dim
 
 
 @dataclass(frozen=True)
@@ -405,7 +399,7 @@ def required_error_buffer(samples_per_insert: float, insert_batch: int, sample_b
 
 def _validate(c: RunConfig) -> None:
     """Every rule in one place: ranges per field and the rules that tie fields together."""
-    from common.protocol import MAX_BATCH, MAX_N_STEPS
+    from common.wire.protocol import MAX_BATCH, MAX_N_STEPS
 
     def rng(name: str, value, lo=None, hi=None):
         ok = (lo is None or value >= lo) and (hi is None or value <= hi)

@@ -19,8 +19,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from common import bus, protocol
 from common.config import RunConfig
+from common.wire import bus, protocol
 
 log = logging.getLogger(__name__)
 
@@ -36,7 +36,7 @@ def bus_settings(config: RunConfig, name: str) -> dict[str, Any]:
     if config.bus.max_message_size:
         out["max_message_size"] = config.bus.max_message_size
     if config.bus.secure:
-        from common import certs
+        from common.wire import certs
 
         out["tls"] = certs.load_identity(config.cert_dir, name).tls
     return out
@@ -204,20 +204,3 @@ def service_main(name: str, run: Callable[..., None], argv: list[str] | None = N
     bus.init_zenoh_logging()  # Zenoh's own errors (RUST_LOG overrides the level)
     config = load_config(args.config)
     run(config, connect=args.connect or [config.listen], service_id=args.id, resume=args.resume)
-
-
-def pid_alive(pid) -> bool:
-    """Whether process `pid` runs (a zombie, exited but not yet reaped, counts as gone)."""
-    if not isinstance(pid, int) or isinstance(pid, bool) or pid <= 0:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    try:
-        with open(f"/proc/{pid}/stat") as fh:
-            return fh.read().split(")")[-1].split()[0] != "Z"
-    except OSError:
-        return True

@@ -11,7 +11,7 @@ import time
 from collections import OrderedDict
 from collections.abc import Callable
 
-from common import protocol
+from common.wire import protocol
 
 
 def number(fields: dict, key: str, default: float = 0.0) -> float:

@@ -130,8 +130,8 @@ def locked(connect: str, run: str, certs: str, actor_id: str) -> dict:
     sys.path.insert(0, str(ROOT))
     import zenoh
 
-    from common import bus, protocol
-    from common import certs as certs_lib
+    from common.wire import bus, protocol
+    from common.wire import certs as certs_lib
 
     host_port = connect.split("/", 1)[1]
     try:

@@ -19,7 +19,7 @@ def certs(
     force: Annotated[bool, typer.Option("--force", help="Remake the CA and every certificate, even valid "
                                         "ones (every identity then needs its new files).")] = False,
     run: Annotated[str | None, typer.Option("--run", help="Also write acl.json: the router's access control "
-                                            "for this run name (as common.bus.acl_config builds it).")] = None,
+                                            "for this run name (as common.wire.bus.acl_config builds it).")] = None,
     table: Annotated[bool, typer.Option("--table", help="Print every key expression with the identities and "
                                         "message kinds the access control allows on it (needs --run).")] = False,
     host: Annotated[list[str] | None, typer.Option("--host", help="Another address or DNS name every "
@@ -30,10 +30,10 @@ def certs(
 
     Valid existing files are kept, so re-running with more --actors adds only the new ones. Keys are
     EC P-256, written 0600; the router's certificate names 127.0.0.1 and localhost. A service uses its
-    files through common.certs.load_identity(OUT, NAME).tls; see docs/secure-bus.md.
+    files through common.wire.certs.load_identity(OUT, NAME).tls; see docs/secure-bus.md.
     """
-    from common import bus
-    from common import certs as certs_lib
+    from common.wire import bus
+    from common.wire import certs as certs_lib
 
     if table and run is None:
         raise typer.BadParameter("--table needs --run (the key expressions are under mac/<run>/)")

@@ -28,13 +28,13 @@ from typing import Annotated
 
 import typer
 
-from common import bus, protocol
 from common.config import load_config
+from common.runtime import runlock
+from common.runtime.supervisor import read_state
 from common.service import bus_settings
 from common.stats import StatsBoard
-from mac import runlock
+from common.wire import bus, protocol
 from mac.run_cmd import pick_run
-from mac.supervisor import read_state
 
 log = logging.getLogger("mac.chaos")
 
@@ -142,7 +142,7 @@ def chaos(
     rng = random.Random(seed)
     monitor = ChaosMonitor()
     keys = protocol.Keys(run)
-    logging.getLogger("common.bus").setLevel(logging.WARNING)
+    logging.getLogger("common.wire.bus").setLevel(logging.WARNING)
     with bus.open_session(mode="client", connect=[cfg.listen], **bus_settings(cfg, "operator")) as session:
         def on_weights(sample) -> None:
             try:

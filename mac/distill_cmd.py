@@ -31,8 +31,8 @@ def distill(
     import torch
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
+    from common.local.distill import Distiller
     from common.nets.policy_file import PolicyFileError, load_policy
-    from services.learner.distill import Distiller
 
     torch.set_num_threads(1)  # small nets: more threads only contend with envs and other jobs
     try:

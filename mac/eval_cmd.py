@@ -27,7 +27,7 @@ def eval_cmd(
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")] = False,
 ) -> None:
     """Evaluate a policy: success, gap passage, collisions by kind, timeouts, return, xi at the wall."""
-    from common.evaluate import evaluate
+    from common.agent.evaluate import evaluate
     from common.nets.policy_file import PolicyFileError, load_policy
 
     summary_extra: dict = {}
@@ -84,7 +84,7 @@ def _env_factory(morphology: str, obs_mode: str, gap_width: float, max_steps: in
 
 
 def _evaluate_scripted(make, episodes: int, seed: int, morphology: str):
-    from common.evaluate import evaluate
+    from common.agent.evaluate import evaluate
     from common.sim.scripted import ScriptedPilot
 
     envs: list = []
@@ -101,7 +101,7 @@ def _evaluate_scripted(make, episodes: int, seed: int, morphology: str):
 
 
 def _video(path: Path, morphology, obs_mode, gap_width, max_steps, seed, pol, proprio: bool) -> None:
-    from common.evaluate import fly, write_video
+    from common.agent.evaluate import fly, write_video
     from common.sim.scripted import ScriptedPilot
 
     env = _env_factory(morphology, obs_mode, gap_width, max_steps, render=True, proprio=proprio)()

@@ -10,7 +10,7 @@ from typing import Annotated
 import typer
 
 log = logging.getLogger("mac.experiment")
-BODY_NAMES = ("squeezable", "fixed", "fixed-h")  # services.learner.experiment.BODIES, without importing torch
+BODY_NAMES = ("squeezable", "fixed", "fixed-h")  # common.local.experiment.BODIES, without importing torch
 
 
 def experiment(
@@ -39,7 +39,7 @@ def experiment(
     from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
     from common.config import ConfigError, load_config
-    from services.learner.experiment import BODIES, ExperimentPlan, run_experiment
+    from common.local.experiment import BODIES, ExperimentPlan, run_experiment
 
     body_list = tuple(b.strip() for b in bodies.split(",") if b.strip())
     bad = [b for b in body_list if b not in BODIES]

@@ -26,8 +26,8 @@ from typing import Annotated
 import typer
 import zenoh
 
-from common import bus
 from common.config import DEFAULT_ENDPOINT
+from common.wire import bus
 
 log = logging.getLogger("mac.router")
 
@@ -80,7 +80,7 @@ def router(
     try:
         tls = None
         if certs is not None:
-            from common.certs import load_identity
+            from common.wire.certs import load_identity
 
             tls = load_identity(certs, "router").tls
             if acl is None and (certs / "acl.json").exists():

@@ -14,10 +14,10 @@ from typing import Annotated
 
 import typer
 
-from common import protocol
 from common.config import ConfigError, RunConfig, RunPaths, load_config, to_toml
-from mac import runlock
-from mac.supervisor import Supervisor, read_state
+from common.runtime import runlock
+from common.runtime.supervisor import Supervisor, read_state
+from common.wire import protocol
 
 log = logging.getLogger("mac.run")
 
@@ -206,7 +206,7 @@ def up(
         if fresh:
             _clear_run_folder(cfg.path)
         if cfg.bus.secure:  # a CA and a certificate per identity (valid ones are kept)
-            from common.certs import make_certs
+            from common.wire.certs import make_certs
 
             host = cfg.listen.split("/", 1)[1].rsplit(":", 1)[0].strip("[]")
             extra = () if host in ("127.0.0.1", "localhost") else (host,)
@@ -318,7 +318,7 @@ def down(
 
 
 def _down_over_bus(run: str, path: Path, connect: str | None, certs: Path | None, timeout: float) -> None:
-    from common import bus
+    from common.wire import bus
     from mac.status_cmd import operator_settings
 
     state = read_state(path) or {}

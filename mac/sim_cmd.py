@@ -23,7 +23,7 @@ def sim(
     """Fly episodes and print each one's outcome (steps, return, success, gap passage, collision)."""
     import gymnasium as gym
 
-    from common.evaluate import fly, write_video
+    from common.agent.evaluate import fly, write_video
     from common.sim.scripted import ScriptedPilot
 
     if policy not in ("scripted", "random"):

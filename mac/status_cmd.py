@@ -10,12 +10,12 @@ from typing import Annotated
 
 import typer
 
-from common import bus
 from common.config import DEFAULT_ENDPOINT, load_config
+from common.runtime.supervisor import read_state
 from common.service import bus_settings
 from common.stats import StatsBoard
+from common.wire import bus
 from mac.run_cmd import pick_run
-from mac.supervisor import read_state
 
 
 def operator_settings(run_path: Path, certs: Path | None) -> dict:
@@ -107,7 +107,7 @@ def status(
     if connect is None:
         state = read_state(run_dir / run)
         connect = state["listen"] if state and state.get("listen") else DEFAULT_ENDPOINT
-    logging.getLogger("common.bus").setLevel(logging.WARNING)  # keep the table (or the JSON) alone
+    logging.getLogger("common.wire.bus").setLevel(logging.WARNING)  # keep the table (or the JSON) alone
     try:
         settings = operator_settings(run_dir / run, certs)
         session = bus.open_session(mode="client", connect=[connect], **settings)
@@ -168,7 +168,7 @@ def _experiment_table(rows: list[dict], title: str):
 
 
 def _experiment_status(folder: Path, as_json: bool, once: bool) -> None:
-    from services.learner.experiment import experiment_status
+    from common.local.experiment import experiment_status
 
     def rows() -> list[dict]:
         try:

@@ -25,7 +25,7 @@ def teacher(
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
     from common.config import ConfigError, load_config, to_toml
-    from services.learner.teacher import TeacherTrainer
+    from common.local.teacher import TeacherTrainer
 
     overrides = {"env.morphology": morphology, "teacher.steps": steps, "seed": seed}
     try:

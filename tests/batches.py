@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.protocol import ACT_DIM, OBS_DIM, TransitionBatch
+from common.agent.spec import OBS_DIM
+from common.agent.types import ACT_DIM, TransitionBatch
 
 
 def make_batch(n: int = 64, seed: int = 0, obs_dim: int = OBS_DIM, act_dim: int = ACT_DIM,

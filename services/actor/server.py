@@ -24,13 +24,13 @@ import numpy as np
 import torch
 import zenoh
 
-from common import protocol
+from common.agent.actor import ActorCore, Noise
 from common.config import RunConfig
 from common.nets.policy import Actor
 from common.nets.vae import DepthEncoder
-from common.protocol import ACT_DIM, FIELD_NAMES, TransitionBatch
 from common.service import RateMeter, ServiceShell
-from services.actor.core import ActorCore, Noise
+from common.wire import protocol
+from common.wire.protocol import ACT_DIM, FIELD_NAMES, TransitionBatch
 
 log = logging.getLogger(__name__)
 

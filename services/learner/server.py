@@ -20,13 +20,14 @@ import numpy as np
 import torch
 import zenoh
 
-from common import protocol
+from common.agent.learner import DDPG
+from common.agent.spec import OBS_DIM
+from common.agent.types import ACT_DIM
 from common.config import RunConfig
 from common.persist import Persister, clean_temp, load_generations, previous
-from common.protocol import ACT_DIM, OBS_DIM
 from common.service import RateMeter, ServiceShell
 from common.stats import StatsBoard, number
-from services.learner.ddpg import DDPG
+from common.wire import protocol
 
 log = logging.getLogger(__name__)
 

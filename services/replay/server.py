@@ -20,14 +20,15 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from common import protocol
-from common.buffer import ReplayBuffer
+from common.agent.buffer import ReplayBuffer
+from common.agent.rate_limiter import RateLimiter
+from common.agent.spec import OBS_DIM
+from common.agent.types import ACT_DIM
 from common.config import RunConfig
 from common.persist import Persister, atomic_write, clean_temp, load_generations, previous
-from common.protocol import ACT_DIM, OBS_DIM
 from common.service import RateMeter, ServiceShell
+from common.wire import protocol
 from services.replay.log import ReplayLog, read_segments
-from services.replay.rate_limiter import RateLimiter
 from services.replay.streams import StreamTracker
 
 log = logging.getLogger(__name__)

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
-from common.protocol import ActorMark, Stream
+from common.wire.protocol import ActorMark, Stream
 
 
 @dataclass

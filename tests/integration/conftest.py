@@ -11,9 +11,9 @@ from pathlib import Path
 
 import pytest
 
-from common import bus
 from common.service import service_command
 from common.stats import StatsBoard
+from common.wire import bus
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -9,13 +9,14 @@ import numpy as np
 import pytest
 import zenoh
 
-from common import bus
-from common import protocol as P
-from common.protocol import TransitionBatch
+from common.agent.spec import OBS_DIM
+from common.wire import bus
+from common.wire import protocol as P
+from common.wire.protocol import TransitionBatch
 from tests import batches
 
 pytestmark = pytest.mark.timeout(60)
-OBS, ACT = P.OBS_DIM, P.ACT_DIM
+OBS, ACT = OBS_DIM, P.ACT_DIM
 KEYS = P.Keys("itest")
 BLOCK = zenoh.CongestionControl.BLOCK  # Zenoh puts default to DROP under congestion
 

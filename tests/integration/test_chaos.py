@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from mac import runlock
+from common.runtime import runlock
 from mac.chaos_cmd import ChaosMonitor
 from tests.integration.conftest import write_config
 from tests.integration.test_mac_up import mac

@@ -20,9 +20,9 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from common import bus
 from common.config import load_config
 from common.nets.vae import default_vae_path
+from common.wire import bus
 from tests.integration.conftest import ROOT, StatsWatch, wait_until, write_config
 
 DEPLOY = ROOT / "deploy"
@@ -178,7 +178,7 @@ def test_compose_file_validates_and_wires_a_locked_star(files):
 
 # ------------------------------------------------------------------------------------------------ configs
 def test_run_config_and_zenoh_client_config_agree(tmp_path):
-    from common.certs import load_identity, make_certs
+    from common.wire.certs import load_identity, make_certs
 
     config = load_config(DEPLOY / "config" / "mac.toml")
     assert config.listen == ROUTER_ENDPOINT and config.run_dir == "/runs"
@@ -191,7 +191,7 @@ def test_run_config_and_zenoh_client_config_agree(tmp_path):
     parsed = zenoh.Config.from_file(str(DEPLOY / "zenoh" / "client.json5"))
     assert json.loads(parsed.get_json("scouting/multicast/enabled")) is False
     assert json.loads(parsed.get_json("mode")) == "client"
-    # client.json5 states what common.bus builds in code for a secure operator session (files in certs/).
+    # client.json5 states what common.wire.bus builds in code for a secure operator session (files in certs/).
     make_certs(tmp_path / "certs", 0)
     tls = load_identity(tmp_path / "certs", "operator").tls
     built = bus.zenoh_config(mode="client", connect=["tls/127.0.0.1:7447"], tls=tls)
@@ -243,7 +243,7 @@ CLAIMANT = "echo id=$ACTOR_ID; ls \"$MAC_CERTS_DIR\"; " \
 @pytest.mark.skipif(os.geteuid() != 0 or not shutil.which("setpriv") or not shutil.which("flock"),
                     reason="deploy/entrypoint.sh drops root with setpriv and claims with flock: run as root")
 def test_entrypoint_hands_each_actor_one_free_identity_and_drops_root():
-    from common.certs import make_certs
+    from common.wire.certs import make_certs
 
     tmp_path = Path(tempfile.mkdtemp(prefix="mac-entrypoint-"))  # pytest's tmp_path is 0700: nobody cannot enter
     tmp_path.chmod(0o755)

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 import torch
 
+from common.agent.evaluate import evaluate, wilson_interval
 from common.config import EnvConfig, TeacherConfig
-from common.evaluate import evaluate, wilson_interval
+from common.local.teacher import TeacherTrainer, make_state_env
 from common.nets.policy_file import PolicyFileError, load_policy
-from services.learner.teacher import TeacherTrainer, make_state_env
 
 EVAL_KEYS = {"episodes", "success_rate", "success_ci95", "gap_pass_rate", "collision_rate", "timeout_rate",
              "mean_return", "mean_xi_at_wall", "collisions_by_kind", "out_of_bounds_rate"}

@@ -66,7 +66,7 @@ def test_tiny_experiment_writes_everything_and_resumes(tmp_path):
 
 def test_status_of_an_experiment_in_flight(tmp_path):
     """A run's progress file says where it is; a dead writer shows as interrupted, a missing run as waiting."""
-    from services.learner.experiment import ProgressFile, experiment_status
+    from common.local.experiment import ProgressFile, experiment_status
 
     out = tmp_path / "exp"
     (out / "runs").mkdir(parents=True)

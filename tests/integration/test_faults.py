@@ -77,7 +77,7 @@ def test_router_restart_the_services_reconnect_and_nothing_is_lost(tmp_path, end
         services.procs.append(p)
         return p
 
-    from common import bus
+    from common.wire import bus
 
     router_proc = start_router()
     time.sleep(2.0)
@@ -105,7 +105,7 @@ def test_router_restart_the_services_reconnect_and_nothing_is_lost(tmp_path, end
 def _two_generations(tmp_path, endpoint, services, run):
     """A replay and a learner stopped twice: current and previous generations of snapshot and checkpoint."""
     config = _config(tmp_path, endpoint, run)
-    from common import bus
+    from common.wire import bus
 
     with bus.open_session(mode="router", listen=[endpoint]) as router:
         watch = StatsWatch(router, run)
@@ -127,7 +127,7 @@ def test_corrupt_and_truncated_files_are_set_aside_and_the_previous_generation_u
     ckpt.write_bytes(ckpt.read_bytes()[: ckpt.stat().st_size // 2])  # truncated
     snap.write_bytes(b"\x00garbage" * 1000)  # corrupt
     (run / "learner" / ".checkpoint.pt.abc.tmp").write_bytes(b"x" * 1000)  # left by a killed writer
-    from common import bus
+    from common.wire import bus
 
     with bus.open_session(mode="router", listen=[endpoint]) as router:
         watch = StatsWatch(router, "cf")
@@ -215,7 +215,8 @@ def test_a_reward_of_3e38_is_rejected_and_the_learner_keeps_its_pid_and_finite_w
     import numpy as np
     import zenoh
 
-    from common import protocol
+    from common.agent.spec import OBS_DIM
+    from common.wire import protocol
 
     config = _config(tmp_path, endpoint, "big", replay={"min_size_to_sample": 64})
     watch = StatsWatch(router, "big")
@@ -224,9 +225,9 @@ def test_a_reward_of_3e38_is_rejected_and_the_learner_keeps_its_pid_and_finite_w
     watch.wait(lambda w: w.get("replay")["size"] == 0 and w.get("learner")["pid"] == learner.pid, 60, "services up")
     keys = protocol.Keys("big")
     rng = np.random.default_rng(0)
-    good = protocol.TransitionBatch.zeros(128)
+    good = protocol.TransitionBatch.zeros(128, OBS_DIM)
     good.obs[:] = rng.normal(size=good.obs.shape)
-    bad = protocol.TransitionBatch.zeros(8)
+    bad = protocol.TransitionBatch.zeros(8, OBS_DIM)
     bad.reward[:] = 3e38
     versions = []
     router.declare_subscriber(keys.weights, lambda s: versions.append(protocol.decode_weights(s.payload.to_bytes())))

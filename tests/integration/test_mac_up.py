@@ -11,8 +11,8 @@ import sys
 import pytest
 import torch
 
-from common.service import pid_alive
-from mac.supervisor import read_state
+from common.runtime.runlock import pid_alive
+from common.runtime.supervisor import read_state
 from tests.integration.conftest import ROOT, wait_until, write_config
 
 

@@ -18,7 +18,7 @@ import time
 
 import pytest
 
-from common.certs import make_certs
+from common.wire.certs import make_certs
 from tests.integration.conftest import ROOT, wait_until, write_config
 
 pytestmark = pytest.mark.skipif(os.geteuid() != 0 or shutil.which("ip") is None,

@@ -13,9 +13,9 @@ import time
 
 import pytest
 
-from common import bus, protocol
-from mac import runlock
-from mac.supervisor import read_state
+from common.runtime import runlock
+from common.runtime.supervisor import read_state
+from common.wire import bus, protocol
 from tests.integration.conftest import ROOT, StatsWatch, wait_until, write_config
 from tests.integration.test_mac_up import mac
 

@@ -14,8 +14,8 @@ from contextlib import contextmanager
 import pytest
 import zenoh
 
-from common import bus, certs
-from common import protocol as P
+from common.wire import bus, certs
+from common.wire import protocol as P
 from tests.integration.test_bus import Inbox as BusInbox
 
 pytestmark = pytest.mark.timeout(60)

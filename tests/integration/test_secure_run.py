@@ -6,8 +6,8 @@ import json
 
 import pytest
 
-from common import bus, protocol
-from mac import runlock
+from common.runtime import runlock
+from common.wire import bus, protocol
 from tests.integration.conftest import wait_until, write_config
 from tests.integration.test_mac_up import mac
 
@@ -45,7 +45,7 @@ def test_a_secure_run_trains_and_only_certified_identities_get_in(tmp_path, endp
         with pytest.raises(Exception):  # noqa: B017  (zenoh raises its own ZError)
             bus.open_session(mode="client", connect=[endpoint])
         # an actor's certificate cannot stop the run: control is the operator's alone
-        from common.certs import load_identity
+        from common.wire.certs import load_identity
 
         actor = load_identity(certs, "actor-0")
         with bus.open_session(mode="client", connect=[tls], tls=actor.tls) as s_actor:

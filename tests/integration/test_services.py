@@ -7,9 +7,10 @@ import time
 import numpy as np
 import zenoh
 
-from common import protocol
+from common.agent.spec import OBS_DIM
+from common.agent.types import ACT_DIM
 from common.nets.policy import Actor, weight_shapes
-from common.protocol import ACT_DIM, OBS_DIM
+from common.wire import protocol
 from tests.integration.conftest import StatsWatch, write_config
 
 BLOCK = zenoh.CongestionControl.BLOCK  # the flood must arrive, not be dropped on the sender's side
@@ -88,7 +89,7 @@ def test_a_stopping_learner_never_repeats_a_version(tmp_path, endpoint, router, 
 
 def _valid_batch(n: int, first_episode: int) -> protocol.TransitionBatch:
     rng = np.random.default_rng(first_episode)
-    b = protocol.TransitionBatch.zeros(n)
+    b = protocol.TransitionBatch.zeros(n, OBS_DIM)
     b.obs[:] = rng.uniform(-1, 1, b.obs.shape)
     b.next_obs[:] = b.obs + 0.5
     b.action[:] = rng.uniform(-1, 1, b.action.shape)

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import zenoh
 
-from common import bus, protocol
 from common.config import load_config
+from common.runtime.supervisor import Supervisor
 from common.stats import StatsBoard, number
-from mac.supervisor import Supervisor
+from common.wire import bus, protocol
 from tests.integration.conftest import wait_until
 
 

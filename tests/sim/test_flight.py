@@ -1,11 +1,11 @@
-"""Recording an episode (common.evaluate.fly) and writing it as a video, as mac sim / eval / experiment do."""
+"""Recording an episode (common.agent.evaluate.fly) and writing it as a video, as mac sim / eval / experiment do."""
 
 import gymnasium as gym
 import imageio.v2 as imageio
 import numpy as np
 
 import common.sim  # noqa: F401  (selects EGL before mujoco loads)
-from common.evaluate import fly, write_video
+from common.agent.evaluate import fly, write_video
 from common.sim.env import SqueezeDroneEnv
 from common.sim.scripted import ScriptedPilot
 

@@ -4,8 +4,8 @@ an env that resets in the middle of a batch, and n-step rows across an episode e
 import numpy as np
 import torch
 
+from common.agent.actor import ActorCore, Noise
 from common.nets.policy import Actor, actor_weights_numpy
-from services.actor.core import ActorCore, Noise
 
 
 class CountingEnv:

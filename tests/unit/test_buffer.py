@@ -7,8 +7,8 @@ import io
 import numpy as np
 import pytest
 
-from common.buffer import ReplayBuffer
-from common.protocol import FIELD_NAMES, TransitionBatch
+from common.agent.buffer import ReplayBuffer
+from common.wire.protocol import FIELD_NAMES, TransitionBatch
 
 OBS, ACT = 6, 2
 

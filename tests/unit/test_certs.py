@@ -1,4 +1,4 @@
-"""The bus CA and identity certificates (common.certs): files, modes, names, chains, idempotence."""
+"""The bus CA and identity certificates (common.wire.certs): files, modes, names, chains, idempotence."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pytest
 from cryptography import x509
 from cryptography.hazmat.primitives.asymmetric import ec
 
-from common import bus, certs
+from common.wire import bus, certs
 
 pytestmark = pytest.mark.timeout(60)
 NAMES = ["router", "replay", "learner", "operator", "actor-0", "actor-1", "actor-2"]

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from common import protocol as P
+from common.agent.learner import DDPG, DDPGConfig
 from common.nets.policy import Actor, Critic, actor_weights_numpy, load_actor_weights, weight_shapes
-from common.protocol import TransitionBatch
-from services.learner.ddpg import DDPG, DDPGConfig
+from common.wire import protocol as P
+from common.wire.protocol import TransitionBatch
 from tests import batches
 
 OBS, ACT = 65, 5

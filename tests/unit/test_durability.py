@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from common import persist
-from common import protocol as P
+from common.agent.spec import OBS_DIM
+from common.wire import protocol as P
 from services.replay.log import ReplayLog, read_segments, segment_path, segments
 from services.replay.streams import StreamTracker
 
@@ -126,11 +127,11 @@ def test_a_full_disk_is_counted_not_raised(tmp_path):
 
 
 def test_stream_and_flow_marks_travel_and_bad_ones_are_refused():
-    b = P.TransitionBatch.zeros(3)
-    m = P.decode_transition_message(P.encode_transitions("0", b, P.Stream(5, 9, 3)), P.OBS_DIM, P.ACT_DIM)
+    b = P.TransitionBatch.zeros(3, OBS_DIM)
+    m = P.decode_transition_message(P.encode_transitions("0", b, P.Stream(5, 9, 3)), OBS_DIM, P.ACT_DIM)
     assert m.stream == P.Stream(5, 9, 3) and len(m.batch) == 3
-    assert P.decode_transition_message(P.encode_transitions("0", b), P.OBS_DIM, P.ACT_DIM).stream is None
+    assert P.decode_transition_message(P.encode_transitions("0", b), OBS_DIM, P.ACT_DIM).stream is None
     with pytest.raises(P.ProtocolError, match="base"):
-        P.decode_transition_message(P.encode_transitions("0", b, P.Stream(5, 2, 3)), P.OBS_DIM, P.ACT_DIM)
+        P.decode_transition_message(P.encode_transitions("0", b, P.Stream(5, 2, 3)), OBS_DIM, P.ACT_DIM)
     f = P.decode_flow_state(P.encode_flow(True, 10, 77, {"0": P.ActorMark(5, 12, 9)}))
     assert f.epoch == 77 and f.actors == {"0": P.ActorMark(5, 12, 9)}

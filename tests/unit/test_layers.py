@@ -1,7 +1,9 @@
-"""The three floors, arrows down only: front door (mac/, benchmarks/) -> services/* -> common/.
+"""The floors, arrows down only: mac/ (the CLI) -> benchmarks/ -> services/* -> common/.
 
-Read from the sources' import statements (module level and inside functions alike), so a lazy import that
-breaks the rule is caught too.
+Inside common/: the pure agent (common/agent) touches no bus, no runtime, no runner; the local runner
+(common/local) no bus and no runtime; nothing in the library imports the CLI. Read from the sources'
+import statements (module level and inside functions alike), so a lazy import that breaks the rule is
+caught too, and the module graph is checked for circles.
 """
 
 from __future__ import annotations
@@ -12,7 +14,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
-FRONT = ("mac", "benchmarks")
+FLOORS = ("common", "services", "benchmarks", "mac")  # bottom to top
+TOPS = set(FLOORS)
 
 
 def _imports(path: Path, root: Path = ROOT) -> set[str]:
@@ -29,6 +32,7 @@ def _imports(path: Path, root: Path = ROOT) -> set[str]:
                 out.add(".".join((*base, node.module)) if node.module else ".".join(base))
             elif node.module:
                 out.add(node.module)
+                out.update(f"{node.module}.{a.name}" for a in node.names)  # `from pkg import module`
     return out
 
 
@@ -36,29 +40,51 @@ def _sources(top: str) -> list[Path]:
     return sorted(p for p in (ROOT / top).rglob("*.py") if "__pycache__" not in p.parts)
 
 
-@pytest.mark.parametrize("path", _sources("common"), ids=lambda p: str(p.relative_to(ROOT)))
-def test_common_imports_no_service_and_no_front_door(path):
-    bad = {m for m in _imports(path) if m.split(".")[0] in ("services", *FRONT)}
-    assert not bad, f"{path.relative_to(ROOT)} imports {sorted(bad)}: common/ is the bottom floor"
+def _module(path: Path) -> str:
+    parts = path.relative_to(ROOT).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+ALL = [p for top in FLOORS for p in _sources(top)]
+MODULES = {_module(p): p for p in ALL}
+
+
+def _own_modules(path: Path) -> set[str]:
+    """The project modules `path` imports (names resolved to modules that exist)."""
+    return {m for m in _imports(path) if m in MODULES and m != _module(path)}
+
+
+@pytest.mark.parametrize("path", ALL, ids=lambda p: str(p.relative_to(ROOT)))
+def test_arrows_point_down_only(path):
+    floor = FLOORS.index(path.relative_to(ROOT).parts[0])
+    up = {m for m in _imports(path) if m.split(".")[0] in TOPS and FLOORS.index(m.split(".")[0]) > floor}
+    assert not up, f"{path.relative_to(ROOT)} imports {sorted(up)}: an arrow back up"
 
 
 @pytest.mark.parametrize("path", _sources("services"), ids=lambda p: str(p.relative_to(ROOT)))
 def test_a_service_imports_common_and_itself_only(path):
     own = path.relative_to(ROOT).parts[1] if len(path.relative_to(ROOT).parts) > 2 else None
-    bad = set()
-    for m in _imports(path):
-        parts = m.split(".")
-        if parts[0] in FRONT:
-            bad.add(m)
-        elif parts[0] == "services" and len(parts) > 1 and parts[1] != own:
-            bad.add(m)
+    bad = {m for m in _imports(path)
+           if m.split(".")[0] == "services" and len(m.split(".")) > 1 and m.split(".")[1] != own}
     assert not bad, f"{path.relative_to(ROOT)} imports {sorted(bad)}: a service never imports another one"
 
 
-def test_the_actor_core_is_pure():
-    mods = _imports(ROOT / "services" / "actor" / "core.py")
-    bus_side = {m for m in mods if m.split(".")[0] == "zenoh" or m in ("common.bus", "common.service")}
-    assert not bus_side, f"services/actor/core.py must not touch the bus: {sorted(bus_side)}"
+BUS_SIDE = ("zenoh", "common.wire", "common.service", "common.stats", "common.runtime")
+
+
+@pytest.mark.parametrize("path", _sources("common/agent"), ids=lambda p: str(p.relative_to(ROOT)))
+def test_the_agent_is_pure(path):
+    """No bus, no runtime, no runner, no files of a run: the agent is what both runners share."""
+    bad = {m for m in _imports(path)
+           if any(m == b or m.startswith(b + ".") for b in (*BUS_SIDE, "common.local", "common.persist"))}
+    assert not bad, f"{path.relative_to(ROOT)} imports {sorted(bad)}: common/agent is pure"
+
+
+@pytest.mark.parametrize("path", _sources("common/local"), ids=lambda p: str(p.relative_to(ROOT)))
+def test_the_local_runner_has_no_bus(path):
+    bus_side = (*BUS_SIDE[:-1], "common.runtime.supervisor")  # it may read run files (runlock.pid_alive)
+    bad = {m for m in _imports(path) if any(m == b or m.startswith(b + ".") for b in bus_side)}
+    assert not bad, f"{path.relative_to(ROOT)} imports {sorted(bad)}: the local runner is one process, no bus"
 
 
 def test_the_rule_checker_sees_a_violation(tmp_path):

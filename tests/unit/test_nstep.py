@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from common.nstep import NStepAssembler
+from common.agent.adder import NStepAssembler
 
 G = 0.9
 

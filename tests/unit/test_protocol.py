@@ -8,11 +8,12 @@ import msgpack  # tests craft malformed payloads by hand
 import numpy as np
 import pytest
 
-from common import protocol as P
-from common.protocol import ProtocolError, TransitionBatch
+from common.agent.spec import OBS_DIM
+from common.wire import protocol as P
+from common.wire.protocol import ProtocolError, TransitionBatch
 from tests import batches
 
-OBS, ACT = P.OBS_DIM, P.ACT_DIM
+OBS, ACT = OBS_DIM, P.ACT_DIM
 
 
 def make_batch(n: int = 64, seed: int = 0, obs_dim: int = OBS, act_dim: int = ACT) -> TransitionBatch:
@@ -105,7 +106,7 @@ def test_batch_helpers():
     c = TransitionBatch.concat([a, b])
     assert len(c) == 8
     assert_batches_equal(c.select(slice(3, None)), b)
-    z = TransitionBatch.zeros(2)
+    z = TransitionBatch.zeros(2, OBS_DIM)
     assert z.obs.shape == (2, OBS) and z.terminated.dtype == bool
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.replay.rate_limiter import RateLimiter
+from common.agent.rate_limiter import RateLimiter
 
 
 def run_greedy(lim: RateLimiter, steps: int, insert_n: int, sample_n: int) -> tuple[int, int, float, float]:

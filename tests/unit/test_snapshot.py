@@ -2,8 +2,8 @@
 
 import numpy as np
 
-from common.buffer import ReplayBuffer
-from services.replay.rate_limiter import RateLimiter
+from common.agent.buffer import ReplayBuffer
+from common.agent.rate_limiter import RateLimiter
 from services.replay.server import load_snapshot, save_snapshot, snapshot_state
 from tests.batches import make_batch
 

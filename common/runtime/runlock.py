@@ -90,3 +90,20 @@ def inherited_fd() -> int | None:
     except (ValueError, OSError):
         return None
     return fd
+
+
+def pid_alive(pid) -> bool:
+    """Whether process `pid` runs (a zombie, exited but not yet reaped, counts as gone)."""
+    if not isinstance(pid, int) or isinstance(pid, bool) or pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split(")")[-1].split()[0] != "Z"
+    except OSError:
+        return True

@@ -5,7 +5,7 @@ Layout of a run (one function lays out the whole distributed program)::
     router session (this process) <- replay, learner, actor 0..N-1 (child processes, Zenoh clients)
 
 Children are started with `python -m services.<name>` (spawned, so each opens its own session after
-it starts). They hold the run's lock (`mac.runlock`) and die with the supervisor (a parent-death
+it starts). They hold the run's lock (`common.runtime.runlock`) and die with the supervisor (a parent-death
 signal), so a run never forks. A child that exits while the run is up is restarted with exponential
 backoff, the restart logged and counted; more than `max_restarts` within `restart_window_s` marks
 it failed and the run stops cleanly (`failed`). Stopping goes actors -> learner (final checkpoint)
@@ -24,14 +24,14 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from common import bus, protocol
 from common.config import RunConfig, RunPaths
 from common.persist import atomic_write
+from common.runtime import runlock
 from common.service import PARENT_ENV, bus_settings, control_handler, service_command
 from common.stats import StatsBoard, number
-from mac import runlock
+from common.wire import bus, protocol
 
-log = logging.getLogger("mac.supervisor")
+log = logging.getLogger("common.runtime.supervisor")
 
 
 

@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 
-from common.protocol import FIELD_DTYPES, FIELD_NAMES, TransitionBatch, field_tail
+from common.agent.types import FIELD_DTYPES, FIELD_NAMES, TransitionBatch, field_tail
 
 _COUNTERS = ("capacity", "obs_dim", "act_dim", "pos", "size", "total_inserted")
 

@@ -22,7 +22,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from common.evaluate import evaluate
+from common.agent.evaluate import evaluate
 from common.nets.policy import Actor
 from common.nets.policy_file import Policy, save_policy
 from common.nets.vae import DepthEncoder

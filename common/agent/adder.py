@@ -18,7 +18,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from common.protocol import TransitionBatch
+from common.agent.types import TransitionBatch
 
 
 class NStepRow(NamedTuple):

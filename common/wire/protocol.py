@@ -14,19 +14,26 @@ from __future__ import annotations
 import math
 import re
 import zlib
-from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, fields
+from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import msgpack
 import numpy as np
 
+# The agent's types, carried by the wire (re-exported: the codec and its callers name them from here).
+from common.agent.types import (  # noqa: F401
+    ACT_DIM,
+    FIELD_DTYPES,
+    FIELD_NAMES,
+    MAX_N_STEPS,
+    TransitionBatch,
+    field_tail,
+)
+
 SCHEMA_VERSION = 3  # 2: transitions carry n_steps (n-step returns); 3: stream numbers, durable watermarks
-OBS_DIM = 65  # 64-d VAE latent + normalised squeeze angle xi
-ACT_DIM = 5  # vx, vy, vz, yaw rate, squeeze; each in [-1, 1]
 
 MAX_BATCH = 4096
-MAX_N_STEPS = 32  # longest n-step window a transition row may span
 # Declared ranges of transition values: actions are in [-1, 1]; an n-step reward of the env's terms
 # stays far below 1e4 and policy inputs (latents, state) far below 1e4 in magnitude. A row outside
 # them is rejected: one 3e38 reward would turn every network NaN.
@@ -146,70 +153,8 @@ class Keys:
 # ------------------------------------------------------------------------------------------ messages
 
 
-@dataclass(frozen=True, eq=False)
-class TransitionBatch:
-    """n transitions, one row each. ``policy_version`` is the weights version that acted.
-
-    A row may span ``n_steps`` env steps (n-step returns): ``reward`` is then the discounted sum
-    r_0 + g r_1 + ... + g^(k-1) r_(k-1) and ``next_obs`` the observation k steps later; the learner
-    bootstraps with g^k. ``terminated`` / ``truncated`` say how the window ended.
-    """
-
-    obs: np.ndarray  # (n, obs_dim) float32
-    action: np.ndarray  # (n, act_dim) float32
-    reward: np.ndarray  # (n,) float32
-    next_obs: np.ndarray  # (n, obs_dim) float32
-    terminated: np.ndarray  # (n,) bool
-    truncated: np.ndarray  # (n,) bool
-    policy_version: np.ndarray  # (n,) int64
-    episode_id: np.ndarray  # (n,) int64
-    n_steps: np.ndarray  # (n,) uint8, >= 1
-
-    def __len__(self) -> int:
-        return int(self.obs.shape[0])
-
-    @classmethod
-    def zeros(cls, n: int, obs_dim: int = OBS_DIM, act_dim: int = ACT_DIM) -> TransitionBatch:
-        """n zero rows (one-step rows: ``n_steps`` is 1)."""
-        b = cls(**{f: np.zeros((n, *field_tail(f, obs_dim, act_dim)), d) for f, d in FIELD_DTYPES.items()})
-        b.n_steps[:] = 1
-        return b
-
-    @classmethod
-    def concat(cls, batches: Iterable[TransitionBatch]) -> TransitionBatch:
-        batches = list(batches)
-        if not batches:
-            raise ValueError("concat needs at least one batch, got none")
-        return cls(**{f: np.concatenate([getattr(b, f) for b in batches]) for f in FIELD_NAMES})
-
-    def select(self, index: Any) -> TransitionBatch:
-        """Rows picked by a slice, integer array or mask."""
-        return TransitionBatch(**{f: getattr(self, f)[index] for f in FIELD_NAMES})
-
-
-FIELD_NAMES = tuple(f.name for f in fields(TransitionBatch))
-FIELD_DTYPES: dict[str, np.dtype] = {
-    "obs": np.dtype("<f4"),
-    "action": np.dtype("<f4"),
-    "reward": np.dtype("<f4"),
-    "next_obs": np.dtype("<f4"),
-    "terminated": np.dtype("|b1"),
-    "truncated": np.dtype("|b1"),
-    "policy_version": np.dtype("<i8"),
-    "episode_id": np.dtype("<i8"),
-    "n_steps": np.dtype("|u1"),
-}
 # Whitelist of wire dtypes accepted per field (all map to the field's own dtype today).
 _ALLOWED_DTYPES = {f: {d.str: d} for f, d in FIELD_DTYPES.items()}
-
-
-def field_tail(field: str, obs_dim: int, act_dim: int) -> tuple[int, ...]:
-    """Per-row shape of a TransitionBatch field: ``(obs_dim,)``, ``(act_dim,)`` or ``()``."""
-    if field in ("obs", "next_obs"):
-        return (obs_dim,)
-    if field == "action":
-        return (act_dim,)
-    return ()
 
 
 class SampleRequest(NamedTuple):

@@ -28,13 +28,13 @@ from pathlib import Path
 
 import numpy as np
 
+from common.agent.evaluate import evaluate, fly, wilson_interval, write_video
 from common.config import RunConfig, to_toml
-from common.evaluate import evaluate, fly, wilson_interval, write_video
+from common.local.distill import Distiller
+from common.local.teacher import TeacherTrainer
 from common.nets.policy_file import load_policy
 from common.persist import atomic_write
-from common.service import pid_alive
-from services.learner.distill import Distiller
-from services.learner.teacher import TeacherTrainer
+from common.runtime.runlock import pid_alive
 
 log = logging.getLogger(__name__)
 BODIES = ("squeezable", "fixed", "fixed-h")

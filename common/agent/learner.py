@@ -23,13 +23,13 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
+from common.agent.types import MAX_N_STEPS
 from common.config import DDPGConfig
 from common.nets.policy import Actor, Critic, actor_weights_numpy
-from common.protocol import MAX_N_STEPS
 
 
 class Batch(Protocol):
-    """What ``update`` reads: numpy arrays named like ``common.protocol.TransitionBatch``."""
+    """What ``update`` reads: numpy arrays named like ``common.agent.types.TransitionBatch``."""
 
     obs: np.ndarray
     action: np.ndarray

@@ -20,9 +20,9 @@ from collections.abc import Callable, Sequence
 import numpy as np
 import torch
 
+from common.agent.adder import NStepAssembler, rows_to_batch
+from common.agent.types import ACT_DIM, TransitionBatch
 from common.nets.policy import load_actor_weights
-from common.nstep import NStepAssembler, rows_to_batch
-from common.protocol import ACT_DIM, TransitionBatch
 
 
 class Noise:

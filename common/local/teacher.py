@@ -7,7 +7,7 @@ and the algorithm's levers are tried first. Calling loop::
     trainer.train(progress=callback)     # evaluates on held-out scenes every eval_every steps
     # -> out/teacher.pt (policy file), out/evals.json, out/train.json
 
-Transitions are n-step rows (`common.nstep`), stored in the same ring buffer as the replay service's.
+Transitions are n-step rows (`common.agent.adder`), stored in the same ring buffer as the replay service's.
 """
 
 from __future__ import annotations
@@ -23,14 +23,14 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from common.buffer import ReplayBuffer
+from common.agent.adder import NStepAssembler, rows_to_batch
+from common.agent.buffer import ReplayBuffer
+from common.agent.evaluate import evaluate
+from common.agent.learner import DDPG
+from common.agent.types import ACT_DIM
 from common.config import EnvConfig, TeacherConfig
-from common.evaluate import evaluate
 from common.nets.policy_file import save_policy
-from common.nstep import NStepAssembler, rows_to_batch
-from common.protocol import ACT_DIM
 from common.sim.env import STATE_DIM
-from services.learner.ddpg import DDPG
 
 log = logging.getLogger(__name__)
 

@@ -2,7 +2,7 @@
 
 Every process on a secure bus proves who it is with a certificate whose common name (CN) is its identity:
 ``router``, ``replay``, ``learner``, ``operator`` (``mac status``/``down``/``chaos``) and ``actor-<id>``.
-The router's access control (:func:`common.bus.acl_config`) grants each CN its keys; a certificate that
+The router's access control (:func:`common.wire.bus.acl_config`) grants each CN its keys; a certificate that
 was not signed by the run's CA is refused at the TLS handshake.
 
 Layout of the folder :func:`make_certs` writes (mode 0700)::
@@ -34,8 +34,8 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-from common import bus
-from common.bus import TlsFiles
+from common.wire import bus
+from common.wire.bus import TlsFiles
 
 log = logging.getLogger(__name__)
 
@@ -67,7 +67,7 @@ class Identity:
 
     @property
     def tls(self) -> TlsFiles:
-        """The files as :func:`common.bus.open_session` takes them (``tls=identity.tls``)."""
+        """The files as :func:`common.wire.bus.open_session` takes them (``tls=identity.tls``)."""
         return TlsFiles(ca=str(self.ca), cert=str(self.cert), key=str(self.key))
 
 
@@ -302,7 +302,7 @@ def make_certs(
     second call with more actors adds only theirs; a pair that is missing, broken, not signed by the
     CA or within :data:`RENEW_BEFORE_DAYS` of its end is remade. A CA that must be remade takes every
     identity with it. ``force`` remakes everything. With ``run``, ``acl.json`` (the router's
-    ``access_control`` for that run, :func:`common.bus.acl_config`) is written too. ``hosts``: more
+    ``access_control`` for that run, :func:`common.wire.bus.acl_config`) is written too. ``hosts``: more
     addresses or DNS names every certificate names (a router reached at 10.0.0.5, say).
     """
     if isinstance(actors, int) and actors < 0:

@@ -36,7 +36,7 @@ _log_initialised = False
 @dataclass(frozen=True)
 class TlsFiles:
     """PEM files of one bus identity for mutual TLS: the CA that signs every identity, and this one's
-    certificate and private key (``common.certs.load_identity(dir, name).tls`` gives them)."""
+    certificate and private key (``common.wire.certs.load_identity(dir, name).tls`` gives them)."""
 
     ca: str
     cert: str

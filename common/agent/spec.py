@@ -1,0 +1,45 @@
+"""The observation spec: the one place that says what the policy sees and how big its input is.
+
+    spec = ObsSpec.of(config.env)          # obs mode, proprioception, depth shape
+    spec.dim                                # 65 for the paper's input: VAE latent (64) + xi
+    ObsSpec(obs_mode="state").dim           # the env's privileged state vector
+
+Depth mode: [VAE latent, xi] (+ `PROPRIO_FIELDS` with proprioception); state mode: the env's state.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from common.nets.vae import LATENT_DIM
+from common.sim.camera import DEFAULT_DEPTH_SHAPE
+from common.sim.env import PROPRIO_FIELDS, STATE_DIM
+
+OBS_MODES = ("depth", "state")
+
+
+@dataclass(frozen=True)
+class ObsSpec:
+    obs_mode: str = "depth"
+    proprio: bool = False  # depth mode only: velocity, attitude and the previous action
+    depth_shape: tuple[int, int] = DEFAULT_DEPTH_SHAPE
+    latent_dim: int = LATENT_DIM
+
+    def __post_init__(self) -> None:
+        if self.obs_mode not in OBS_MODES:
+            raise ValueError(f"obs_mode: expected one of {OBS_MODES}, got {self.obs_mode!r}")
+
+    @classmethod
+    def of(cls, env, latent_dim: int = LATENT_DIM) -> ObsSpec:
+        """The spec of an `EnvConfig` (or anything with obs_mode, proprio and depth_shape)."""
+        return cls(env.obs_mode, bool(env.proprio) and env.obs_mode == "depth", tuple(env.depth_shape), latent_dim)
+
+    @property
+    def dim(self) -> int:
+        """Size of the policy input vector."""
+        if self.obs_mode == "state":
+            return STATE_DIM
+        return self.latent_dim + 1 + (len(PROPRIO_FIELDS) if self.proprio else 0)
+
+
+OBS_DIM = ObsSpec().dim  # the paper's policy input (depth, no proprioception): the wire's and tests' default
