@@ -17,6 +17,7 @@ from pydantic import BeforeValidator, ConfigDict, TypeAdapter, ValidationError
 from pydantic_core import ErrorDetails
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+RUN_DIR = "runs"  # the folder that holds runs, when none is given
 
 
 def _split_text(value):
@@ -212,7 +213,7 @@ class RunConfig:
     __pydantic_config__ = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     run: str = "default"
-    run_dir: str = "runs"
+    run_dir: str = RUN_DIR
     seed: int = 0
     actors: int = 4
     max_steps: int = 0  # total env steps; 0 = until stopped
