@@ -9,26 +9,31 @@ from typing import Annotated
 
 import typer
 
+from common.config import ConfigError, DistillConfig, EvalConfig, load_config
+from common.sim.registration import MAX_EPISODE_STEPS, MORPHOLOGIES
+
 log = logging.getLogger("mac.experiment")
-BODY_NAMES = ("squeezable", "fixed", "fixed-h")  # common.local.experiment.BODIES, without importing torch
+DISTILL, EVAL = DistillConfig(), EvalConfig()  # the defaults of [distill] and [eval]
 
 
 def experiment(
     name: Annotated[str, typer.Argument(help="Experiment name: results go to --out (default results/NAME).")],
     preset: Annotated[str, typer.Option(help="mac (the recommended recipe) or paper (Table 1 and its rules).")] = "mac",
     seeds: Annotated[int, typer.Option(help="Seeds per body.", min=1)] = 3,
-    bodies: Annotated[str, typer.Option(help="Comma-separated: squeezable, fixed, fixed-h.")] = ",".join(BODY_NAMES),
+    bodies: Annotated[str, typer.Option(help=f"Comma-separated: {', '.join(MORPHOLOGIES)}.")] = ",".join(MORPHOLOGIES),
     teacher_steps: Annotated[int | None, typer.Option("--steps", "--teacher-steps",
                                                       help="Teacher env steps per run (default: the preset's).",
                                                       min=1)] = None,
-    distill_rounds: Annotated[int, typer.Option(help="DAgger rounds per run.", min=1)] = 5,
-    distill_steps: Annotated[int, typer.Option(help="Env steps per DAgger round.", min=8)] = 20_000,
-    eval_episodes: Annotated[int, typer.Option(help="Held-out scenes per evaluation.", min=1)] = 30,
-    eval_seed: Annotated[int, typer.Option(help="First held-out scene's seed (never used in training).")] = 900_000,
-    eval_max_steps: Annotated[int, typer.Option(help="Time limit of a held-out episode.", min=1)] = 1000,
-    config: Annotated[Path | None, typer.Option(help="TOML config over the preset ([env], [teacher], ...).")] = None,
+    distill_rounds: Annotated[int, typer.Option(help="DAgger rounds per run.", min=1)] = DISTILL.rounds,
+    distill_steps: Annotated[int, typer.Option(help="Env steps per DAgger round.", min=8)] = DISTILL.steps_per_round,
+    eval_episodes: Annotated[int, typer.Option(help="Held-out scenes per evaluation.", min=1)] = EVAL.episodes,
+    eval_seed: Annotated[int, typer.Option(help="First held-out scene's seed (never used in training).")] = EVAL.seed,
+    eval_max_steps: Annotated[int, typer.Option(help="Time limit of a held-out episode.",
+                                                min=1)] = MAX_EPISODE_STEPS,
+    config: Annotated[Path | None, typer.Option(help=r"TOML config over the preset (\[env], \[agent], ...).")] = None,
     out: Annotated[Path | None, typer.Option(help="Results folder (default results/NAME).")] = None,
-    proprio: Annotated[bool, typer.Option(help="Students also see velocity, roll/pitch, previous action.")] = True,
+    proprio: Annotated[bool, typer.Option(
+        help="Students also see velocity, roll/pitch, previous action.")] = DISTILL.proprio,
     jobs: Annotated[int, typer.Option(help="Runs trained at once, one process each (about one core each).",
                                       min=1)] = 1,
 ) -> None:
@@ -38,13 +43,13 @@ def experiment(
     """
     from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
-    from common.config import ConfigError, load_config
-    from common.local.experiment import BODIES, ExperimentPlan, run_experiment
+    from common.local.experiment.plan import ExperimentPlan
+    from common.local.experiment.run import run_experiment
 
     body_list = tuple(b.strip() for b in bodies.split(",") if b.strip())
-    bad = [b for b in body_list if b not in BODIES]
+    bad = [b for b in body_list if b not in MORPHOLOGIES]
     if bad or not body_list:
-        raise typer.BadParameter(f"unknown bodies {bad}; choose from {list(BODIES)}", param_hint="--bodies")
+        raise typer.BadParameter(f"unknown bodies {bad}; choose from {list(MORPHOLOGIES)}", param_hint="--bodies")
     try:
         cfg = load_config(config, {}, preset=preset)
     except ConfigError as exc:

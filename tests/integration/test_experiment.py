@@ -7,8 +7,8 @@ import sys
 
 import pytest
 
-TINY = ("[env]\nmax_episode_steps = 30\n[teacher]\nn_envs = 4\nwarmup_steps = 100\nbatch_size = 16\n"
-        "eval_episodes = 2\neval_every = 200\n")
+TINY = ("[env]\nmax_episode_steps = 30\n[agent]\nwarmup_steps = 100\nmin_size_to_sample = 100\nbatch_size = 16\n"
+        "[eval]\nepisodes = 2\n[teacher]\nn_envs = 4\neval_every = 200\n")
 
 
 def _experiment(out, cfg, jobs=1):
@@ -66,7 +66,7 @@ def test_tiny_experiment_writes_everything_and_resumes(tmp_path):
 
 def test_status_of_an_experiment_in_flight(tmp_path):
     """A run's progress file says where it is; a dead writer shows as interrupted, a missing run as waiting."""
-    from common.local.experiment import ProgressFile, experiment_status
+    from common.local.experiment.status import ProgressFile, experiment_status
 
     out = tmp_path / "exp"
     (out / "runs").mkdir(parents=True)
