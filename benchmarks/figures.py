@@ -30,6 +30,7 @@ import numpy as np
 from common.agent.spec import OBS_DIM
 from common.agent.types import ACT_DIM
 from common.config import RunConfig, to_toml
+from common.sim.registration import ENV_ID
 from common.stats import number
 from common.wire import bus, protocol
 
@@ -42,7 +43,7 @@ def _encoded_env(config: RunConfig):
 
     from common.nets.vae import DepthEncoder
 
-    env = gym.make("mac/SqueezeDrone-v0", morphology=config.env.morphology, depth_shape=config.env.depth_shape,
+    env = gym.make(ENV_ID, morphology=config.env.morphology, depth_shape=config.env.depth_shape,
                    max_episode_steps=config.env.max_episode_steps)
     encoder = DepthEncoder.load(config.actor.vae_path or None)
     return env, encoder
@@ -53,17 +54,16 @@ def bare_actor_steps_per_s(config: RunConfig, steps: int) -> float:
     one process: what the actor service does minus the bus."""
     import torch
 
-    from common.agent.actor import ActorCore, Noise
-    from common.nets.policy import Actor
+    from common.agent.actor import ActorCore, NetPolicy, Noise
 
     torch.set_num_threads(1)
     env, encoder = _encoded_env(config)
-    actor = Actor(OBS_DIM, ACT_DIM, tuple(config.learner.hidden))
+    ag = config.agent
+    policy = NetPolicy(OBS_DIM, ACT_DIM, ag.hidden)
     rng = np.random.default_rng(0)
-    ac = config.actor
-    core = ActorCore([env], encoder.policy_obs, actor, Noise(ac.noise, ac.noise_sigma, ac.ou_theta, 1, rng), rng,
-                     n_step=ac.n_step, gamma=config.learner.gamma)
-    core.load_weights(1, {k: v.numpy() for k, v in actor.state_dict().items()})  # act with the net, not uniformly
+    core = ActorCore([env], encoder.policy_obs, policy, Noise(ag.noise, ag.noise_sigma, ag.ou_theta, 1, rng), rng,
+                     n_step=ag.n_step, gamma=ag.gamma)
+    policy.load(1, {k: v.numpy() for k, v in policy.net.state_dict().items()})  # act with the net, not uniformly
     core.reset([0])
     for _ in range(10):
         core.step()
@@ -89,7 +89,7 @@ def bare_env_and_encode(config: RunConfig, steps: int, batch: int = 64) -> dict:
         env.step(np.zeros(ACT_DIM, np.float32))
     t0 = time.perf_counter()
     for _ in range(steps):
-        obs, _, term, trunc, _ = env.step(rng.normal(0.0, config.actor.noise_sigma, ACT_DIM).astype(np.float32))
+        obs, _, term, trunc, _ = env.step(rng.normal(0.0, config.agent.noise_sigma, ACT_DIM).astype(np.float32))
         if len(frames) < batch:
             frames.append(obs)
         if term or trunc:
@@ -111,7 +111,7 @@ def system_limit(config: RunConfig, parts: dict, bare_updates_per_s: float, core
     encoded image and (update-to-data ratio) updates, and nothing else is free either:
     limit = cores / (env step + encode per image + update time x updates per env step)."""
     cores = cores or len(os.sched_getaffinity(0))
-    updates_per_step = config.replay.samples_per_insert / config.learner.batch_size
+    updates_per_step = config.agent.samples_per_insert / config.agent.batch_size
     per_step_ms = parts["env_step_ms"] + parts["encode_ms_per_image"] + 1e3 / bare_updates_per_s * updates_per_step
     return {"cores": cores, "updates_per_env_step": updates_per_step, "per_step_ms": per_step_ms,
             "steps_per_s": cores * 1e3 / per_step_ms}
@@ -146,7 +146,7 @@ def bare_learner_updates_per_s(config: RunConfig, updates: int) -> float:
 
     torch.set_num_threads(config.learner.torch_threads)
     torch.set_flush_denormal(True)  # as the learner service does
-    ddpg = DDPG(OBS_DIM, ACT_DIM, config.learner.algorithm(), device=config.learner.device, seed=0)
+    ddpg = DDPG(OBS_DIM, ACT_DIM, config.agent, device=config.learner.device, seed=0)
     batch = synthetic_batch(64)
     for _ in range(10):
         ddpg.update(batch)
@@ -342,11 +342,11 @@ def system_figures(base: RunConfig, tmp: Path, actors: int, seconds: float, secu
     envs = envs_per_actor or base.actor.envs_per_actor
     layout = [("replay", "0"), ("learner", "0")] + [("actor", str(i)) for i in range(actors)]
     # A narrow limiter window, so that the measured window runs at the configured update-to-data ratio.
-    rc = base.replay
-    narrow = max(rc.samples_per_insert * base.actor.publish_batch * 2, 4 * base.learner.batch_size)
+    ag = base.agent
+    narrow = max(ag.samples_per_insert * base.actor.publish_batch * 2, 4 * ag.batch_size)
     name = f"bench-system-{actors}x{envs}" + ("-tls" if secure else "")
     with ServiceRun(base, layout, tmp, name, secure=secure, actor={"envs_per_actor": envs},
-                    replay={"snapshot_interval_s": 0.0, "error_buffer": narrow, "min_size_to_sample": 500},
+                    replay={"snapshot_interval_s": 0.0}, agent={"error_buffer": narrow, "min_size_to_sample": 500},
                     learner={"checkpoint_interval_s": 0.0}) as run:
         run.wait(lambda: number(run.stats("learner"), "updates") > 20, 240)
         fields = {f"a{i}": ("actor", str(i), "env_steps") for i in range(actors)}
@@ -396,8 +396,8 @@ def sb3_figures(config: RunConfig, steps: int, learning_starts: int) -> dict:
         def observation(self, obs):
             return encoder.policy_obs([obs])[0]
 
-    lc = config.learner
-    utd = config.replay.samples_per_insert / lc.batch_size  # updates per env step
+    lc = config.agent
+    utd = lc.samples_per_insert / lc.batch_size  # updates per env step
     train_freq = max(1, round(1 / utd)) if utd <= 1 else 1
     gradient_steps = max(1, round(utd)) if utd > 1 else 1
 
@@ -412,11 +412,11 @@ def sb3_figures(config: RunConfig, steps: int, learning_starts: int) -> dict:
             return True
 
     model = SB3DDPG(
-        "MlpPolicy", Encoded(env), learning_rate=lc.actor_lr, buffer_size=config.replay.capacity,
+        "MlpPolicy", Encoded(env), learning_rate=lc.actor_lr, buffer_size=lc.capacity,
         learning_starts=learning_starts, batch_size=lc.batch_size, tau=lc.tau, gamma=lc.gamma,
         train_freq=train_freq, gradient_steps=gradient_steps,
-        action_noise=NormalActionNoise(np.zeros(ACT_DIM), config.actor.noise_sigma * np.ones(ACT_DIM)),
-        policy_kwargs=dict(net_arch=list(lc.hidden)), seed=0, device=lc.device, verbose=0,
+        action_noise=NormalActionNoise(np.zeros(ACT_DIM), lc.noise_sigma * np.ones(ACT_DIM)),
+        policy_kwargs=dict(net_arch=list(lc.hidden)), seed=0, device=config.learner.device, verbose=0,
     )
     # SB3 has one learning-rate schedule for both nets (speed does not depend on it); the critic's
     # weight decay is Table 1's, as in MAC's learner.

@@ -33,29 +33,41 @@ FloatPair = Annotated[tuple[float, float], BeforeValidator(_split_text)]
 
 ADAM_IMPLS = ("fused", "foreach", "for-loop")
 ALGOS = ("ddpg", "td3")
+NOISE_KINDS = ("gaussian", "ou")
 
 
 @dataclass(frozen=True)
-class DDPGConfig:
-    """DDPG / TD3 hyperparameters, declared once. The pure core (common/agent/learner.py) takes exactly
-    this; `[learner]` and `[teacher]` extend it (their TOML keys are these names, with their own defaults)
-    and hand the core `section.algorithm()`. Defaults: the paper's Table 1."""
+class AgentConfig:
+    """The one agent, whichever runner runs it (`[agent]`): algorithm, nets, learning rates, gamma, tau,
+    n-step returns, exploration noise, warm-up, the replay ratio and the buffer. The local runner
+    (`mac teacher`) and the distributed one (`mac up`) read exactly this. Defaults: the paper's Table 1."""
 
+    algo: str = "ddpg"  # "ddpg" | "td3"
     actor_lr: float = 2.5e-4
     critic_lr: float = 2.5e-3
     tau: float = 0.01  # Polyak: target <- (1 - tau) * target + tau * online (paper: 0.99 kept)
     gamma: float = 0.95
     critic_weight_decay: float = 1e-4  # L2 on the critic, through Adam's weight_decay
-    batch_size: int = 64  # what the learner asks the replay for; update() takes any n
+    batch_size: int = 64  # transitions per update
     hidden: IntPair = (400, 300)
     # "fused" | "foreach" | "for-loop". On CPU, 1 thread, 400-300 nets: fused ~300 updates/s,
     # foreach ~250, for-loop ~240 (CPU foreach kernels loop per tensor; fused is one kernel).
     adam_impl: str = "fused"
-    algo: str = "ddpg"  # "ddpg" | "td3"
     policy_noise: float = 0.2  # TD3 target smoothing noise (action units)
     noise_clip: float = 0.5
     policy_delay: int = 2  # TD3: critic updates per actor / target update
     critic_layer_norm: bool = False
+    n_step: int = 1  # n-step returns, assembled where the episode is known (the actor core)
+    noise: str = "gaussian"  # exploration: "gaussian" or "ou"
+    noise_sigma: float = 0.2  # in action units ([-1, 1])
+    ou_theta: float = 0.15
+    warmup_steps: int = 0  # env steps of uniform random actions before the policy acts (each actor core)
+    # The replay ratio, in the replay service's unit in both runners: sampled transitions per inserted one
+    # (32 with batch 64: one update every two env steps). Kept within error_buffer by the rate limiter.
+    samples_per_insert: float = 32.0
+    min_size_to_sample: int = 1_000  # no update before the buffer holds this many transitions
+    error_buffer: float = 64_000.0  # slack of the ratio, in sampled transitions
+    capacity: int = 500_000  # Table 1
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -79,10 +91,10 @@ class DDPGConfig:
             raise ValueError(f"hidden: expected positive layer sizes, got {self.hidden}")
         if self.adam_impl not in ADAM_IMPLS:
             raise ValueError(f"adam_impl: expected one of {ADAM_IMPLS}, got {self.adam_impl!r}")
-
-    def algorithm(self) -> DDPGConfig:
-        """Only the algorithm's settings, as the core takes them (a section's other keys left out)."""
-        return DDPGConfig(**{f.name: getattr(self, f.name) for f in fields(DDPGConfig)})
+        if self.noise not in NOISE_KINDS:
+            raise ValueError(f"noise: expected one of {NOISE_KINDS}, got {self.noise!r}")
+        if self.warmup_steps < 0:
+            raise ValueError(f"warmup_steps: expected >= 0, got {self.warmup_steps}")
 
 
 @dataclass(frozen=True)
@@ -106,7 +118,7 @@ class EnvConfig:
     proprio: bool = False  # depth mode: add velocity, attitude and the previous action to the policy input
 
     def env_kwargs(self, obs_mode: str | None = None) -> dict:
-        """Keyword arguments of `gymnasium.make("mac/SqueezeDrone-v0", ...)` for this section."""
+        """Keyword arguments of `gymnasium.make(ENV_ID, ...)` for this section."""
         obs_mode = obs_mode or self.obs_mode
         extra = {"proprio": True} if self.proprio and obs_mode == "depth" else {}
         return dict(
@@ -118,32 +130,59 @@ class EnvConfig:
             start_curriculum=self.start_curriculum,
         )
 
+    def make(self, **overrides):
+        """One env of this section: `gymnasium.make(ENV_ID, ...)`, keyword arguments overridden by `overrides`.
+        A state-mode env renders nothing, so it takes no depth shape."""
+        import gymnasium as gym
+
+        from common.sim.registration import ENV_ID
+
+        kwargs = {**self.env_kwargs(overrides.pop("obs_mode", None)), **overrides}
+        if kwargs["obs_mode"] == "state":
+            kwargs.pop("depth_shape")
+        return gym.make(ENV_ID, **kwargs)
+
 
 @dataclass(frozen=True)
-class TeacherConfig(DDPGConfig):
-    """The privileged teacher: TD3/DDPG on the env's state vector, no rendering, one process."""
+class TeacherConfig:
+    """The local runner on the privileged state (`mac teacher`): one process, no rendering, no bus. The agent
+    it trains is `[agent]`; this section says only how long, over how many envs and how often to evaluate."""
 
-    # The algorithm (DDPGConfig's keys) with the teacher's defaults: TD3 as in Fujimoto et al.
-    actor_lr: float = 3e-4
-    critic_lr: float = 3e-4
-    tau: float = 0.005
-    gamma: float = 0.99
-    critic_weight_decay: float = 0.0
-    batch_size: int = 256
-    hidden: IntPair = (256, 256)
-    algo: str = "td3"
-    critic_layer_norm: bool = True
     steps: int = 150_000  # env steps, all envs together
     n_envs: int = 8
-    warmup_steps: int = 5_000  # uniform random actions first
-    updates_per_step: float = 1.0
-    capacity: int = 500_000
-    n_step: int = 3
-    noise_sigma: float = 0.2
     eval_every: int = 25_000
-    eval_episodes: int = 30
-    eval_seed: int = 900_000  # held-out scenes: never a training seed
     torch_threads: int = 1
+
+
+@dataclass(frozen=True)
+class DistillConfig:
+    """DAgger (`mac distill`, the experiment's student): the vision student fitted to a teacher's labels."""
+
+    rounds: int = 5
+    steps_per_round: int = 20_000  # env steps flown per round, all envs together
+    n_envs: int = 8
+    beta: float = 0.2  # share of episodes the teacher flies in rounds after the first (round 0: all)
+    student_hidden: IntPair = (400, 300)  # the vision student's layers
+    lr: float = 1e-3
+    epochs: int = 8  # passes over the aggregate data set per round
+    proprio: bool = True  # the student also sees velocity, roll/pitch and its previous action
+
+
+# Scene seed blocks. Training scenes come from seed * 100_000 + env index (and the envs' own streams); the
+# blocks below are never used for training. TUNING_SEEDS (900 000 on, and 800 000 on) have been looked at
+# while choosing rules and settings; TEST_SEEDS are for final figures only.
+TUNING_SEEDS = 900_000
+TEST_SEEDS = 2_000_000
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Held-out evaluation (`[eval]`): deterministic policy, normal start, scenes seed .. seed + episodes - 1."""
+
+    seed: int = TUNING_SEEDS
+    episodes: int = 30
+    n_envs: int = 8  # envs flown side by side (results do not depend on it)
+    max_episode_steps: int = 0  # time limit of a held-out episode; 0: [env]'s own
 
 
 @dataclass(frozen=True)
@@ -151,10 +190,6 @@ class ActorConfig:
     envs_per_actor: int = 1
     publish_batch: int = 64  # transitions per message
     publish_interval_s: float = 0.5  # flush a partial batch after this long
-    noise: str = "gaussian"  # "gaussian" or "ou"
-    noise_sigma: float = 0.2  # in action units ([-1, 1])
-    ou_theta: float = 0.15
-    n_step: int = 1  # n-step returns assembled in the actor (1: one-step, as the paper)
     torch_threads: int = 1
     resend_buffer: int = 20_000  # transitions kept until the replay says they are durable; full: stop stepping
     vae_path: str = ""  # empty: the shipped VAE for env.depth_shape
@@ -162,10 +197,6 @@ class ActorConfig:
 
 @dataclass(frozen=True)
 class ReplayConfig:
-    capacity: int = 500_000  # Table 1
-    min_size_to_sample: int = 1_000
-    samples_per_insert: float = 32.0  # sampled transitions per inserted one (batch 64 -> 0.5 updates/step)
-    error_buffer: float = 64_000.0  # slack of the ratio, in sampled transitions
     max_sample_batch: int = 4096
     snapshot_interval_s: float = 300.0
     log: bool = True  # append-only log of accepted batches: a kill -9 loses nothing durable
@@ -173,8 +204,8 @@ class ReplayConfig:
 
 
 @dataclass(frozen=True)
-class LearnerConfig(DDPGConfig):
-    """The learner service: the algorithm (DDPGConfig's keys, Table 1 defaults) plus how it is fed and heard."""
+class LearnerConfig:
+    """The learner service: how it is fed and heard (the algorithm is `[agent]`)."""
 
     device: str = "cpu"
     prefetch: int = 4  # sample queries in flight
@@ -220,7 +251,10 @@ class RunConfig:
     listen: str = DEFAULT_ENDPOINT  # where `mac up`'s router listens; services connect here
     stats_interval_s: float = 1.0
     env: EnvConfig = field(default_factory=EnvConfig)
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
     teacher: TeacherConfig = field(default_factory=TeacherConfig)
+    distill: DistillConfig = field(default_factory=DistillConfig)
     actor: ActorConfig = field(default_factory=ActorConfig)
     replay: ReplayConfig = field(default_factory=ReplayConfig)
     learner: LearnerConfig = field(default_factory=LearnerConfig)
@@ -296,37 +330,30 @@ class ConfigError(ValueError):
 
 # Named recipes: dotted-key overrides applied on top of the defaults, before a file and CLI options.
 PRESETS: dict[str, dict[str, Any]] = {
-    # The paper exactly: Table 1 (DDPG) and its episode rules (1 000 steps, progress + success +
-    # collision only, every episode from the normal start).
+    # The paper exactly: Table 1 (DDPG; `[agent]`'s defaults) and its episode rules (1 000 steps,
+    # progress + success + collision only, every episode from the normal start).
     "paper": {
         "env.max_episode_steps": 1000, "env.progress_weight": 10.0, "env.success_bonus": 100.0,
         "env.collision_penalty": 50.0, "env.gap_bonus": 0.0, "env.time_penalty": 0.0, "env.squeeze_cost": 0.0,
         "env.heading_penalty": 0.0, "env.lateral_weight": 1.0, "env.start_curriculum": 0.0,
-        "teacher.algo": "ddpg", "teacher.gamma": 0.95, "teacher.n_step": 1, "teacher.actor_lr": 2.5e-4,
-        "teacher.critic_lr": 2.5e-3, "teacher.tau": 0.01, "teacher.critic_weight_decay": 1e-4,
-        "teacher.critic_layer_norm": False, "teacher.hidden": [400, 300], "teacher.batch_size": 64,
-        "teacher.updates_per_step": 0.5,
     },
     # The recipe MAC recommends (see the README's "Learning the task"): a time cost so that stalling
     # is not free, a one-off bonus for getting the whole drone through the gap, a funnel-shaped
     # approach (lining up pays 3x), a heading cost, a milder crash penalty, a start curriculum,
-    # 400-step training episodes; TD3 with 3-step returns, gamma 0.99 and a LayerNorm critic.
+    # 400-step training episodes; TD3 (Fujimoto et al.'s settings, 256-256 nets) with 3-step returns,
+    # gamma 0.99, a LayerNorm critic, 5 000 warm-up steps and one update of 128 per env step.
     "mac": {
         "env.max_episode_steps": 400, "env.time_penalty": 0.1, "env.gap_bonus": 50.0, "env.start_curriculum": 0.6,
         "env.collision_penalty": 10.0, "env.lateral_weight": 3.0, "env.heading_penalty": 0.2,
-        "teacher.algo": "td3", "teacher.gamma": 0.99, "teacher.n_step": 3, "teacher.critic_layer_norm": True,
-        "teacher.batch_size": 128, "teacher.steps": 80_000, "teacher.eval_every": 20_000,
-        "learner.algo": "td3", "learner.gamma": 0.99, "learner.critic_layer_norm": True, "actor.n_step": 3,
+        "agent.algo": "td3", "agent.actor_lr": 3e-4, "agent.critic_lr": 3e-4, "agent.tau": 0.005,
+        "agent.gamma": 0.99, "agent.critic_weight_decay": 0.0, "agent.batch_size": 128, "agent.hidden": [256, 256],
+        "agent.critic_layer_norm": True, "agent.n_step": 3, "agent.warmup_steps": 5_000,
+        "agent.min_size_to_sample": 5_000, "agent.samples_per_insert": 128.0,
+        "teacher.steps": 80_000, "teacher.eval_every": 20_000,
     },
 }
-# The teacher's recipe run by the distributed service: actors see the privileged state (no camera),
-# the learner uses the teacher's TD3 settings, one update of 128 per env step.
-PRESETS["mac-state"] = {
-    **PRESETS["mac"], "env.obs_mode": "state", "actor.envs_per_actor": 4,
-    "learner.actor_lr": 3e-4, "learner.critic_lr": 3e-4, "learner.tau": 0.005, "learner.critic_weight_decay": 0.0,
-    "learner.hidden": [256, 256], "learner.batch_size": 128, "learner.batches_per_query": 4,
-    "replay.samples_per_insert": 128.0, "replay.min_size_to_sample": 5000,
-}
+# The same recipe run by the distributed service on the privileged state (no camera).
+PRESETS["mac-state"] = {**PRESETS["mac"], "env.obs_mode": "state", "actor.envs_per_actor": 4}
 
 
 def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None,
@@ -382,7 +409,7 @@ def _describe(err: ErrorDetails) -> str:
     """One of pydantic's errors as a line: the field's dotted path, the value given, what is expected."""
     loc = err["loc"]
     path = "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in loc).lstrip(".")
-    if err["type"] == "value_error":  # a section's own checks (DDPGConfig's): the message starts with the field
+    if err["type"] == "value_error":  # a section's own checks (AgentConfig's): the message starts with the field
         return f"{path}.{err['ctx']['error']}"
     if err["type"] == "unexpected_keyword_argument":
         section = RunConfig
@@ -400,7 +427,9 @@ def required_error_buffer(samples_per_insert: float, insert_batch: int, sample_b
 
 def _validate(c: RunConfig) -> None:
     """Every rule in one place: ranges per field and the rules that tie fields together."""
-    from common.wire.protocol import MAX_BATCH, MAX_N_STEPS
+    from common.agent.types import MAX_N_STEPS
+    from common.sim.registration import MORPHOLOGIES, OBS_MODES
+    from common.wire.protocol import MAX_BATCH
 
     def rng(name: str, value, lo=None, hi=None):
         ok = (lo is None or value >= lo) and (hi is None or value <= hi)
@@ -411,11 +440,12 @@ def _validate(c: RunConfig) -> None:
         return value in allowed, f"{name} = {value!r} is not allowed; one of {list(allowed)}"
 
     e, a, r, lr, t, sv = c.env, c.actor, c.replay, c.learner, c.teacher, c.supervisor
-    request = lr.batch_size * lr.batches_per_query
-    need_eb = required_error_buffer(r.samples_per_insert, a.publish_batch, request)
+    g, ev, d = c.agent, c.eval, c.distill
+    request = g.batch_size * lr.batches_per_query
+    need_eb = required_error_buffer(g.samples_per_insert, a.publish_batch, request)
     checks = [
-        choice("env.morphology", e.morphology, ("squeezable", "fixed", "fixed-h")),
-        choice("env.obs_mode", e.obs_mode, ("depth", "state")),
+        choice("env.morphology", e.morphology, MORPHOLOGIES),
+        choice("env.obs_mode", e.obs_mode, OBS_MODES),
         (c.listen.startswith("tls/") == c.bus.secure,
          f"listen = {c.listen!r} and bus.secure = {c.bus.secure}: a secure bus listens on tls/... only, "
          "a plain one on tcp/..."),
@@ -435,28 +465,27 @@ def _validate(c: RunConfig) -> None:
         rng("actor.envs_per_actor", a.envs_per_actor, 1, 256),
         rng("actor.publish_batch", a.publish_batch, 1, MAX_BATCH),
         rng("actor.publish_interval_s", a.publish_interval_s, 0.01),
-        choice("actor.noise", a.noise, ("gaussian", "ou")),
-        rng("actor.noise_sigma", a.noise_sigma, 0.0),
-        rng("actor.n_step", a.n_step, 1, MAX_N_STEPS),
+        rng("agent.noise_sigma", g.noise_sigma, 0.0),
+        rng("agent.n_step", g.n_step, 1, MAX_N_STEPS),
         rng("actor.torch_threads", a.torch_threads, 1),
         rng("actor.resend_buffer", a.resend_buffer, a.publish_batch),
         rng("replay.commit_interval_s", r.commit_interval_s, 0.01, 60.0),
         rng("supervisor.max_restarts", sv.max_restarts, 1),
         rng("supervisor.restart_window_s", sv.restart_window_s, 1.0),
-        rng("replay.capacity", r.capacity, 1),
-        rng("replay.min_size_to_sample", r.min_size_to_sample, 1, r.capacity),
-        rng("replay.samples_per_insert", r.samples_per_insert, 1e-6),
+        rng("agent.capacity", g.capacity, 1),
+        rng("agent.min_size_to_sample", g.min_size_to_sample, 1, g.capacity),
+        rng("agent.samples_per_insert", g.samples_per_insert, 1e-6),
         rng("replay.max_sample_batch", r.max_sample_batch, 1, MAX_BATCH),
         (r.snapshot_interval_s == 0 or r.snapshot_interval_s >= 1.0,
          f"replay.snapshot_interval_s = {r.snapshot_interval_s} is out of range; allowed: 0 (off) or >= 1"),
-        (r.error_buffer >= need_eb,
-         f"replay.error_buffer = {r.error_buffer} is too small: the limiter needs >= {need_eb} for "
-         f"samples_per_insert {r.samples_per_insert}, actor.publish_batch {a.publish_batch} and sample requests "
-         f"of {request} (learner.batch_size x learner.batches_per_query), or it stalls for good"),
+        (g.error_buffer >= need_eb,
+         f"agent.error_buffer = {g.error_buffer} is too small: the limiter needs >= {need_eb} for "
+         f"samples_per_insert {g.samples_per_insert}, actor.publish_batch {a.publish_batch} and sample requests "
+         f"of {request} (agent.batch_size x learner.batches_per_query), or it stalls for good"),
         (request <= r.max_sample_batch,
-         f"learner.batch_size x learner.batches_per_query = {request} exceeds replay.max_sample_batch = "
+         f"agent.batch_size x learner.batches_per_query = {request} exceeds replay.max_sample_batch = "
          f"{r.max_sample_batch} (at most {MAX_BATCH}, the protocol's limit)"),
-        rng("learner.batch_size", lr.batch_size, 1, MAX_BATCH),
+        rng("agent.batch_size", g.batch_size, 1, MAX_BATCH),
         rng("learner.prefetch", lr.prefetch, 1, 64),
         rng("learner.batches_per_query", lr.batches_per_query, 1, 64),
         rng("learner.publish_every", lr.publish_every, 1),
@@ -465,11 +494,20 @@ def _validate(c: RunConfig) -> None:
         rng("learner.log_every", lr.log_every, 1),
         (lr.device in ("cpu", "cuda") or lr.device.startswith("cuda:"),
          f"learner.device = {lr.device!r} is not allowed; cpu, cuda or cuda:N"),
-        rng("teacher.n_step", t.n_step, 1, MAX_N_STEPS),
         rng("teacher.n_envs", t.n_envs, 1, 256),
         rng("teacher.steps", t.steps, 1),
-        rng("teacher.eval_episodes", t.eval_episodes, 1),
         rng("teacher.eval_every", t.eval_every, 1),
+        rng("teacher.torch_threads", t.torch_threads, 1),
+        rng("eval.episodes", ev.episodes, 1),
+        rng("eval.n_envs", ev.n_envs, 1, 256),
+        rng("eval.seed", ev.seed, 0, (1 << 31) - 1),
+        rng("eval.max_episode_steps", ev.max_episode_steps, 0),
+        rng("distill.rounds", d.rounds, 1),
+        rng("distill.steps_per_round", d.steps_per_round, 1),
+        rng("distill.n_envs", d.n_envs, 1, 256),
+        rng("distill.beta", d.beta, 0.0, 1.0),
+        rng("distill.lr", d.lr, 1e-9),
+        rng("distill.epochs", d.epochs, 1),
         rng("supervisor.restart_backoff_s", sv.restart_backoff_s, 0.0),
         rng("supervisor.stop_timeout_s", sv.stop_timeout_s, 1.0),
         (all(ch.isalnum() or ch in "-_" for ch in c.run) and 0 < len(c.run) <= 64,

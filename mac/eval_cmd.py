@@ -10,7 +10,11 @@ from typing import Annotated
 import numpy as np
 import typer
 
+from common.config import EvalConfig
+from common.sim.registration import ENV_ID, MAX_EPISODE_STEPS
+
 log = logging.getLogger("mac.eval")
+HELD_OUT = EvalConfig()  # the [eval] defaults: the tuning block's first scene, 30 episodes
 
 
 def eval_cmd(
@@ -18,11 +22,15 @@ def eval_cmd(
                                              "privileged scripted pilot (the ceiling, not a learned policy).")],
     morphology: Annotated[str | None, typer.Option(
         help="squeezable, fixed or fixed-h; default: the one the policy was trained on.")] = None,
-    episodes: Annotated[int, typer.Option("--episodes", "-n", help="Episodes; scene k uses seed + k.", min=1)] = 30,
-    seed: Annotated[int, typer.Option(help="Seed of the first held-out scene (keep it out of training).")] = 900_000,
+    episodes: Annotated[int, typer.Option("--episodes", "-n", help="Episodes; scene k uses seed + k.",
+                                          min=1)] = HELD_OUT.episodes,
+    seed: Annotated[int, typer.Option(help="Seed of the first held-out scene (keep it out of training): "
+                                           "900000 on is the tuning block, 2000000 on the test block.")
+                 ] = HELD_OUT.seed,
     gap_width: Annotated[float, typer.Option(help="Gap width in metres (the paper: 0.50).")] = 0.5,
-    max_steps: Annotated[int, typer.Option(help="Time limit per episode, in policy steps.", min=1)] = 1000,
-    envs: Annotated[int, typer.Option(help="Envs stepped together (batched inference).", min=1)] = 8,
+    max_steps: Annotated[int, typer.Option(help="Time limit per episode, in policy steps.",
+                                           min=1)] = MAX_EPISODE_STEPS,
+    envs: Annotated[int, typer.Option(help="Envs stepped together (batched inference).", min=1)] = HELD_OUT.n_envs,
     video: Annotated[Path | None, typer.Option(help="Write a chase-camera mp4/gif of the first episode.")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")] = False,
 ) -> None:
@@ -77,7 +85,7 @@ def _env_factory(morphology: str, obs_mode: str, gap_width: float, max_steps: in
     import gymnasium as gym
 
     def make():
-        return gym.make("mac/SqueezeDrone-v0", morphology=morphology, obs_mode=obs_mode, gap_width=gap_width,
+        return gym.make(ENV_ID, morphology=morphology, obs_mode=obs_mode, gap_width=gap_width,
                         max_episode_steps=max_steps, render_mode="rgb_array" if render else None,
                         proprio=proprio and obs_mode == "depth")
     return make

@@ -14,7 +14,8 @@ log = logging.getLogger("mac.teacher")
 
 def teacher(
     out: Annotated[Path, typer.Option(help="Folder for teacher.pt (policy file), evals.json, curve.png.")],
-    config: Annotated[Path | None, typer.Option(help="TOML config; its [env] and [teacher] sections are used.")] = None,
+    config: Annotated[Path | None, typer.Option(help="TOML config; its [env], [agent], [teacher] and [eval] "
+                                                     "sections are used.")] = None,
     preset: Annotated[str, typer.Option(help="Task rules and algorithm: mac (the recommended recipe) or paper "
                                              "(Table 1 and the paper's episode rules).")] = "mac",
     morphology: Annotated[str | None, typer.Option(help="squeezable, fixed or fixed-h.")] = None,
@@ -24,7 +25,7 @@ def teacher(
     """Train a teacher and evaluate it on held-out scenes (normal start) every teacher.eval_every steps."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from common.config import ConfigError, load_config, to_toml
+    from common.config import ConfigError, RunPaths, load_config, to_toml
     from common.local.teacher import TeacherTrainer
 
     overrides = {"env.morphology": morphology, "teacher.steps": steps, "seed": seed}
@@ -33,8 +34,8 @@ def teacher(
     except ConfigError as exc:
         raise typer.BadParameter(str(exc)) from exc
     out.mkdir(parents=True, exist_ok=True)
-    (out / "config.toml").write_text(to_toml(cfg))
-    trainer = TeacherTrainer(cfg.env, cfg.teacher, seed=seed, out=out)
+    RunPaths(out).config.write_text(to_toml(cfg))
+    trainer = TeacherTrainer.from_config(cfg, seed=seed, out=out)
     with Progress(TextColumn("[bold]teacher[/]"), BarColumn(), TextColumn("{task.completed:,.0f}/{task.total:,.0f}"),
                   TextColumn("{task.fields[info]}"), TimeRemainingColumn(), transient=False) as bar:
         task = bar.add_task("train", total=cfg.teacher.steps, info="")

@@ -1,28 +1,32 @@
-"""The pure actor core: vectorised envs, frozen encoder, policy, exploration noise, n-step
-transition assembly and episode statistics. No Zenoh, no threads: the service shell feeds it weights
-and takes its rows.
+"""The pure actor core, shared by both runners: vectorised envs, observation function, a policy read from a
+variable source, exploration noise, n-step transition assembly and episode statistics. No Zenoh, no
+threads, no files: the runner feeds it weights (or lets it read the learner's own net) and takes its rows.
 
-    core = ActorCore(envs, obs_fn, actor_net, noise, rng, n_step=3, gamma=0.99, episode_base=...)
+    core = ActorCore(envs, obs_fn, policy, noise, rng, n_step=3, gamma=0.99, warmup_steps=5000)
     core.reset(seeds)
     while running:
-        core.load_weights(version, tensors)     # when new weights arrived (optional)
-        batch = core.step()                     # one step of every env -> TransitionBatch (maybe empty)
+        batch = core.step()          # one step of every env -> TransitionBatch (maybe empty)
 
-Before the first weights (version 0) it acts uniformly at random. Actions are the actor's output
-plus noise, clipped to [-1, 1]. A row's `policy_version` is the version that chose its first action.
+`policy` is a variable source: `policy.version` (0 until the first weights) and `policy.act(obs) -> actions`.
+The distributed runner gives it a `NetPolicy` (the actor's own copy of the net, loaded from broadcast
+weights); the local runner a `LearnerPolicy` (the learner's online actor, read under inference mode and
+never modified). Before the first weights (version 0), and for the first `warmup_steps` env steps, the
+core acts uniformly at random. Actions are the policy's output plus noise, clipped to [-1, 1]. A row's
+`policy_version` is the version that chose its first action.
 """
 
 from __future__ import annotations
 
 from collections import deque
 from collections.abc import Callable, Sequence
+from typing import Protocol
 
 import numpy as np
 import torch
 
 from common.agent.adder import NStepAssembler, rows_to_batch
 from common.agent.types import ACT_DIM, TransitionBatch
-from common.nets.policy import load_actor_weights
+from common.nets.policy import Actor, load_actor_weights
 
 
 class Noise:
@@ -46,77 +50,124 @@ class Noise:
         self.state[i] = 0.0
 
 
+class Policy(Protocol):
+    """A variable source: the version of the weights it acts with (0: none yet) and a deterministic policy."""
+
+    version: int
+
+    def act(self, obs: np.ndarray) -> np.ndarray: ...
+
+
+class NetPolicy:
+    """An actor net of its own (the distributed actor's copy), loaded from broadcast weights."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: Sequence[int]):
+        self.net = Actor(obs_dim, act_dim, tuple(hidden)).requires_grad_(False)
+        self.version = 0
+
+    def load(self, version: int, tensors) -> None:
+        load_actor_weights(self.net, tensors)
+        self.version = int(version)
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        with torch.inference_mode():
+            return self.net(torch.from_numpy(obs)).numpy()
+
+
+class LearnerPolicy:
+    """The local runner's source: the learner's online actor as it is now (version = updates done)."""
+
+    def __init__(self, learner):
+        self.learner = learner
+
+    @property
+    def version(self) -> int:
+        return self.learner.updates
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        with torch.inference_mode():
+            return self.learner.actor(torch.from_numpy(obs)).numpy()
+
+
 class ActorCore:
-    def __init__(self, envs: Sequence, obs_fn: Callable[[list], np.ndarray], actor: torch.nn.Module,
-                 noise: Noise, rng: np.random.Generator, n_step: int = 1, gamma: float = 0.95,
-                 episode_base: int = 0, stats_window: int = 20):
+    def __init__(self, envs: Sequence, obs_fn: Callable[[list], np.ndarray], policy: Policy,
+                 noise: Noise | None, rng: np.random.Generator, n_step: int = 1, gamma: float = 0.95,
+                 warmup_steps: int = 0, episode_base: int = 0, stats_window: int = 20):
         if not envs:
             raise ValueError("ActorCore needs at least one env")
         self.envs = list(envs)
         self.obs_fn = obs_fn  # raw observations (list) -> policy inputs (n, obs_dim) float32
-        self.actor = actor.requires_grad_(False)
-        self.noise, self.rng = noise, rng
+        self.policy = policy
+        self.noise, self.rng = noise, rng  # noise None: the policy's actions as they are
+        self.warmup_steps = int(warmup_steps)
         self.nstep = NStepAssembler(len(self.envs), n_step, gamma)
-        self.version = 0
         self.env_steps = 0
         self.episodes = 0
-        self.returns: deque = deque(maxlen=stats_window)
-        self.successes: deque = deque(maxlen=stats_window)
-        self.gap_passes: deque = deque(maxlen=stats_window)
+        # (return, is_success, gap_passed, outcome) of the last `stats_window` episodes
+        self.recent: deque = deque(maxlen=stats_window)
         self._episode_base = episode_base
         self._episode_counter = 0
         n = len(self.envs)
         self._ep_return = np.zeros(n)
-        self._episode_ids = np.zeros(n, np.int64)
+        self.episode_ids = np.zeros(n, np.int64)
         self._versions: list[deque] = [deque() for _ in range(n)]  # version of each pending step
         self.obs: np.ndarray | None = None
+
+    @property
+    def version(self) -> int:
+        return self.policy.version
 
     def _new_episode_id(self) -> int:
         self._episode_counter += 1
         return self._episode_base + self._episode_counter
 
     def reset(self, seeds: Sequence[int] | None = None) -> None:
+        """Start a new episode in every env (scene seeds `seeds`, or the envs' own streams); pending rows dropped."""
+        n = len(self.envs)
+        self.nstep = NStepAssembler(n, self.nstep.n, self.nstep.gamma)
+        self._versions = [deque() for _ in range(n)]
+        self._ep_return[:] = 0.0
         raw = [env.reset(seed=None if seeds is None else int(seeds[i]))[0] for i, env in enumerate(self.envs)]
         self.obs = self.obs_fn(raw)
-        for i in range(len(self.envs)):
-            self._episode_ids[i] = self._new_episode_id()
-
-    def load_weights(self, version: int, tensors) -> None:
-        load_actor_weights(self.actor, tensors)
-        self.version = int(version)
+        for i in range(n):
+            self.episode_ids[i] = self._new_episode_id()
+            if self.noise is not None:
+                self.noise.reset(i)
 
     def actions(self) -> np.ndarray:
         n = len(self.envs)
-        if self.version == 0:
+        if self.policy.version == 0 or self.env_steps < self.warmup_steps:
             return self.rng.uniform(-1, 1, (n, ACT_DIM)).astype(np.float32)
-        with torch.inference_mode():
-            a = self.actor(torch.from_numpy(self.obs)).numpy()
-        return np.clip(a + self.noise.sample(), -1.0, 1.0).astype(np.float32)
+        a = self.policy.act(self.obs)
+        if self.noise is not None:
+            a = a + self.noise.sample()
+        return np.clip(a, -1.0, 1.0).astype(np.float32)
 
     def step(self) -> TransitionBatch:
         """One step of every env; returns the transition rows completed by it (possibly none)."""
         if self.obs is None:
             raise RuntimeError("call reset() before step()")
         actions = self.actions()
+        version = self.policy.version
         results = [env.step(actions[i]) for i, env in enumerate(self.envs)]
         next_obs = self.obs_fn([r[0] for r in results])
         rows, versions, episode_ids = [], [], []
         for i, (_, r, term, trunc, info) in enumerate(results):
             self._ep_return[i] += r
-            self._versions[i].append(self.version)
+            self._versions[i].append(version)
             done = self.nstep.add(i, self.obs[i], actions[i], r, next_obs[i].copy(), term, trunc)  # reset reuses it
             for row in done:
                 rows.append(row)
                 versions.append(self._versions[i].popleft())
-                episode_ids.append(self._episode_ids[i])
+                episode_ids.append(self.episode_ids[i])
             if term or trunc:
                 self.episodes += 1
-                self.returns.append(float(self._ep_return[i]))
-                self.successes.append(float(info["is_success"]))
-                self.gap_passes.append(float(info["gap_passed"]))
+                self.recent.append((float(self._ep_return[i]), float(info["is_success"]), float(info["gap_passed"]),
+                                    info["outcome"]))
                 self._ep_return[i] = 0.0
-                self.noise.reset(i)
-                self._episode_ids[i] = self._new_episode_id()
+                if self.noise is not None:
+                    self.noise.reset(i)
+                self.episode_ids[i] = self._new_episode_id()
                 fresh, _ = self.envs[i].reset()
                 next_obs[i] = self.obs_fn([fresh])[0]
         self.obs = next_obs
@@ -124,16 +175,21 @@ class ActorCore:
         return rows_to_batch(rows, self.obs.shape[1], ACT_DIM, versions, episode_ids)
 
     def stats(self) -> dict:
+        """Counters and the means over the last `stats_window` episodes (None before the first)."""
+        r = list(self.recent)
+
+        def mean(k: int) -> float | None:
+            return float(np.mean([x[k] for x in r])) if r else None
+
         return {
             "env_steps": self.env_steps,
             "episodes": self.episodes,
-            "mean_return": float(np.mean(self.returns)) if self.returns else None,
-            "success_rate": float(np.mean(self.successes)) if self.successes else None,
-            "gap_pass_rate": float(np.mean(self.gap_passes)) if self.gap_passes else None,
-            "policy_version": self.version,
+            "mean_return": mean(0),
+            "success_rate": mean(1),
+            "gap_pass_rate": mean(2),
+            "policy_version": self.policy.version,
         }
 
     def close(self) -> None:
         for env in self.envs:
             env.close()
-

@@ -7,7 +7,7 @@ that field are one-step.
 
 Calling loop::
 
-    ddpg = DDPG(obs_dim=65, act_dim=5, config=DDPGConfig(), device="cpu", seed=0)
+    ddpg = DDPG(obs_dim=spec.dim, act_dim=ACT_DIM, config=AgentConfig(), device="cpu", seed=0)
     while training:
         metrics = ddpg.update(sampled_batch)   # any object with TransitionBatch field names
         if time_to_publish:
@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from common.agent.types import MAX_N_STEPS
-from common.config import DDPGConfig
+from common.config import AgentConfig
 from common.nets.policy import Actor, Critic, actor_weights_numpy
 
 
@@ -50,13 +50,13 @@ class DDPG:
 
     def __init__(
         self,
-        obs_dim: int = 65,
-        act_dim: int = 5,
-        config: DDPGConfig | None = None,
+        obs_dim: int,
+        act_dim: int,
+        config: AgentConfig | None = None,
         device: str | torch.device = "cpu",
         seed: int | None = None,
     ):
-        self.config = config = config or DDPGConfig()
+        self.config = config = config or AgentConfig()
         self.obs_dim, self.act_dim = obs_dim, act_dim
         self.device = torch.device(device)
         if self.device.type == "cuda" and not torch.cuda.is_available():

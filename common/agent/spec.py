@@ -11,11 +11,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 from common.nets.vae import LATENT_DIM
 from common.sim.camera import DEFAULT_DEPTH_SHAPE
 from common.sim.env import PROPRIO_FIELDS, STATE_DIM
-
-OBS_MODES = ("depth", "state")
+from common.sim.registration import OBS_MODES
 
 
 @dataclass(frozen=True)
@@ -43,3 +44,8 @@ class ObsSpec:
 
 
 OBS_DIM = ObsSpec().dim  # the paper's policy input (depth, no proprioception): the wire's and tests' default
+
+
+def state_obs(raw: list) -> np.ndarray:
+    """State-mode observations as the policy's input batch (no camera, no encoder)."""
+    return np.stack(raw).astype(np.float32, copy=False)

@@ -1,101 +1,128 @@
-"""Distil a privileged teacher into the vision student with DAgger (Ross et al. 2011).
+"""Distil a privileged teacher into the vision student with DAgger (Ross et al. 2011), on the actor core.
 
-The student is the paper's actor: [frozen VAE latent, xi] -> action. Each round flies
-`steps_per_round` env steps (all envs together) with the student acting (the teacher acts in round 0,
-and with probability `beta` in later rounds' episodes), labels every visited state with the
-teacher's action on the privileged state, adds the pairs to the aggregate data set and refits the
-student by regression on all of it. Both policies are deterministic (no exploration noise).
+The student is the paper's actor: [frozen VAE latent, xi] (+ proprioception) -> action. Each round flies
+`steps_per_round` env steps (all envs together) through the same `ActorCore` the service's actors use,
+with a `DaggerPolicy` as its variable source: the student acts (the teacher flies round 0, and each later
+episode with probability `beta`), and every visited state is labelled with the teacher's action on the
+privileged state. The pairs join the aggregate data set and the student is refitted by regression on all
+of it. Both policies are deterministic (no exploration noise). DAgger flies the normal start (no curriculum),
+where the student is tested.
 
-    d = Distiller(teacher_policy, env_kwargs, seed=0, out=Path("runs/s1"))
-    d.run(rounds=5, steps_per_round=20_000, progress=cb)   # -> out/student.pt, out/distill.json
+    d = Distiller.from_config(config, teacher_policy, seed=0, out=Path("runs/s1"))
+    d.run(progress=cb)   # config.distill.rounds rounds -> out/student.pt, out/distill.json
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import time
 from collections.abc import Callable
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import torch
 
+from common.agent.actor import ActorCore
 from common.agent.evaluate import evaluate
+from common.agent.spec import ObsSpec
+from common.agent.types import ACT_DIM
+from common.config import DistillConfig, EnvConfig, EvalConfig, RunConfig
 from common.nets.policy import Actor
-from common.nets.policy_file import Policy, save_policy
+from common.nets.policy_file import Policy, policy_meta, policy_settings, save_policy
 from common.nets.vae import DepthEncoder
-from common.sim.env import PROPRIO_FIELDS
 
 log = logging.getLogger(__name__)
 
 
-class Distiller:
-    def __init__(self, teacher: Policy, env_kwargs: dict, seed: int = 0, out: Path | None = None,
-                 hidden: tuple[int, ...] = (400, 300), n_envs: int = 8, vae_path: str | None = None,
-                 eval_episodes: int = 30, eval_seed: int = 900_000, lr: float = 1e-3, epochs: int = 8,
-                 beta: float = 0.2, proprio: bool = False):
-        if teacher.obs_mode != "state":
-            raise ValueError(f"the teacher must be a state policy, got obs_mode {teacher.obs_mode!r}")
-        self.teacher, self.seed, self.out = teacher, seed, out
-        self.env_kwargs = {**env_kwargs, "obs_mode": "depth", "proprio": bool(proprio)}
-        self.encoder = DepthEncoder.load(vae_path)
-        self.vae_path = vae_path or ""
-        obs_dim = self.encoder.latent_dim + 1 + (len(PROPRIO_FIELDS) if proprio else 0)
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(seed)
-            self.student = Actor(obs_dim, 5, hidden)
-        self.opt = torch.optim.Adam(self.student.parameters(), lr=lr)
-        self.n_envs, self.epochs, self.beta = n_envs, epochs, beta
-        self.eval_episodes, self.eval_seed = eval_episodes, eval_seed
-        self.rng = np.random.default_rng([seed, 11])
+class DaggerPolicy:
+    """The actor core's variable source during collection: per episode, teacher or student; labels every state."""
+
+    version = 1  # never the core's "no weights yet": it always acts with this policy
+
+    def __init__(self, teacher: Policy, student: Actor, envs: list, rng: np.random.Generator):
+        self.teacher, self.student, self.envs, self.rng = teacher, student, envs, rng
+        self.teacher_share = 1.0
+        self.core: ActorCore | None = None  # set by the Distiller: episode ids say when an episode began
+        self._flown_by: dict[int, bool] = {}  # env -> teacher flies its current episode
+        self._episode: np.ndarray | None = None
         self.inputs: list[np.ndarray] = []
         self.labels: list[np.ndarray] = []
+
+    def _by_teacher(self) -> np.ndarray:
+        ids = self.core.episode_ids
+        for i, eid in enumerate(ids):
+            if self._episode is None or self._episode[i] != eid:
+                self._flown_by[i] = bool(self.rng.random() < self.teacher_share)
+        self._episode = ids.copy()
+        return np.array([self._flown_by[i] for i in range(len(ids))])
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        label = self.teacher.act([e.unwrapped.privileged_state() for e in self.envs])
+        self.inputs.append(obs.copy())
+        self.labels.append(label)
+        with torch.inference_mode():
+            mine = self.student(torch.from_numpy(obs)).numpy()
+        return np.where(self._by_teacher()[:, None], label, mine)
+
+
+class Distiller:
+    def __init__(self, teacher: Policy, env: EnvConfig, config: DistillConfig, eval: EvalConfig, seed: int = 0,
+                 out: Path | None = None, vae_path: str | None = None):
+        if teacher.obs_mode != "state":
+            raise ValueError(f"the teacher must be a state policy, got obs_mode {teacher.obs_mode!r}")
+        self.teacher, self.config, self.eval_config, self.seed, self.out = teacher, config, eval, seed, out
+        self.env_config = dataclasses.replace(env, obs_mode="depth", proprio=config.proprio)
+        self.encoder = DepthEncoder.load(vae_path)
+        self.vae_path = vae_path or ""
+        spec = ObsSpec.of(self.env_config, self.encoder.latent_dim)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            self.student = Actor(spec.dim, ACT_DIM, config.student_hidden)
+        self.opt = torch.optim.Adam(self.student.parameters(), lr=config.lr)
+        self.rng = np.random.default_rng([seed, 11])
+        envs = [self.make_env() for _ in range(config.n_envs)]
+        self.source = DaggerPolicy(teacher, self.student, envs, self.rng)
+        self.core = ActorCore(envs, self.encoder.policy_obs, self.source, None, self.rng)
+        self.source.core = self.core
         self.history: list[dict] = []
-        self.env_steps = 0
 
-    def make_env(self, **overrides) -> gym.Env:
-        return gym.make("mac/SqueezeDrone-v0", **{**self.env_kwargs, **overrides})
+    @classmethod
+    def from_config(cls, config: RunConfig, teacher: Policy, seed: int = 0, out: Path | None = None) -> Distiller:
+        return cls(teacher, config.env, config.distill, config.eval, seed=seed, out=out,
+                   vae_path=config.actor.vae_path or None)
 
-    @torch.inference_mode()
-    def student_act(self, x: np.ndarray) -> np.ndarray:
-        return self.student(torch.from_numpy(x)).numpy()
+    @property
+    def env_steps(self) -> int:
+        return self.core.env_steps
+
+    @property
+    def inputs(self) -> list[np.ndarray]:
+        return self.source.inputs
+
+    def make_env(self, **overrides):
+        return self.env_config.make(**{"start_curriculum": 0.0, **overrides})
 
     def collect(self, steps: int, teacher_share: float) -> dict:
         """Fly `steps` env steps; each episode is flown by the teacher with prob. teacher_share."""
-        envs = [self.make_env() for _ in range(self.n_envs)]
-        raw = [e.reset(seed=int(self.rng.integers(1 << 30)))[0] for e in envs]
-        by_teacher = self.rng.random(len(envs)) < teacher_share
-        outcomes = []
-        done_steps = 0
-        while done_steps < steps:
-            x = self.encoder.policy_obs(raw)
-            state = np.stack([e.unwrapped.privileged_state() for e in envs])
-            label = self.teacher.act(list(state))
-            self.inputs.append(x)
-            self.labels.append(label)
-            act = np.where(by_teacher[:, None], label, self.student_act(x))
-            for i, e in enumerate(envs):
-                o, _, term, trunc, info = e.step(act[i])
-                raw[i] = o
-                if term or trunc:
-                    outcomes.append(info["is_success"])
-                    raw[i], _ = e.reset(seed=int(self.rng.integers(1 << 30)))
-                    by_teacher[i] = self.rng.random() < teacher_share
-            done_steps += len(envs)
-        for e in envs:
-            e.close()
-        self.env_steps += done_steps
-        return {"collected": done_steps, "episodes": len(outcomes),
-                "collect_success": float(np.mean(outcomes)) if outcomes else None}
+        self.source.teacher_share = teacher_share
+        self.source._episode = None  # every env draws who flies again
+        self.core.reset([int(self.rng.integers(1 << 30)) for _ in self.core.envs])
+        episodes_before, start = self.core.episodes, self.core.env_steps
+        while self.core.env_steps - start < steps:
+            self.core.step()
+        done = self.core.episodes - episodes_before
+        recent = list(self.core.recent)[-done:] if done else []
+        return {"collected": self.core.env_steps - start, "episodes": done,
+                "collect_success": float(np.mean([r[1] for r in recent])) if recent else None}
 
     def fit(self, batch: int = 256) -> float:
-        x = torch.from_numpy(np.concatenate(self.inputs))
-        y = torch.from_numpy(np.concatenate(self.labels))
+        x = torch.from_numpy(np.concatenate(self.source.inputs))
+        y = torch.from_numpy(np.concatenate(self.source.labels))
         n = len(x)
         loss_sum, count = 0.0, 0
-        for _ in range(self.epochs):
+        for _ in range(self.config.epochs):
             perm = torch.from_numpy(self.rng.permutation(n))
             for k in range(0, n, batch):
                 idx = perm[k: k + batch]
@@ -107,19 +134,26 @@ class Distiller:
         return loss_sum / max(count, 1)
 
     def evaluate(self) -> dict:
-        def act(obs):
-            return self.student_act(self.encoder.policy_obs(obs))
-        return evaluate(act, lambda: self.make_env(start_curriculum=0.0), self.eval_episodes, self.eval_seed,
-                        n_envs=8).summary()
+        e = self.eval_config
 
-    def run(self, rounds: int, steps_per_round: int, progress: Callable[[int, dict], None] | None = None) -> dict:
+        @torch.inference_mode()
+        def act(obs):
+            return self.student(torch.from_numpy(self.encoder.policy_obs(obs))).numpy()
+
+        limit = {"max_episode_steps": e.max_episode_steps} if e.max_episode_steps else {}
+        return evaluate(act, lambda: self.make_env(**limit), e.episodes, e.seed, n_envs=e.n_envs).summary()
+
+    def run(self, rounds: int | None = None, steps_per_round: int | None = None,
+            progress: Callable[[int, dict], None] | None = None) -> dict:
+        rounds = rounds or self.config.rounds
+        steps_per_round = steps_per_round or self.config.steps_per_round
         t0 = time.monotonic()
         for r in range(rounds):
-            share = 1.0 if r == 0 else self.beta
+            share = 1.0 if r == 0 else self.config.beta
             info = self.collect(steps_per_round, share)
             loss = self.fit()
             ev = self.evaluate()
-            rec = {"round": r, "env_steps": self.env_steps, "data": int(sum(len(a) for a in self.inputs)),
+            rec = {"round": r, "env_steps": self.env_steps, "data": int(sum(len(a) for a in self.source.inputs)),
                    "loss": loss, "teacher_share": share, "wall_s": time.monotonic() - t0, **info, "eval": ev}
             self.history.append(rec)
             log.info("distill round %d: %d pairs, loss %.4f, held-out success %.2f gap %.2f", r, rec["data"], loss,
@@ -133,9 +167,10 @@ class Distiller:
         if self.out is None:
             return
         self.out.mkdir(parents=True, exist_ok=True)
-        env = {k: self.env_kwargs[k] for k in ("morphology", "obs_mode", "proprio", "depth_shape")
-               if k in self.env_kwargs}
-        save_policy(self.out / "student.pt", self.student, "depth", env,
-                    {"vae_path": self.vae_path, "env_steps": self.env_steps, "seed": self.seed,
-                     "teacher": self.teacher.meta})
+        save_policy(self.out / "student.pt", self.student, "depth", policy_settings(self.env_config),
+                    policy_meta("local", self.seed, self.env_steps, vae_path=self.vae_path,
+                                teacher=self.teacher.meta))
         (self.out / "distill.json").write_text(json.dumps(self.history, indent=1))
+
+    def close(self) -> None:
+        self.core.close()

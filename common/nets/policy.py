@@ -35,7 +35,7 @@ def _check_dims(obs_dim: int, act_dim: int, hidden: Sequence[int]) -> tuple[int,
 class Actor(nn.Module):
     """obs (n, obs_dim) -> action (n, act_dim) in [-1, 1] (tanh)."""
 
-    def __init__(self, obs_dim: int = 65, act_dim: int = 5, hidden: Sequence[int] = (400, 300)):
+    def __init__(self, obs_dim: int, act_dim: int, hidden: Sequence[int]):
         super().__init__()
         self.obs_dim, self.act_dim, self.hidden = obs_dim, act_dim, _check_dims(obs_dim, act_dim, hidden)
         self.net = _mlp(obs_dim, self.hidden, act_dim)
@@ -50,7 +50,7 @@ class Critic(nn.Module):
     `layer_norm` puts a LayerNorm after every hidden linear layer (steadier value estimates).
     """
 
-    def __init__(self, obs_dim: int = 65, act_dim: int = 5, hidden: Sequence[int] = (400, 300),
+    def __init__(self, obs_dim: int, act_dim: int, hidden: Sequence[int],
                  layer_norm: bool = False):
         super().__init__()
         self.obs_dim, self.act_dim, self.hidden = obs_dim, act_dim, _check_dims(obs_dim, act_dim, hidden)

@@ -60,6 +60,24 @@ def _norm(v):
     return list(v) if isinstance(v, tuple | list) else v
 
 
+def policy_settings(env, obs_mode: str | None = None) -> dict:
+    """The env settings a policy file records, from an `EnvConfig` (one way for every runner): morphology
+    and obs mode, plus the depth shape and proprioception of a depth policy."""
+    obs_mode = obs_mode or env.obs_mode
+    out = {"morphology": env.morphology, "obs_mode": obs_mode}
+    if obs_mode == "depth":
+        out.update(depth_shape=list(env.depth_shape), proprio=bool(env.proprio))
+    return out
+
+
+def policy_meta(runner: str, seed: int, env_steps: int | None, **extra) -> dict:
+    """What a policy file says of its training: `runner` ("local" or "distributed"), seed, env steps (None:
+    not known where the file is written), and more."""
+    if runner not in ("local", "distributed"):
+        raise ValueError(f"runner: expected local or distributed, got {runner!r}")
+    return {"runner": runner, "seed": int(seed), "env_steps": None if env_steps is None else int(env_steps), **extra}
+
+
 def save_policy(path: Path | str, actor: Actor, obs_mode: str, env: dict, meta: dict | None = None) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -85,7 +103,7 @@ def load_policy(path: Path | str) -> Policy:
     except Exception as exc:  # noqa: BLE001 - any unreadable file is the same error to a user
         raise PolicyFileError(f"cannot read policy file {path}: {exc}") from exc
     if not isinstance(blob, dict) or blob.get("format") != FORMAT:
-        raise PolicyFileError(f"{path} is not a MAC policy file (mac teacher / mac export write them)")
+        raise PolicyFileError(f"{path} is not a MAC policy file (mac teacher, mac distill and mac up write them)")
     if blob.get("format_version") != FORMAT_VERSION:
         raise PolicyFileError(f"{path}: policy format {blob.get('format_version')}, expected {FORMAT_VERSION}")
     actor = Actor(int(blob["obs_dim"]), int(blob["act_dim"]), tuple(blob["hidden"]))

@@ -13,10 +13,9 @@ from gymnasium import spaces
 from common.sim.camera import DEFAULT_DEPTH_SHAPE, ChaseCamera, DepthCamera
 from common.sim.controller import Mixer, VelocityController
 from common.sim.drone import ARM_NAMES, ROTOR_SPIN, DroneParams, drone_mjcf, interference_factor
+from common.sim.registration import MORPHOLOGIES, OBS_MODES  # noqa: F401 (re-exported)
 from common.sim.scene import Scene, SceneBodies, SceneParams, generate_scene, scene_mjcf
 
-MORPHOLOGIES = ("squeezable", "fixed", "fixed-h")
-OBS_MODES = ("depth", "state")
 START_MODES = ("normal", "before_wall", "after_wall")
 # Privileged state vector (obs_mode="state", `privileged_state()`); every entry is O(1).
 STATE_FIELDS = (

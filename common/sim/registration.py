@@ -1,10 +1,12 @@
 """Registers `mac/SqueezeDrone-v0` with Gymnasium (found through the `gymnasium.envs` entry point).
 
-`ENV_ID` is the one home of the env's id; gymnasium is imported only when registering, so reading the id
-(or importing this module from the gymnasium import hook) never imports it half-way.
+The one home of the env's id, its morphologies and observation modes. Gymnasium is imported only when
+registering, so reading these (or importing this module from the gymnasium import hook) imports nothing.
 """
 
 ENV_ID = "mac/SqueezeDrone-v0"
+MORPHOLOGIES = ("squeezable", "fixed", "fixed-h")  # X-H squeezable, welded at X, welded at H
+OBS_MODES = ("depth", "state")  # what the policy observes: VAE latent + xi, or the privileged state
 MAX_EPISODE_STEPS = 1000
 
 

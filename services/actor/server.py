@@ -19,14 +19,13 @@ import threading
 import time
 from collections import deque
 
-import gymnasium as gym
 import numpy as np
 import torch
 import zenoh
 
-from common.agent.actor import ActorCore, Noise
+from common.agent.actor import ActorCore, NetPolicy, Noise
+from common.agent.spec import state_obs
 from common.config import RunConfig
-from common.nets.policy import Actor
 from common.nets.vae import DepthEncoder
 from common.service import RateMeter, ServiceShell
 from common.wire import protocol
@@ -152,10 +151,6 @@ class TransitionWriter:
         return 0.0
 
 
-def _stack_states(observations) -> np.ndarray:
-    return np.stack(observations).astype(np.float32)
-
-
 class ActorServer:
     """The shell around `ActorCore`: weights from the bus, back-pressure, publishing, stats."""
 
@@ -164,10 +159,10 @@ class ActorServer:
         self.shell = shell
         self.index = actor_index
         rng = np.random.default_rng([config.seed, actor_index])
-        envs = [gym.make("mac/SqueezeDrone-v0", **ec.env_kwargs()) for _ in range(ac.envs_per_actor)]
+        envs = [ec.make() for _ in range(ac.envs_per_actor)]
         if ec.obs_mode == "state":  # privileged state: no camera, no encoder
             self.encoder = None
-            obs_fn = _stack_states
+            obs_fn = state_obs
         else:
             self.encoder = DepthEncoder.load(ac.vae_path or None)
             if tuple(self.encoder.depth_shape) != tuple(ec.depth_shape):
@@ -176,12 +171,13 @@ class ActorServer:
                                  "default shape")
             obs_fn = self.encoder.policy_obs
         self.obs_dim = config.obs_dim
-        actor = Actor(self.obs_dim, ACT_DIM, tuple(config.learner.hidden))
-        self.weights = WeightsClient(shell, {k: tuple(v.shape) for k, v in actor.state_dict().items()})
+        ag = config.agent
+        self.policy = NetPolicy(self.obs_dim, ACT_DIM, ag.hidden)
+        self.weights = WeightsClient(shell, {k: tuple(v.shape) for k, v in self.policy.net.state_dict().items()})
         episode_base = (actor_index << 40) | ((int(time.time()) & 0xFFFF) << 24)
-        self.core = ActorCore(envs, obs_fn, actor,
-                              Noise(ac.noise, ac.noise_sigma, ac.ou_theta, len(envs), rng), rng,
-                              n_step=ac.n_step, gamma=config.learner.gamma, episode_base=episode_base)
+        self.core = ActorCore(envs, obs_fn, self.policy, Noise(ag.noise, ag.noise_sigma, ag.ou_theta, len(envs), rng),
+                              rng, n_step=ag.n_step, gamma=ag.gamma, warmup_steps=ag.warmup_steps,
+                              episode_base=episode_base)
         self.writer = TransitionWriter(shell, shell.id, ac.publish_batch, ac.resend_buffer, self.obs_dim)
         self.publish_interval_s = ac.publish_interval_s
         self.insert_ok = True
@@ -254,7 +250,7 @@ class ActorServer:
         while not stop.is_set():
             update = self.weights.take()
             if update is not None:
-                core.load_weights(*update)
+                self.policy.load(*update)
                 log.debug("actor %s: weights version %d", self.shell.id, update[0])
             self.sync_with_replay()
             if self.writer.full_backlog():  # the replay has not made our rows durable: wait for it

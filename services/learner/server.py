@@ -237,17 +237,15 @@ class LearnerServer:
     def _write_policy(self, state: dict) -> None:
         """The actor of `state` as a policy file `mac eval --policy` reads (next to the checkpoint)."""
         from common.nets.policy import Actor
-        from common.nets.policy_file import save_policy
+        from common.nets.policy_file import policy_meta, policy_settings, save_policy
 
         d = self.ddpg
         actor = Actor(d.obs_dim, d.act_dim, tuple(d.config.hidden))
         actor.load_state_dict(state["ddpg"]["actor"])
         env, cfg = self.shell.config.env, self.shell.config
-        settings = {"morphology": env.morphology, "obs_mode": env.obs_mode, "depth_shape": list(env.depth_shape)}
-        if env.obs_mode == "depth":
-            settings["proprio"] = env.proprio
-        meta = {"run": cfg.run, "updates": state["ddpg"]["updates"], "version": state["version"],
-                "vae_path": cfg.actor.vae_path}
+        meta = policy_meta("distributed", cfg.seed, None, run=cfg.run,
+                           updates=state["ddpg"]["updates"], version=state["version"], vae_path=cfg.actor.vae_path)
+        settings = policy_settings(env)
         self.persist.write(self.policy_file, lambda tmp: save_policy(tmp, actor, env.obs_mode, settings, meta),
                            "policy file")
 
@@ -382,8 +380,9 @@ def run(config: RunConfig, connect: list[str], service_id: str = "0", resume: bo
     # Denormal floats (tiny Adam moments late in training) slow CPU math by ~10 %: flush them to 0.
     torch.set_flush_denormal(True)
     with ServiceShell("learner", service_id, config, connect) as shell:
-        ddpg = DDPG(config.obs_dim, ACT_DIM, lc.algorithm(), device=lc.device, seed=config.seed)
-        sampler = PrefetchSampler(shell, lc.batch_size, lc.prefetch, lc.batches_per_query, obs_dim=config.obs_dim)
+        ddpg = DDPG(config.obs_dim, ACT_DIM, config.agent, device=lc.device, seed=config.seed)
+        sampler = PrefetchSampler(shell, config.agent.batch_size, lc.prefetch, lc.batches_per_query,
+                                  obs_dim=config.obs_dim)
         server = LearnerServer(
             shell, ddpg, sampler, publish_every=lc.publish_every, checkpoint_file=config.paths.checkpoint,
             checkpoint_interval_s=lc.checkpoint_interval_s, log_every=lc.log_every,

@@ -361,11 +361,11 @@ class ReplayServer:
 
 def run(config: RunConfig, connect: list[str], service_id: str = "0", resume: bool = False) -> None:
     """Run the replay service until stopped (SIGTERM/SIGINT or a shutdown on the bus)."""
-    rc = config.replay
+    rc, ag = config.replay, config.agent
     with ServiceShell("replay", service_id, config, connect) as shell:
         server = ReplayServer(
-            shell, capacity=rc.capacity, samples_per_insert=rc.samples_per_insert,
-            min_size_to_sample=rc.min_size_to_sample, error_buffer=rc.error_buffer,
+            shell, capacity=ag.capacity, samples_per_insert=ag.samples_per_insert,
+            min_size_to_sample=ag.min_size_to_sample, error_buffer=ag.error_buffer,
             max_sample_batch=rc.max_sample_batch, snapshot_file=config.paths.snapshot,
             snapshot_interval_s=rc.snapshot_interval_s, seed=config.seed, resume=resume,
             log_enabled=rc.log, commit_interval_s=rc.commit_interval_s, obs_dim=config.obs_dim,

@@ -22,7 +22,8 @@ def write_config(tmp_path: Path, endpoint: str, run: str = "it", **sections) -> 
     """A small, fast run config (tiny replay, frequent stats) with per-test sections merged in."""
     base = {
         "": {"run": run, "run_dir": str(tmp_path / "runs"), "listen": endpoint, "stats_interval_s": 0.5},
-        "replay": {"capacity": 20000, "min_size_to_sample": 128, "snapshot_interval_s": 0},
+        "agent": {"capacity": 20000, "min_size_to_sample": 128},
+        "replay": {"snapshot_interval_s": 0},
         "learner": {"checkpoint_interval_s": 0, "publish_every": 10},
         "actor": {"publish_interval_s": 0.2, "publish_batch": 32},
         "env": {"max_episode_steps": 200},

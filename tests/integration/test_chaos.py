@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 from common.runtime import runlock
-from mac.chaos_cmd import ChaosMonitor
+from common.runtime.chaos import ChaosMonitor
 from tests.integration.conftest import write_config
 from tests.integration.test_mac_up import mac
 
@@ -28,7 +28,7 @@ def test_chaos_monitor_judges_what_it_saw():
 
 def test_chaos_run_keeps_every_invariant(tmp_path, endpoint):
     config = write_config(tmp_path, endpoint, run="ch", **{"": {"max_steps": 10000}},
-                          replay={"error_buffer": 1e9, "commit_interval_s": 0.5},
+                          agent={"error_buffer": 1e9}, replay={"commit_interval_s": 0.5},
                           actor={"publish_batch": 16, "publish_interval_s": 0.1},
                           learner={"checkpoint_interval_s": 2.0})
     up = mac("up", "--actors", "2", "--config", str(config), "--detach")

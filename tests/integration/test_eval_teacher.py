@@ -6,13 +6,11 @@ import os
 import subprocess
 import sys
 
-import numpy as np
 import pytest
 import torch
 
 from common.agent.evaluate import evaluate, wilson_interval
-from common.config import EnvConfig, TeacherConfig
-from common.local.teacher import TeacherTrainer, make_state_env
+from common.config import EnvConfig
 from common.nets.policy_file import PolicyFileError, load_policy
 
 EVAL_KEYS = {"episodes", "success_rate", "success_ci95", "gap_pass_rate", "collision_rate", "timeout_rate",
@@ -29,8 +27,8 @@ def _mac(*args, timeout=300):
 def teacher_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("teacher")
     cfg = out / "tiny.toml"
-    cfg.write_text("[env]\nmax_episode_steps = 60\n[teacher]\nn_envs = 4\nwarmup_steps = 400\n"
-                   "batch_size = 32\neval_episodes = 4\neval_every = 1200\n")
+    cfg.write_text("[env]\nmax_episode_steps = 60\n[teacher]\nn_envs = 4\neval_every = 1200\n"
+                   "[agent]\nwarmup_steps = 400\nmin_size_to_sample = 400\nbatch_size = 32\n[eval]\nepisodes = 4\n")
     r = _mac("teacher", "--out", str(out), "--steps", "1200", "--seed", "3", "--config", str(cfg))
     assert r.returncode == 0, r.stderr[-2000:]
     return out
@@ -65,7 +63,7 @@ def test_evaluate_does_not_depend_on_batching(teacher_dir):
     pol = load_policy(teacher_dir / "teacher.pt")
 
     def make():
-        return make_state_env(EnvConfig(max_episode_steps=50))
+        return EnvConfig(max_episode_steps=50).make(obs_mode="state")
     one = evaluate(pol.act, make, 5, seed=10, n_envs=1).summary()
     many = evaluate(pol.act, make, 5, seed=10, n_envs=5).summary()
     # batched matmuls round differently in the last bits: outcomes equal, returns to 1e-6
@@ -86,20 +84,6 @@ def test_policy_file_that_would_run_code_is_refused(tmp_path):
     (tmp_path / "junk.pt").write_bytes(b"not a policy")
     with pytest.raises(PolicyFileError):
         load_policy(tmp_path / "junk.pt")
-
-
-def test_teacher_rows_pair_each_obs_with_its_own_action():
-    """n-step rows in the teacher's buffer start at the obs the action was taken in."""
-    tr = TeacherTrainer(EnvConfig(max_episode_steps=30), TeacherConfig(steps=64, n_envs=2, warmup_steps=1000,
-                                                                       n_step=3, eval_every=10**9))
-    tr.train()
-    st = tr.buffer.state()
-    obs, act = st["obs"], st["action"]
-    # the state vector ends with the previous action: the row after an obs (same env, same episode)
-    # carries this row's action there, unless that next row began an episode
-    prev = obs[:, -5:]
-    matches = sum(np.allclose(prev[j], act[i]) for i in range(len(act)) for j in range(i + 1, min(i + 3, len(act))))
-    assert matches >= len(act) * 0.8
 
 
 def test_wilson_interval():

@@ -17,7 +17,7 @@ import pytest
 
 from tests.integration.conftest import ROOT, StatsWatch, wait_until, write_config
 
-FAST = {"replay": {"error_buffer": 1e9, "commit_interval_s": 0.5},
+FAST = {"agent": {"error_buffer": 1e9}, "replay": {"commit_interval_s": 0.5},
         "actor": {"publish_batch": 16, "publish_interval_s": 0.1}}
 
 
@@ -218,7 +218,7 @@ def test_a_reward_of_3e38_is_rejected_and_the_learner_keeps_its_pid_and_finite_w
     from common.agent.spec import OBS_DIM
     from common.wire import protocol
 
-    config = _config(tmp_path, endpoint, "big", replay={"min_size_to_sample": 64})
+    config = _config(tmp_path, endpoint, "big", agent={"min_size_to_sample": 64})
     watch = StatsWatch(router, "big")
     services.start("replay", config, endpoint)
     learner = services.start("learner", config, endpoint)

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from common.runtime.runlock import pid_alive
-from common.runtime.supervisor import read_state
+from common.runtime.runs import read_state
 from tests.integration.conftest import ROOT, wait_until, write_config
 
 
@@ -130,7 +130,7 @@ def test_mac_up_with_an_inconsistent_config_starts_nothing_and_names_the_field(t
 
 def test_a_state_observation_run_trains_and_leaves_a_policy_file_mac_eval_reads(tmp_path, endpoint):
     config = write_config(tmp_path, endpoint, run="st", env={"obs_mode": "state", "max_episode_steps": 100},
-                          replay={"min_size_to_sample": 256})
+                          agent={"min_size_to_sample": 256})
     out = mac("up", "--actors", "1", "--max-steps", "2000", "--config", str(config))
     assert out.returncode == 0, out.stderr[-3000:]
     policy = tmp_path / "runs" / "st" / "learner" / "policy.pt"

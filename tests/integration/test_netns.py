@@ -62,7 +62,7 @@ def test_a_run_across_namespaces_over_mutual_tls_survives_a_cut_link(tmp_path, h
     make_certs(certs, ["0"], run="nh", hosts=[R_L, R_A])
     to_l, to_a = f"tls/{R_L}:{PORT}", f"tls/{R_A}:{PORT}"
     config = write_config(tmp_path, to_l, run="nh", bus={"secure": True, "certs": str(certs)},
-                          replay={"error_buffer": 1e9, "commit_interval_s": 0.5},
+                          agent={"error_buffer": 1e9}, replay={"commit_interval_s": 0.5},
                           actor={"publish_batch": 16, "publish_interval_s": 0.1})
     run = tmp_path / "runs" / "nh"
     run.mkdir(parents=True)

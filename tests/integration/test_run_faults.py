@@ -14,12 +14,12 @@ import time
 import pytest
 
 from common.runtime import runlock
-from common.runtime.supervisor import read_state
+from common.runtime.runs import read_state
 from common.wire import bus, protocol
 from tests.integration.conftest import ROOT, StatsWatch, wait_until, write_config
 from tests.integration.test_mac_up import mac
 
-SECTIONS = {"replay": {"error_buffer": 1e9, "commit_interval_s": 0.5},
+SECTIONS = {"agent": {"error_buffer": 1e9}, "replay": {"commit_interval_s": 0.5},
             "actor": {"publish_batch": 16, "publish_interval_s": 0.1}}
 
 

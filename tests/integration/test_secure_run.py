@@ -13,7 +13,7 @@ from tests.integration.test_mac_up import mac
 
 
 def test_a_secure_run_trains_and_only_certified_identities_get_in(tmp_path, endpoint):
-    config = write_config(tmp_path, endpoint, run="sec", replay={"error_buffer": 1e9},
+    config = write_config(tmp_path, endpoint, run="sec", agent={"error_buffer": 1e9},
                           actor={"publish_batch": 16, "publish_interval_s": 0.1})
     run_dir = tmp_path / "runs"
     up = mac("up", "--actors", "1", "--config", str(config), "--detach", "--secure")

@@ -13,6 +13,7 @@ from common.nets.policy import Actor, weight_shapes
 from common.wire import protocol
 from tests.integration.conftest import StatsWatch, write_config
 
+HIDDEN = (400, 300)  # the default [agent] hidden layers, which these services run
 BLOCK = zenoh.CongestionControl.BLOCK  # the flood must arrive, not be dropped on the sender's side
 
 
@@ -27,7 +28,7 @@ def test_pipeline_transitions_samples_weights(tmp_path, endpoint, router, servic
     keys = protocol.Keys("it")
     watch = StatsWatch(router, "it")
     weights_seen: list[int] = []
-    shapes = weight_shapes(Actor())
+    shapes = weight_shapes(Actor(OBS_DIM, ACT_DIM, HIDDEN))
 
     def on_weights(sample):
         version, tensors = protocol.decode_weights(sample.payload.to_bytes(), shapes)
@@ -72,7 +73,7 @@ def test_a_stopping_learner_never_repeats_a_version(tmp_path, endpoint, router, 
     keys = protocol.Keys("it")
     watch = StatsWatch(router, "it")
     seen: list[int] = []
-    shapes = weight_shapes(Actor())
+    shapes = weight_shapes(Actor(OBS_DIM, ACT_DIM, HIDDEN))
     sub = router.declare_subscriber(keys.weights,
                                     lambda s: seen.append(protocol.decode_weights(s.payload.to_bytes(), shapes)[0]))
     replay = services.start("replay", config, endpoint)
@@ -128,7 +129,7 @@ def _bad_payloads(good: bytes) -> list[bytes]:
 
 def test_bad_input_is_counted_and_dropped(tmp_path, endpoint, router, services):
     """Flood every key with junk: services keep running, counts go up, stored data is untouched."""
-    config = write_config(tmp_path, endpoint, replay={"min_size_to_sample": 10, "error_buffer": 1e9})
+    config = write_config(tmp_path, endpoint, agent={"min_size_to_sample": 10, "error_buffer": 1e9})
     keys = protocol.Keys("it")
     watch = StatsWatch(router, "it")
     replay = services.start("replay", config, endpoint)
@@ -178,9 +179,10 @@ def test_actor_survives_junk_on_weights_flow_and_control(tmp_path, endpoint, rou
     actor = services.start("actor", config, endpoint, sid="3")
     watch.wait(lambda w: w.get("actor", "3")["env_steps"] > 5, 90, "actor stepping")
     bad = _bad_payloads(protocol.encode_transitions("a0", _valid_batch(16, 5)))
-    real_weights = protocol.encode_weights(7, {k: v.numpy() for k, v in Actor().state_dict().items()})
+    names = Actor(OBS_DIM, ACT_DIM, HIDDEN).state_dict()
+    real_weights = protocol.encode_weights(7, {k: v.numpy() for k, v in names.items()})
     bad += [real_weights[: len(real_weights) // 2], real_weights[:-3]]
-    wrong_shape = protocol.encode_weights(9, {k: np.zeros((3, 3), np.float32) for k in Actor().state_dict()})
+    wrong_shape = protocol.encode_weights(9, {k: np.zeros((3, 3), np.float32) for k in names})
     bad.append(wrong_shape)
     for key in (keys.weights, keys.flow, keys.control):
         for payload in bad:

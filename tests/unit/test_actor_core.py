@@ -4,7 +4,9 @@ an env that resets in the middle of a batch, and n-step rows across an episode e
 import numpy as np
 import torch
 
-from common.agent.actor import ActorCore, Noise
+from common.agent.actor import ActorCore, LearnerPolicy, NetPolicy, Noise
+from common.agent.learner import DDPG
+from common.config import AgentConfig
 from common.nets.policy import Actor, actor_weights_numpy
 
 
@@ -24,15 +26,15 @@ class CountingEnv:
     def step(self, action):
         self.t += 1
         end = self.t >= self.length
-        info = {"is_success": end and self.terminate, "gap_passed": False}
+        info = {"is_success": end and self.terminate, "gap_passed": False, "outcome": "success" if end else None}
         return np.array([float(self.t)], np.float32), 1.0, end and self.terminate, end and not self.terminate, info
 
 
-def _core(envs, n_step=1):
+def _core(envs, n_step=1, policy=None, warmup_steps=0):
     rng = np.random.default_rng(0)
-    actor = Actor(1, 5, (8,))
-    return ActorCore(envs, lambda raw: np.stack(raw).astype(np.float32), actor,
-                     Noise("gaussian", 0.1, 0.15, len(envs), rng), rng, n_step=n_step, gamma=0.5, episode_base=1000)
+    return ActorCore(envs, lambda raw: np.stack(raw).astype(np.float32), policy or NetPolicy(1, 5, (8,)),
+                     Noise("gaussian", 0.1, 0.15, len(envs), rng), rng, n_step=n_step, gamma=0.5,
+                     warmup_steps=warmup_steps, episode_base=1000)
 
 
 def test_one_step_rows_terminated_truncated_and_reset_mid_batch():
@@ -64,7 +66,7 @@ def test_versions_follow_the_loaded_weights_and_warmup_is_uniform():
     other = Actor(1, 5, (8,))
     with torch.no_grad():
         other.net[-1].bias.fill_(0.5)
-    core.load_weights(7, actor_weights_numpy(other))
+    core.policy.load(7, actor_weights_numpy(other))
     b = core.step()
     assert b.policy_version.tolist() == [7]
     # with sigma 0.1 noise around tanh(~0.5), every action lands well above 0
@@ -81,3 +83,31 @@ def test_n_step_rows_keep_the_version_and_episode_of_their_first_step():
     assert last.n_steps.tolist() == [3, 2, 1] and last.terminated.all()
     np.testing.assert_allclose(last.reward, [1 + 0.5 + 0.25, 1 + 0.5, 1.0])
     assert len(set(last.episode_id.tolist())) == 1 and got[2].episode_id[0] == last.episode_id[0]
+
+
+def test_warmup_steps_act_uniformly_even_with_weights():
+    policy = NetPolicy(1, 5, (8,))
+    with torch.no_grad():
+        policy.net.net[-1].bias.fill_(5.0)  # the net says "all +1"
+    policy.version = 3
+    core = _core([CountingEnv(100, terminate=True)], policy=policy, warmup_steps=4)
+    core.reset([0])
+    early = np.concatenate([core.step().action for _ in range(4)])
+    late = np.concatenate([core.step().action for _ in range(4)])
+    assert (early < 0).any() and (late > 0.5).all()  # uniform in [-1, 1] first, then the net's +1 plus noise
+
+
+def test_the_local_source_reads_the_learners_net_and_changes_nothing_on_it():
+    """The local runner acts with the learner's own online actor: no copy, no requires_grad side effect."""
+    learner = DDPG(1, 5, AgentConfig(hidden=(8,), batch_size=4), seed=0)
+    source = LearnerPolicy(learner)
+    core = _core([CountingEnv(100, terminate=True)], policy=source)
+    core.reset([0])
+    assert core.step().policy_version.tolist() == [0]  # no update yet: uniform
+    learner.updates = 2
+    b = core.step()
+    assert b.policy_version.tolist() == [2]
+    assert all(p.requires_grad for p in learner.actor.parameters())  # still trainable
+    with torch.no_grad():
+        learner.actor.net[-1].bias.fill_(5.0)  # a learner step is seen at once, without any copy
+    assert (core.step().action > 0.5).all()

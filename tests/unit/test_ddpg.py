@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from common.agent.learner import DDPG, DDPGConfig
+from common.agent.learner import DDPG
+from common.config import AgentConfig
 from common.nets.policy import Actor, Critic, actor_weights_numpy, load_actor_weights, weight_shapes
 from common.wire import protocol as P
 from common.wire.protocol import TransitionBatch
@@ -30,12 +31,12 @@ def make_batch(n: int = 64, seed: int = 0) -> TransitionBatch:
     return batches.make_batch(n, seed, OBS, ACT, policy_version=0)
 
 def test_config_defaults_are_table_1_and_validated():
-    c = DDPGConfig()
+    c = AgentConfig()
     assert (c.actor_lr, c.critic_lr, c.tau, c.gamma) == (2.5e-4, 2.5e-3, 0.01, 0.95)
     assert (c.critic_weight_decay, c.batch_size, c.hidden) == (1e-4, 64, (400, 300))
     for bad in ({"tau": 0.0}, {"gamma": 1.5}, {"actor_lr": -1.0}, {"adam_impl": "sgd"}, {"hidden": ()}):
         with pytest.raises(ValueError):
-            DDPGConfig(**bad)
+            AgentConfig(**bad)
 
 
 def test_repeated_updates_on_a_fixed_batch_lower_the_td_error():
@@ -53,8 +54,8 @@ def test_repeated_updates_on_a_fixed_batch_lower_the_td_error():
 
 @pytest.mark.parametrize("adam_impl", ["fused", "foreach", "for-loop"])
 def test_adam_implementations_agree(adam_impl):
-    ref = DDPG(OBS, ACT, DDPGConfig(adam_impl="for-loop"), seed=1)
-    other = DDPG(OBS, ACT, DDPGConfig(adam_impl=adam_impl), seed=1)
+    ref = DDPG(OBS, ACT, AgentConfig(adam_impl="for-loop"), seed=1)
+    other = DDPG(OBS, ACT, AgentConfig(adam_impl=adam_impl), seed=1)
     for i in range(3):
         a, b = ref.update(make_batch(seed=i)), other.update(make_batch(seed=i))
     for k in a:
@@ -63,7 +64,7 @@ def test_adam_implementations_agree(adam_impl):
 
 def test_polyak_averaging_matches_hand_computation():
     tau = 0.25
-    ddpg = DDPG(OBS, ACT, DDPGConfig(tau=tau), seed=0)
+    ddpg = DDPG(OBS, ACT, AgentConfig(tau=tau), seed=0)
     with torch.no_grad():
         for p in ddpg.actor_target.parameters():
             p.fill_(1.0)
@@ -79,7 +80,7 @@ def test_polyak_averaging_matches_hand_computation():
     assert all(torch.equal(p, torch.full_like(p, -1.0)) for p in ddpg.critic_target.parameters())
     assert all(torch.equal(p, torch.full_like(p, 3.0)) for p in ddpg.actor.parameters())  # online untouched
     # and on random weights, against the formula
-    fresh = DDPG(OBS, ACT, DDPGConfig(tau=0.01), seed=3)
+    fresh = DDPG(OBS, ACT, AgentConfig(tau=0.01), seed=3)
     fresh.update(make_batch())  # online moved away from target
     before = [(t.clone(), o.clone()) for t, o in zip(fresh._targets, fresh._online, strict=True)]
     fresh.soft_update()
@@ -88,7 +89,7 @@ def test_polyak_averaging_matches_hand_computation():
 
 
 def test_truncation_bootstraps_and_termination_does_not():
-    ddpg = DDPG(OBS, ACT, DDPGConfig(gamma=0.9), seed=0)
+    ddpg = DDPG(OBS, ACT, AgentConfig(gamma=0.9), seed=0)
     with torch.no_grad():  # a target critic with a large, known bias: Q'(s', a') is far from 0
         ddpg.critic_target.net[-1].bias.fill_(10.0)
     b = make_batch(4)
@@ -129,7 +130,7 @@ def test_state_dict_round_trip_reproduces_the_next_update():
 
 
 def test_load_state_dict_rejects_other_dims():
-    small = DDPG(10, 2, DDPGConfig(hidden=(8, 8)), seed=0)
+    small = DDPG(10, 2, AgentConfig(hidden=(8, 8)), seed=0)
     with pytest.raises(ValueError, match="obs_dim, act_dim, hidden"):
         DDPG(OBS, ACT, seed=0).load_state_dict(small.state_dict())
 
@@ -146,7 +147,7 @@ def test_update_checks_shapes_and_accepts_read_only_views():
 
 
 def test_nets_shapes_and_bounds():
-    actor, critic = Actor(OBS, ACT), Critic(OBS, ACT)
+    actor, critic = Actor(OBS, ACT, (400, 300)), Critic(OBS, ACT, (400, 300))
     obs = torch.randn(7, OBS) * 1e3
     act = actor(obs)
     assert act.shape == (7, ACT) and act.abs().max() <= 1.0
@@ -159,7 +160,7 @@ def test_actor_weights_travel_and_load():
     ddpg.update(make_batch())
     weights = ddpg.actor_weights()
     version, got = P.decode_weights(P.encode_weights(ddpg.updates, weights), weight_shapes(ddpg.actor))
-    remote = Actor(OBS, ACT)
+    remote = Actor(OBS, ACT, (400, 300))
     load_actor_weights(remote, got)
     x = torch.randn(5, OBS)
     assert version == 1
@@ -168,13 +169,13 @@ def test_actor_weights_travel_and_load():
     ddpg.update(make_batch(seed=1))  # later updates do not leak into an earlier snapshot
     assert not np.array_equal(snapshot["net.0.weight"], actor_weights_numpy(ddpg.actor)["net.0.weight"])
     with pytest.raises(ValueError, match="shape mismatch"):
-        load_actor_weights(Actor(OBS + 1, ACT), got)
+        load_actor_weights(Actor(OBS + 1, ACT, (400, 300)), got)
     with pytest.raises(ValueError, match="missing"):
         load_actor_weights(remote, {k: v for k, v in got.items() if k != "net.0.bias"})
 
 
 def test_n_step_rows_bootstrap_with_gamma_to_the_k():
-    ddpg = DDPG(OBS, ACT, DDPGConfig(gamma=0.9), seed=0)
+    ddpg = DDPG(OBS, ACT, AgentConfig(gamma=0.9), seed=0)
     b = make_batch(3)
     batch = TransitionBatch(**{**vars(b), "reward": np.zeros(3, np.float32), "terminated": np.zeros(3, bool),
                                "n_steps": np.array([1, 2, 3], np.uint8)})
@@ -185,7 +186,7 @@ def test_n_step_rows_bootstrap_with_gamma_to_the_k():
 
 
 def test_td3_target_is_the_smaller_twin_with_clipped_smoothing():
-    cfg = DDPGConfig(gamma=0.5, algo="td3", policy_noise=0.2, noise_clip=0.5)
+    cfg = AgentConfig(gamma=0.5, algo="td3", policy_noise=0.2, noise_clip=0.5)
     ddpg = DDPG(OBS, ACT, cfg, seed=0)
     with torch.no_grad():  # two target critics that differ by a known constant
         ddpg.critic_target.net[-1].bias.fill_(3.0)
@@ -207,7 +208,7 @@ def test_td3_target_is_the_smaller_twin_with_clipped_smoothing():
 
 
 def test_td3_delays_actor_and_target_updates():
-    ddpg = DDPG(OBS, ACT, DDPGConfig(algo="td3", policy_delay=2), seed=0)
+    ddpg = DDPG(OBS, ACT, AgentConfig(algo="td3", policy_delay=2), seed=0)
     b = make_batch(16)
     actor0 = [p.clone() for p in ddpg.actor.parameters()]
     ddpg.update(b)  # update 0: actor steps
@@ -216,7 +217,7 @@ def test_td3_delays_actor_and_target_updates():
     ddpg.update(b)  # update 1: critics only
     assert all(torch.equal(x, y) for x, y in zip(actor1, ddpg.actor.parameters(), strict=True))
     state = ddpg.state_dict()
-    other = DDPG(OBS, ACT, DDPGConfig(algo="td3", policy_delay=2), seed=1)
+    other = DDPG(OBS, ACT, AgentConfig(algo="td3", policy_delay=2), seed=1)
     other.load_state_dict(state)
     assert torch.equal(other.critic2.net[0].weight, ddpg.critic2.net[0].weight)
 

@@ -7,10 +7,11 @@ from common.config import PRESETS, ConfigError, load_config
 
 def test_paper_preset_is_table_1_and_the_papers_rules():
     c = load_config(preset="paper")
-    assert (c.learner.actor_lr, c.learner.critic_lr, c.learner.tau, c.learner.gamma) == (2.5e-4, 2.5e-3, 0.01, 0.95)
-    assert c.learner.algo == "ddpg" and c.actor.n_step == 1 and c.env.max_episode_steps == 1000
+    ag = c.agent
+    assert (ag.actor_lr, ag.critic_lr, ag.tau, ag.gamma) == (2.5e-4, 2.5e-3, 0.01, 0.95)
+    assert ag.algo == "ddpg" and ag.n_step == 1 and ag.hidden == (400, 300) and c.env.max_episode_steps == 1000
+    assert ag.samples_per_insert / ag.batch_size == 0.5  # one update of 64 every two env steps, as the paper
     assert (c.env.time_penalty, c.env.gap_bonus, c.env.start_curriculum, c.env.squeeze_cost) == (0, 0, 0, 0)
-    assert (c.teacher.algo, c.teacher.gamma, c.teacher.hidden) == ("ddpg", 0.95, (400, 300))
 
 
 def test_mac_preset_then_file_then_cli(tmp_path):
@@ -19,7 +20,11 @@ def test_mac_preset_then_file_then_cli(tmp_path):
     c = load_config(f, {"env.gap_bonus": 7.0}, preset="mac")
     assert c.env.time_penalty == 0.3 and c.env.gap_bonus == 7.0  # file and CLI win over the preset
     assert c.env.start_curriculum == PRESETS["mac"]["env.start_curriculum"]  # the rest of the preset stays
-    assert c.learner.algo == "td3" and c.actor.n_step == 3 and c.teacher.n_step == 3
+    ag = c.agent
+    assert ag.algo == "td3" and ag.n_step == 3 and ag.hidden == (256, 256) and ag.critic_layer_norm
+    assert ag.samples_per_insert / ag.batch_size == 1.0 and ag.warmup_steps == ag.min_size_to_sample == 5000
+    state = load_config(preset="mac-state")
+    assert state.agent == load_config(preset="mac").agent  # one recipe, whichever the observation
 
 
 def test_unknown_preset_and_bad_values_name_the_field():
@@ -27,8 +32,8 @@ def test_unknown_preset_and_bad_values_name_the_field():
         load_config(preset="nope")
     with pytest.raises(ConfigError, match="env.start_curriculum"):
         load_config(overrides={"env.start_curriculum": 1.5})
-    with pytest.raises(ConfigError, match="learner.algo"):
-        load_config(overrides={"learner.algo": "sac"})
+    with pytest.raises(ConfigError, match="agent.algo"):
+        load_config(overrides={"agent.algo": "sac"})
     with pytest.raises(ConfigError, match="env.morphology"):
         load_config(overrides={"env.morphology": "floppy"})
 
