@@ -16,6 +16,8 @@ from typing import Annotated, Any, get_type_hints
 from pydantic import BeforeValidator, ConfigDict, TypeAdapter, ValidationError
 from pydantic_core import ErrorDetails
 
+from common.sim.registration import DEFAULT_DEPTH_SHAPE, MORPHOLOGIES, OBS_MODES
+
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 RUN_DIR = "runs"  # the folder that holds runs, when none is given
 
@@ -102,7 +104,7 @@ class EnvConfig:
     """The env and its task rules (reward terms, start curriculum); see `SqueezeDroneEnv`."""
 
     morphology: str = "squeezable"  # "squeezable", "fixed" (welded at X) or "fixed-h" (welded at H)
-    depth_shape: IntPair = (64, 112)
+    depth_shape: IntPair = DEFAULT_DEPTH_SHAPE
     gap_width: FloatPair = (0.5, 0.5)  # (min, max) metres
     max_episode_steps: int = 1000
     progress_weight: float = 10.0
@@ -428,7 +430,6 @@ def required_error_buffer(samples_per_insert: float, insert_batch: int, sample_b
 def _validate(c: RunConfig) -> None:
     """Every rule in one place: ranges per field and the rules that tie fields together."""
     from common.agent.types import MAX_N_STEPS
-    from common.sim.registration import MORPHOLOGIES, OBS_MODES
     from common.wire.protocol import MAX_BATCH
 
     def rng(name: str, value, lo=None, hi=None):

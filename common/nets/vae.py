@@ -23,6 +23,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from common.sim.registration import DEFAULT_DEPTH_SHAPE
+
 log = logging.getLogger(__name__)
 
 CHECKPOINT_FORMAT = "mac-depth-vae/1"
@@ -32,7 +34,7 @@ DEC_CHANNELS = (128, 64, 32, 16)
 DOWNSAMPLE = 2 ** len(ENC_CHANNELS)  # total stride of the encoder (and upsampling of the decoder)
 
 
-def default_vae_path(depth_shape: Sequence[int] = (64, 112)) -> Path:
+def default_vae_path(depth_shape: Sequence[int] = DEFAULT_DEPTH_SHAPE) -> Path:
     """The shipped VAE for a depth shape: `<repo>/models/vae-<H>x<W>.pt`."""
     h, w = (int(v) for v in depth_shape)
     return Path(__file__).resolve().parents[2] / "models" / f"vae-{h}x{w}.pt"
@@ -56,7 +58,7 @@ class DepthVAE(nn.Module):
 
     def __init__(
         self,
-        depth_shape: Sequence[int] = (64, 112),
+        depth_shape: Sequence[int] = DEFAULT_DEPTH_SHAPE,
         latent_dim: int = LATENT_DIM,
         enc_channels: Sequence[int] = ENC_CHANNELS,
         dec_channels: Sequence[int] = DEC_CHANNELS,

@@ -6,9 +6,7 @@ import mujoco
 import numpy as np
 
 from common.sim.drone import DRONE_GEOM_GROUP
-
-NATIVE_DEPTH_SHAPE = (480, 848)  # RealSense D435 depth stream, as in the paper
-DEFAULT_DEPTH_SHAPE = (64, 112)  # same aspect ratio; render + encode stay under 5 ms on 2 CPU cores
+from common.sim.registration import DEFAULT_DEPTH_SHAPE, NATIVE_DEPTH_SHAPE  # noqa: F401 (re-exported)
 
 
 class DepthCamera:
