@@ -25,11 +25,6 @@ from common.wire import bus, protocol
 log = logging.getLogger(__name__)
 
 
-def identity(service: str, service_id: str) -> str:
-    """The certificate name a service presents on a secure bus (`mac certs` makes them)."""
-    return f"actor-{service_id}" if service == "actor" else service
-
-
 def bus_settings(config: RunConfig, name: str) -> dict[str, Any]:
     """Session settings for identity `name` under the run's [bus] section (TLS files when secure)."""
     out: dict[str, Any] = {}
@@ -71,7 +66,7 @@ class ServiceShell:
         self._rejected_lock = threading.Lock()
         self._last_stats = 0.0
         self.session = bus.open_session(mode="client", connect=connect,
-                                        **bus_settings(config, identity(service, service_id)))
+                                        **bus_settings(config, bus.identity(service, service_id)))
         self._token = self.session.liveliness().declare_token(self.keys.alive(service, service_id))
         self._stats_pub = self.session.declare_publisher(self.keys.stats(service, service_id))
         self._control = self.session.declare_subscriber(self.keys.control,

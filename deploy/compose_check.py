@@ -143,7 +143,7 @@ def locked(connect: str, run: str, certs: str, actor_id: str) -> dict:
     if before is None:
         raise SystemExit(f"no status from {connect} as the operator")
     keys = protocol.Keys(run)
-    tls = certs_lib.load_identity(certs, f"actor-{actor_id}").tls
+    tls = certs_lib.load_identity(certs, bus.identity("actor", actor_id)).tls
     with bus.open_session(mode="client", connect=[connect], tls=tls) as session:
         other = str(int(actor_id) + 1000)
         for key, payload in ((keys.control, protocol.encode_control("shutdown")),

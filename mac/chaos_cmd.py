@@ -20,107 +20,26 @@ import logging
 import os
 import random
 import signal
-import threading
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from common.config import load_config
+from common.config import RUN_DIR
 from common.runtime import runlock
-from common.runtime.supervisor import read_state
+from common.runtime.chaos import ChaosMonitor
+from common.runtime.runs import RunError, live_services, pick_run, read_config, read_state
 from common.service import bus_settings
 from common.stats import StatsBoard
 from common.wire import bus, protocol
-from mac.run_cmd import pick_run
 
 log = logging.getLogger("mac.chaos")
 
 
-@dataclass
-class ChaosMonitor:
-    """Pure bookkeeping of what was seen; `report()` judges it. Thread-safe."""
-
-    bus_versions: list[int] = field(default_factory=list)
-    backwards: list[str] = field(default_factory=list)
-    learner_restarts: list[dict] = field(default_factory=list)
-    kills: list[dict] = field(default_factory=list)
-    _actor_versions: dict = field(default_factory=dict)  # (actor id, pid) -> last version
-    _learner: tuple[int, int] | None = None  # (pid, last updates)
-    _lock: threading.Lock = field(default_factory=threading.Lock)
-
-    def on_weights(self, version: int) -> None:
-        with self._lock:
-            if self.bus_versions and version <= self.bus_versions[-1]:
-                self.backwards.append(f"bus: version {version} after {self.bus_versions[-1]}")
-            self.bus_versions.append(version)
-
-    def on_stats(self, service: str, sid: str, fields: dict) -> None:
-        pid = fields.get("pid")
-        with self._lock:
-            if service == "actor" and isinstance(fields.get("policy_version"), int):
-                key, v = (sid, pid), fields["policy_version"]
-                if v < self._actor_versions.get(key, -1):
-                    self.backwards.append(f"actor {sid} (pid {pid}): version {v} after {self._actor_versions[key]}")
-                self._actor_versions[key] = max(v, self._actor_versions.get(key, -1))
-            elif service == "learner" and isinstance(fields.get("updates"), int):
-                updates = fields["updates"]
-                if self._learner is not None and self._learner[0] != pid:
-                    self.learner_restarts.append({"old_updates": self._learner[1], "restored_updates": updates,
-                                                  "updates_lost": max(0, self._learner[1] - updates)})
-                self._learner = (pid, updates)
-
-    def on_kill(self, name: str, pid: int) -> None:
-        with self._lock:
-            self.kills.append({"time": time.time(), "service": name, "pid": pid})
-
-    def report(self, replay: dict, orphans: list[int], max_steps: int, env_steps: int, status: str) -> dict:
-        with self._lock:
-            reached = None if not max_steps else env_steps >= max_steps
-            out = {
-                "kills": len(self.kills),
-                "killed": [k["service"] for k in self.kills],
-                "lost": replay.get("lost"),
-                "duplicates": replay.get("duplicates"),
-                "missing": replay.get("missing"),
-                "versions_monotonic": not self.backwards,
-                "backwards": self.backwards[:20],
-                "weights_broadcasts_seen": len(self.bus_versions),
-                "learner_restarts": self.learner_restarts,
-                "orphans": orphans,
-                "env_steps": env_steps,
-                "max_steps": max_steps,
-                "reached_max_steps": reached,
-                "run_status": status,
-            }
-        broke = []
-        if out["lost"] != 0:
-            broke.append(f"lost = {out['lost']}")
-        if self.backwards:
-            broke.append("weights versions went backwards")
-        if orphans:
-            broke.append(f"orphans {orphans}")
-        if reached is False:
-            broke.append(f"the run stopped at {env_steps} of {max_steps} env steps")
-        if status == "failed":
-            broke.append("the run failed")
-        out["broken"] = broke
-        out["ok"] = not broke
-        return out
-
-
-def _services(run_path: Path) -> dict[str, int]:
-    """name -> pid of the run's live services, each confirmed by holding the run's lock."""
-    state = read_state(run_path) or {}
-    members = set(runlock.holders(run_path))
-    return {name: s["pid"] for name, s in state.get("services", {}).items() if s.get("pid") in members}
-
-
 def chaos(
     run: Annotated[str | None, typer.Option(help="Run name (default: the newest live run).")] = None,
-    run_dir: Annotated[Path, typer.Option(help="Folder that holds runs.")] = Path("runs"),
+    run_dir: Annotated[Path, typer.Option(help="Folder that holds runs.")] = Path(RUN_DIR),
     minutes: Annotated[float, typer.Option(help="How long to keep killing.", min=0.0)] = 10.0,
     every: Annotated[float, typer.Option(help="Seconds between kills.", min=1.0)] = 30.0,
     seed: Annotated[int, typer.Option(help="Seed of the choice of victims.")] = 0,
@@ -131,13 +50,16 @@ def chaos(
     as_json: Annotated[bool, typer.Option("--json", help="Print the report as JSON.")] = False,
 ) -> None:
     """SIGKILL random services of a live run every few seconds, then check no invariant broke."""
-    run = pick_run(run, run_dir)
+    try:
+        run = pick_run(run, run_dir)
+    except RunError as exc:
+        raise typer.BadParameter(str(exc)) from None
     path = run_dir / run
-    cfg = load_config(path / "config.toml")
+    cfg = read_config(path)
     kinds = {t.strip() for t in targets.split(",") if t.strip()}
     if not kinds or not kinds <= {"actor", "replay", "learner"}:
         raise typer.BadParameter(f"--targets: expected some of actor, replay, learner; got {targets!r}")
-    if not _services(path):
+    if not live_services(path):
         raise typer.BadParameter(f"run {run!r} is not up (no process holds {runlock.lock_path(path)})")
     rng = random.Random(seed)
     monitor = ChaosMonitor()
@@ -174,7 +96,7 @@ def chaos(
                     log.info("the run is %s; chaos ends", state.get("status"))
                     break
                 if time.monotonic() >= next_kill:
-                    live = {n: p for n, p in _services(path).items() if n.split("/")[0] in kinds}
+                    live = {n: p for n, p in live_services(path).items() if n.split("/")[0] in kinds}
                     if live:
                         name = rng.choice(sorted(live))
                         try:
@@ -197,12 +119,12 @@ def chaos(
         while time.monotonic() < deadline and not cfg.max_steps:
             r = board.get("replay")
             if r.get("missing") == 0 and r.get("not_durable", 1) < 10 * cfg.actor.publish_batch * max(cfg.actors, 1) \
-                    and len(_services(path)) == len(read_state(path).get("services", {})):
+                    and len(live_services(path)) == len(read_state(path).get("services", {})):
                 break
             time.sleep(0.5)
         replay = board.get("replay")
         state = read_state(path) or {}
-        expected = set(_services(path).values()) | {state.get("supervisor_pid")}
+        expected = set(live_services(path).values()) | {state.get("supervisor_pid")}
         orphans = sorted(set(runlock.holders(path)) - expected)
         env_steps = int(replay.get("total_inserted", 0))
         report = monitor.report(replay, orphans, cfg.max_steps, env_steps, state.get("status", "?"))

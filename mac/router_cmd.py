@@ -80,11 +80,11 @@ def router(
     try:
         tls = None
         if certs is not None:
-            from common.wire.certs import load_identity
+            from common.wire.certs import ACL_FILE, load_identity
 
             tls = load_identity(certs, "router").tls
-            if acl is None and (certs / "acl.json").exists():
-                acl = certs / "acl.json"
+            if acl is None and (certs / ACL_FILE).exists():
+                acl = certs / ACL_FILE
         rules = json.loads(acl.read_text()) if acl is not None else None
         cfg = router_config(str(config) if config else None, list(listen or []), tls, rules)
     except (ValueError, OSError, RuntimeError, zenoh.ZError) as exc:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import logging
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -14,9 +13,19 @@ from typing import Annotated
 
 import typer
 
-from common.config import ConfigError, RunConfig, RunPaths, load_config, to_toml
+from common.config import RUN_DIR, ConfigError, RunConfig, RunPaths, load_config, to_toml
 from common.runtime import runlock
-from common.runtime.supervisor import Supervisor, read_state
+from common.runtime.runs import (
+    RunError,
+    check_run_name,
+    clear_run_folder,
+    fresh_run_name,
+    operator_settings,
+    pick_run,
+    read_state,
+    secure_endpoint,
+)
+from common.runtime.supervisor import Supervisor
 from common.wire import protocol
 
 log = logging.getLogger("mac.run")
@@ -101,56 +110,12 @@ def supervise(config: RunConfig, config_file: Path, resume: bool, show_progress:
     return 3 if sup.failed else 0
 
 
-def secure_endpoint(listen: str) -> str:
-    """The router endpoint of a --secure run: tls/ on the same host and port."""
-    return "tls/" + listen.split("/", 1)[1] if listen.startswith("tcp/") else listen
-
-
-def fresh_run_name(run_dir: Path) -> str:
-    """A new run folder name, timestamped like TensorBoard's run folders (``20261215-013000``)."""
-    base = time.strftime("%Y%m%d-%H%M%S")
-    name, n = base, 1
-    while (run_dir / name).exists():
-        n += 1
-        name = f"{base}-{n}"
-    return name
-
-
-def runs_by_age(run_dir: Path) -> list[Path]:
-    """Run folders (those with a saved config), newest first."""
-    if not run_dir.is_dir():
-        return []
-    found = [p for p in run_dir.iterdir() if (p / "config.toml").exists()]
-    return sorted(found, key=lambda p: (p / "config.toml").stat().st_mtime, reverse=True)
-
-
-def check_run_name(run: str) -> str:
+def _usage(call, *args, **kwargs):
+    """``call(*args, **kwargs)``, its RunError shown as a usage error."""
     try:
-        protocol.Keys(run)
-    except protocol.ProtocolError as exc:
-        raise typer.BadParameter(f"--run: {exc}") from None
-    return run
-
-
-def pick_run(run: str | None, run_dir: Path, live_only: bool = True) -> str:
-    """``run`` checked, or (when None) the newest live run in ``run_dir`` (logged: the user sees which)."""
-    if run is not None:
-        return check_run_name(run)
-    for path in runs_by_age(run_dir):
-        if not live_only or not runlock.is_free(path):
-            log.info("run %s (the newest%s run in %s)", path.name, " live" if live_only else "", run_dir)
-            return path.name
-    raise typer.BadParameter(f"no {'live ' if live_only else ''}run in {run_dir}; name one with --run")
-
-
-def _clear_run_folder(path: Path) -> None:
-    for entry in path.iterdir():
-        if entry.name == runlock.LOCK_NAME:
-            continue
-        if entry.is_dir() and not entry.is_symlink():
-            shutil.rmtree(entry)
-        else:
-            entry.unlink()
+        return call(*args, **kwargs)
+    except RunError as exc:
+        raise typer.BadParameter(str(exc)) from None
 
 
 def up(
@@ -158,7 +123,7 @@ def up(
                                                     "config's on --resume).", min=0)] = None,
     run: Annotated[str | None, typer.Option(help="Run name: Zenoh keys live under mac/<run>/ (default: a new "
                                                  "timestamped name; with --resume, the newest run).")] = None,
-    run_dir: Annotated[Path | None, typer.Option(help="Folder that holds runs (default: ./runs).")] = None,
+    run_dir: Annotated[Path | None, typer.Option(help=f"Folder that holds runs (default: ./{RUN_DIR}).")] = None,
     morphology: Annotated[str | None, typer.Option(help="squeezable, fixed (X) or fixed-h (H).")] = None,
     max_steps: Annotated[int | None, typer.Option(help="Stop after this many env steps in all (0: never).")] = None,
     seed: Annotated[int | None, typer.Option(help="Seed of envs, nets and sampling.")] = None,
@@ -182,7 +147,7 @@ def up(
     if resume and fresh:
         raise typer.BadParameter("--resume and --fresh exclude each other")
     if run is not None:
-        check_run_name(run)
+        _usage(check_run_name, run)
     overrides = {"actors": actors, "run": run, "run_dir": str(run_dir) if run_dir else None,
                  "env.morphology": morphology, "max_steps": max_steps, "seed": seed, "listen": listen,
                  "learner.device": device, "bus.secure": True if secure else None,
@@ -192,7 +157,8 @@ def up(
         overrides["listen"] = secure_endpoint(listen or resolve_config(config, resume, plain, preset).listen)
     cfg = resolve_config(config, resume, overrides, preset)
     if run is None and cfg.run == RunConfig.run:  # neither --run nor the config file named the run
-        name = pick_run(None, Path(cfg.run_dir), live_only=False) if resume else fresh_run_name(Path(cfg.run_dir))
+        name = _usage(pick_run, None, Path(cfg.run_dir), live_only=False) if resume \
+            else fresh_run_name(Path(cfg.run_dir))
         cfg = resolve_config(config, resume, {**overrides, "run": name}, preset)
     try:
         lock_fd = runlock.acquire(cfg.path)  # before anything is written: a second `mac up` changes nothing
@@ -204,7 +170,7 @@ def up(
             raise typer.BadParameter(f"run folder {cfg.path} holds an older run; add --resume to continue it, "
                                      "--fresh to discard it, or pick another --run")
         if fresh:
-            _clear_run_folder(cfg.path)
+            clear_run_folder(cfg.path)
         if cfg.bus.secure:  # a CA and a certificate per identity (valid ones are kept)
             from common.wire.certs import make_certs
 
@@ -265,7 +231,7 @@ def supervise_cmd(
 
 def down(
     run: Annotated[str | None, typer.Option(help="Run name (default: the newest live run).")] = None,
-    run_dir: Annotated[Path, typer.Option(help="Folder that holds runs.")] = Path("runs"),
+    run_dir: Annotated[Path, typer.Option(help="Folder that holds runs.")] = Path(RUN_DIR),
     timeout: Annotated[float, typer.Option(help="Seconds to wait for a graceful stop before killing.")] = 120.0,
     over_bus: Annotated[bool, typer.Option("--bus", help="Send shutdown over the bus (as the operator identity on "
                                                          "a secure bus): for runs whose processes are elsewhere.")]
@@ -281,7 +247,7 @@ def down(
     to another program is never signalled. Returns once none of the run's processes is left.
     With --bus, a shutdown goes over the bus instead (every service and the supervisor stop).
     """
-    run = pick_run(run, run_dir, live_only=not over_bus)
+    run = _usage(pick_run, run, run_dir, live_only=not over_bus)
     path = run_dir / run
     if over_bus:
         _down_over_bus(run, path, connect, certs, timeout)
@@ -319,14 +285,13 @@ def down(
 
 def _down_over_bus(run: str, path: Path, connect: str | None, certs: Path | None, timeout: float) -> None:
     from common.wire import bus
-    from mac.status_cmd import operator_settings
 
     state = read_state(path) or {}
     endpoint = connect or state.get("listen")
     if not endpoint:
         raise typer.BadParameter(f"no router endpoint for run {run!r}: give --connect")
     keys = protocol.Keys(run)
-    with bus.open_session(mode="client", connect=[endpoint], **operator_settings(path, certs)) as session:
+    with bus.open_session(mode="client", connect=[endpoint], **_usage(operator_settings, path, certs)) as session:
         pub = session.declare_publisher(keys.control)
         try:
             bus.wait_matched(pub, keys.control, 10.0)

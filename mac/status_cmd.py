@@ -10,30 +10,10 @@ from typing import Annotated
 
 import typer
 
-from common.config import DEFAULT_ENDPOINT, load_config
-from common.runtime.supervisor import read_state
-from common.service import bus_settings
+from common.config import DEFAULT_ENDPOINT, RUN_DIR
+from common.runtime.runs import RunError, operator_settings, pick_run, read_state
 from common.stats import StatsBoard
 from common.wire import bus
-from mac.run_cmd import pick_run
-
-
-def operator_settings(run_path: Path, certs: Path | None) -> dict:
-    """Session settings of the operator identity for a run (TLS files when the run's bus is secure).
-
-    A run started elsewhere (the compose stack, another host) has no folder here: `certs` alone then means
-    its bus is secure, with the operator identity in that folder."""
-    saved = run_path / "config.toml"
-    if saved.exists():
-        cfg = load_config(saved, {"bus.certs": str(certs)} if certs else None)
-    elif certs:
-        cfg = load_config(None, {"bus.secure": True, "bus.certs": str(certs), "listen": "tls/127.0.0.1:7447"})
-    else:
-        return {}
-    try:
-        return bus_settings(cfg, "operator")
-    except Exception as exc:  # CertError: a clear message, not a traceback
-        raise typer.BadParameter(f"run {cfg.run!r} has a secure bus: {exc}") from None
 
 
 def summarize(board: StatsBoard, run: str) -> dict:
@@ -89,7 +69,7 @@ def _table(summary: dict):
 def status(
     run: Annotated[str | None, typer.Option(help="Run name (default: the newest live run).")] = None,
     connect: Annotated[str | None, typer.Option(help="Router endpoint (default: the run's own).")] = None,
-    run_dir: Annotated[Path, typer.Option(help="Folder that holds runs (to find the run's router).")] = Path("runs"),
+    run_dir: Annotated[Path, typer.Option(help="Folder that holds runs (to find the run's router).")] = Path(RUN_DIR),
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
     once: Annotated[bool, typer.Option(help="Print once and exit instead of refreshing every second.")] = False,
     wait: Annotated[float, typer.Option(help="Seconds to gather stats before the first print.")] = 3.0,
@@ -103,7 +83,10 @@ def status(
     if experiment is not None:
         _experiment_status(experiment, as_json, once)
         return
-    run = pick_run(run, run_dir)
+    try:
+        run = pick_run(run, run_dir)
+    except RunError as exc:
+        raise typer.BadParameter(str(exc)) from None
     if connect is None:
         state = read_state(run_dir / run)
         connect = state["listen"] if state and state.get("listen") else DEFAULT_ENDPOINT

@@ -34,7 +34,6 @@ from common.wire import bus, protocol
 log = logging.getLogger("common.runtime.supervisor")
 
 
-
 @dataclass
 class Child:
     service: str
@@ -56,13 +55,6 @@ class Child:
     @property
     def pid(self) -> int | None:
         return self.proc.pid if self.proc is not None else None
-
-
-def read_state(run_path: Path) -> dict | None:
-    try:
-        return json.loads(RunPaths(run_path).state.read_text())
-    except (OSError, json.JSONDecodeError):
-        return None
 
 
 class Supervisor:

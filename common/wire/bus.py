@@ -25,6 +25,8 @@ from typing import Any
 
 import zenoh
 
+from common.wire.protocol import Keys
+
 log = logging.getLogger(__name__)
 
 MODES = ("peer", "client", "router")
@@ -258,49 +260,55 @@ _ROLES: dict[str, tuple[tuple[str, str], ...]] = {
 }
 
 
+def identity(service: str, service_id: str | int) -> str:
+    """The name a service presents on a secure bus: its certificate's common name and its ACL subject
+    (``actor-<id>`` for actor ``<id>``, the service's own name for the others)."""
+    return f"actor-{service_id}" if service == "actor" else service
+
+
 def _grants(run: str, actors: Iterable[str]) -> dict[str, list[tuple[str, str, str]]]:
     """identity -> [(role, key expression the role acts on, key expression of its counterpart)].
 
     The counterpart is what the router announces back: the subscriber expression a publisher learns
     of (`stats/**` for a stats put), the queryable a querier learns of.
     """
-    p = f"mac/{run}"
-    stats_readers = f"{p}/stats/**"  # supervisor and operator (stats/**), learner (stats/actor/*)
-    control_reader = ("subscribe", f"{p}/control", f"{p}/control")
+    k = Keys(run)
+    stats_readers = k.stats_all  # supervisor and operator (stats/**), learner (stats/actor/*)
+    control_reader = ("subscribe", k.control, k.control)
 
     def service(name: str, sid: str) -> list[tuple[str, str, str]]:
-        return [("put", f"{p}/stats/{name}/{sid}", stats_readers),
-                ("token", f"{p}/alive/{name}/{sid}", f"{p}/alive/{name}/{sid}"),
+        return [("put", k.stats(name, sid), stats_readers),
+                ("token", k.alive(name, sid), k.alive(name, sid)),
                 control_reader]
 
     grants: dict[str, list[tuple[str, str, str]]] = {
         "router": [],  # hosts the supervisor's session in-process: its own face passes no ACL
         "replay": [
-            ("subscribe", f"{p}/transitions/*", f"{p}/transitions/*"),
-            ("serve", f"{p}/replay/sample", f"{p}/replay/sample"),
-            ("put", f"{p}/replay/flow", f"{p}/replay/flow"),
+            ("subscribe", k.transitions_all, k.transitions_all),
+            ("serve", k.replay_sample, k.replay_sample),
+            ("put", k.flow, k.flow),
             *service("replay", "*"),
         ],
         "learner": [
-            ("query", f"{p}/replay/sample", f"{p}/replay/sample"),
-            ("put", f"{p}/weights", f"{p}/weights"),
-            ("serve", f"{p}/weights", f"{p}/weights"),
-            ("subscribe", f"{p}/stats/actor/*", f"{p}/stats/actor/*"),
-            ("watch", f"{p}/alive/**", f"{p}/alive/**"),  # StatsBoard watches every service's token
+            ("query", k.replay_sample, k.replay_sample),
+            ("put", k.weights, k.weights),
+            ("serve", k.weights, k.weights),
+            ("subscribe", k.stats("actor", "*"), k.stats("actor", "*")),
+            ("watch", k.alive_all, k.alive_all),  # StatsBoard watches every service's token
             *service("learner", "*"),
         ],
         "operator": [
-            ("put", f"{p}/control", f"{p}/control"),
-            ("subscribe", f"{p}/stats/**", f"{p}/stats/**"),
-            ("watch", f"{p}/alive/**", f"{p}/alive/**"),
+            ("put", k.control, k.control),
+            ("subscribe", k.stats_all, k.stats_all),
+            ("watch", k.alive_all, k.alive_all),
         ],
     }
     for a in actors:
-        grants[f"actor-{a}"] = [
-            ("put", f"{p}/transitions/{a}", f"{p}/transitions/*"),
-            ("subscribe", f"{p}/weights", f"{p}/weights"),
-            ("query", f"{p}/weights", f"{p}/weights"),
-            ("subscribe", f"{p}/replay/flow", f"{p}/replay/flow"),
+        grants[identity("actor", a)] = [
+            ("put", k.transitions(a), k.transitions_all),
+            ("subscribe", k.weights, k.weights),
+            ("query", k.weights, k.weights),
+            ("subscribe", k.flow, k.flow),
             *service("actor", a),
         ]
     return grants

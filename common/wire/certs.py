@@ -41,6 +41,7 @@ log = logging.getLogger(__name__)
 
 SERVICE_IDENTITIES = ("router", "replay", "learner", "operator")
 CA_NAME = "ca"
+ACL_FILE = "acl.json"  # the router's access control for one run, next to the certificates
 CA_COMMON_NAME = "MAC bus CA"
 VALID_DAYS = 365
 CA_VALID_DAYS = 3650
@@ -71,15 +72,14 @@ class Identity:
         return TlsFiles(ca=str(self.ca), cert=str(self.cert), key=str(self.key))
 
 
-def actor_identity(actor_id: str | int) -> str:
-    """``actor-<id>``: the certificate CN (and ACL subject) of actor ``actor_id``."""
-    return f"actor-{actor_id}"
+def _actor_ids(actors: int | Iterable[str | int]) -> list[str]:
+    """The actor ids ``0..N-1`` of a count, or the given ids, as text."""
+    return [str(i) for i in (range(actors) if isinstance(actors, int) else actors)]
 
 
 def identity_names(actors: int | Iterable[str | int]) -> list[str]:
     """Every identity of a run: the services, then ``actor-0..N-1`` (or the given actor ids)."""
-    ids = [str(i) for i in (range(actors) if isinstance(actors, int) else actors)]
-    return [*SERVICE_IDENTITIES, *(actor_identity(i) for i in ids)]
+    return [*SERVICE_IDENTITIES, *(bus.identity("actor", i) for i in _actor_ids(actors))]
 
 
 def _check_identity(name: str) -> str:
@@ -309,7 +309,8 @@ def make_certs(
         raise ValueError(f"actors must be >= 0, got {actors}")
     if valid_days < 1:
         raise ValueError(f"valid_days must be >= 1, got {valid_days}")
-    names = [_check_identity(n) for n in identity_names(actors)]
+    actor_ids = _actor_ids(actors)
+    names = [_check_identity(n) for n in identity_names(actor_ids)]
     out = Path(out_dir)
     _prepare_dir(out)
     ca_pem, ca_key_path = out / f"{CA_NAME}.pem", out / f"{CA_NAME}.key"
@@ -339,10 +340,9 @@ def make_certs(
         identities[name] = Identity(name, cert_path, key_path, ca_pem)
 
     if run is not None:
-        actor_ids = [n.removeprefix("actor-") for n in names if n.startswith("actor-")]
         acl = json.dumps(bus.acl_config(run, actor_ids), indent=2).encode() + b"\n"
-        _write_new(out / "acl.json", acl, 0o644)
-        log.info("wrote %s (access control for run %s)", out / "acl.json", run)
+        _write_new(out / ACL_FILE, acl, 0o644)
+        log.info("wrote %s (access control for run %s)", out / ACL_FILE, run)
     _fsync_dir(out)
     return identities
 
