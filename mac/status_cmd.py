@@ -151,7 +151,7 @@ def _experiment_table(rows: list[dict], title: str):
 
 
 def _experiment_status(folder: Path, as_json: bool, once: bool) -> None:
-    from common.local.experiment import experiment_status
+    from common.local.experiment.status import experiment_status
 
     def rows() -> list[dict]:
         try:

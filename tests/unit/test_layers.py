@@ -87,6 +87,48 @@ def test_the_local_runner_has_no_bus(path):
     assert not bad, f"{path.relative_to(ROOT)} imports {sorted(bad)}: the local runner is one process, no bus"
 
 
+def test_no_import_circle():
+    graph = {m: _own_modules(p) for m, p in MODULES.items()}
+    state: dict[str, int] = {}
+    stack: list[str] = []
+
+    def visit(m: str) -> None:
+        state[m] = 1
+        stack.append(m)
+        for n in sorted(graph[m]):
+            if state.get(n) == 1:
+                raise AssertionError("import circle: " + " -> ".join(stack[stack.index(n):] + [n]))
+            if n not in state:
+                visit(n)
+        stack.pop()
+        state[m] = 2
+
+    for m in sorted(graph):
+        if m not in state:
+            visit(m)
+
+
+def _env_steppers(path: Path) -> list[str]:
+    """The `<env>.step(...)` calls in a file: a `.step` call on anything whose source names an env."""
+    tree = ast.parse(path.read_text(), str(path))
+    return [ast.unparse(n.func) for n in ast.walk(tree)
+            if isinstance(n, ast.Call) and isinstance(n.func, ast.Attribute) and n.func.attr == "step"
+            and ("env" in ast.unparse(n.func.value).lower() or ast.unparse(n.func.value) == "e")]
+
+
+def test_env_stepping_lives_in_two_library_files():
+    """Only the actor core and evaluation step an env in the library (the simulator itself aside)."""
+    steppers = sorted(str(p.relative_to(ROOT)) for top in ("common", "services") for p in _sources(top)
+                      if "sim" not in p.relative_to(ROOT).parts and _env_steppers(p))
+    assert steppers == ["common/agent/actor.py", "common/agent/evaluate.py"], steppers
+
+
+def test_the_stepping_check_sees_an_env_loop(tmp_path):
+    probe = tmp_path / "loop.py"
+    probe.write_text("for e in envs:\n    e.step(a)\nself.envs[i].step(a)\ncore.step()\n")
+    assert sorted(_env_steppers(probe)) == ["e.step", "self.envs[i].step"]
+
+
 def test_the_rule_checker_sees_a_violation(tmp_path):
     """The checker itself: a lazy import inside a function and a relative import are both found."""
     (tmp_path / "common").mkdir()
