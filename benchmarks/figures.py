@@ -221,8 +221,8 @@ class ServiceRun:
 
 
 def actor_service_steps_per_s(base: RunConfig, tmp: Path, seconds: float) -> float:
-    no_limit = {"error_buffer": 1e12, "snapshot_interval_s": 0.0}
-    with ServiceRun(base, [("replay", "0"), ("actor", "0")], tmp, "bench-actor", replay=no_limit) as run:
+    with ServiceRun(base, [("replay", "0"), ("actor", "0")], tmp, "bench-actor", replay={"snapshot_interval_s": 0.0},
+                    agent={"error_buffer": 1e12}) as run:
         run.wait(lambda: number(run.stats("actor"), "env_steps") > 20)
         return run.window(seconds, {"steps": ("actor", "0", "env_steps")})["steps"]
 
@@ -245,9 +245,9 @@ def fill_replay(run: ServiceRun, total: int, batch: int = 256) -> None:
 
 
 def learner_service_updates_per_s(base: RunConfig, tmp: Path, seconds: float) -> dict:
-    no_limit = {"error_buffer": 1e12, "min_size_to_sample": 1000, "snapshot_interval_s": 0.0}
-    with ServiceRun(base, [("replay", "0")], tmp, "bench-learner", replay=no_limit,
-                    learner={"checkpoint_interval_s": 0.0}) as run:
+    no_limit = {"error_buffer": 1e12, "min_size_to_sample": 1000}
+    with ServiceRun(base, [("replay", "0")], tmp, "bench-learner", replay={"snapshot_interval_s": 0.0},
+                    agent=no_limit, learner={"checkpoint_interval_s": 0.0}) as run:
         fill_replay(run, 10_000)
         run.sup.add_child("learner", "0")
         run.wait(lambda: number(run.stats("learner"), "updates") > 50)
@@ -258,10 +258,10 @@ def replay_figures(base: RunConfig, tmp: Path, seconds: float, stored: int, publ
                    durable_log: bool = True, sample: bool = True) -> dict:
     """Ingest from `publishers` threads, then (`sample`) sampled batches of 64 with 16 queries in flight.
     `durable_log=False`: the replay without its append-only log (what durability costs)."""
-    no_limit = {"error_buffer": 1e15, "min_size_to_sample": 64, "snapshot_interval_s": 0.0,
-                "capacity": max(stored, 10_000), "log": durable_log}
+    no_limit = {"error_buffer": 1e15, "min_size_to_sample": 64, "capacity": max(stored, 10_000)}
     name = f"bench-replay-{stored}" + ("" if durable_log else "-nolog")
-    with ServiceRun(base, [("replay", "0")], tmp, name, replay=no_limit) as run:
+    with ServiceRun(base, [("replay", "0")], tmp, name, replay={"snapshot_interval_s": 0.0, "log": durable_log},
+                    agent=no_limit) as run:
         fill_replay(run, stored)
         # Ingest: publishers stream batches of 256 for `seconds`.
         stop = threading.Event()
