@@ -165,6 +165,9 @@ class ReplayServer:
                 self.log.append(payload)
             except OSError as exc:  # a full or failing disk: stored in memory, not durable
                 self._log_failed(exc)
+            else:
+                if m.stream is not None:  # only now may a group commit call these rows durable
+                    self.tracker.mark_logged(m.actor)
         return n
 
     def _log_failed(self, exc: OSError) -> None:
@@ -241,12 +244,13 @@ class ReplayServer:
             with self.lock:
                 self.tracker.all_durable()
             return
-        if self.log_broken or self._healing:  # only the pending snapshot can make rows durable now
-            return
         try:
-            with self.lock:
+            with self.lock:  # looked at under the lock: an append failing meanwhile cannot slip past
+                if self.log_broken or self._healing:  # only the pending snapshot can make rows durable now
+                    return
                 fd = self.log.flush()
-                marks = self.tracker.received_marks()
+                # rows whose append succeeded (not merely received: a failed append leaves them out)
+                marks = self.tracker.logged_marks()
             self.log.sync(fd)
         except OSError as exc:
             with self.lock:

@@ -22,6 +22,7 @@ class ActorStream:
     received: int = 0  # rows stored, in order, from row 0
     durable: int = 0  # rows made durable (the replay's log was fsync'ed past them)
     sent: int = 0  # the furthest row end seen in any message
+    logged: int = 0  # rows whose log append succeeded (a group commit makes at most these durable)
 
 
 class StreamTracker:
@@ -39,10 +40,11 @@ class StreamTracker:
         if st is None or st.incarnation != stream.incarnation:
             if st is not None:  # that actor process restarted: what it sent beyond `received` is gone
                 self.lost += max(0, st.sent - st.received)
-            st = self.actors[actor] = ActorStream(stream.incarnation, stream.base, stream.base, stream.base)
+            b = stream.base
+            st = self.actors[actor] = ActorStream(stream.incarnation, b, b, b, b)
         elif stream.base > st.received:  # the actor no longer holds rows we never got (an older snapshot)
             self.lost += stream.base - st.received
-            st.received = st.durable = stream.base
+            st.received = st.durable = st.logged = stream.base
         end = stream.first_seq + n
         st.sent = max(st.sent, end)
         if stream.first_seq > st.received:
@@ -59,6 +61,16 @@ class StreamTracker:
     def received_marks(self) -> dict[str, int]:
         return {a: s.received for a, s in self.actors.items()}
 
+    def mark_logged(self, actor: str) -> None:
+        """The message just admitted for ``actor`` reached the log (call right after its append)."""
+        st = self.actors.get(actor)
+        if st is not None:
+            st.logged = st.received
+
+    def logged_marks(self) -> dict[str, int]:
+        """What a group commit may make durable: rows whose append succeeded, never merely received."""
+        return {a: s.logged for a, s in self.actors.items()}
+
     def make_durable(self, marks: dict[str, int]) -> None:
         """Rows up to ``marks`` (taken before the log's fsync) are now durable."""
         for a, r in marks.items():
@@ -68,7 +80,7 @@ class StreamTracker:
 
     def all_durable(self) -> None:
         for st in self.actors.values():
-            st.durable = st.received
+            st.durable = st.logged = st.received
 
     @property
     def missing(self) -> int:
