@@ -23,12 +23,29 @@ def number(fields: dict, key: str, default: float = 0.0) -> float:
     return default
 
 
+def decode_keyed(keys: protocol.Keys, key_expr: object, payload: bytes) -> protocol.Stats:
+    """A stats message as its key says who sent it: ``(service, id)`` come from ``stats/<service>/<id>``
+    (``keys.service_and_id``), and a payload that names anyone else raises :class:`protocol.ProtocolError`.
+
+    On a secure bus the router lets each identity put only its own stats key, so the key is the sender;
+    the payload's names are the sender's claim. Every reader of stats decodes through this."""
+    service, sid = keys.service_and_id(key_expr)
+    st = protocol.decode_stats(payload)
+    if (st.service, st.id) != (service, sid):
+        raise protocol.ProtocolError(f"stats on {str(key_expr)!r} say they are from {st.service}/{st.id}")
+    return st
+
+
 class StatsBoard:
     """The latest stats of every service of a run, and which services are alive (liveliness).
 
     Bounded: at most ``max_entries`` services and ``max_bytes`` of stats (by message size); the
     entry updated longest ago goes first, and entries silent for ``expire_s`` are dropped.
     Callbacks run on Zenoh threads and only record under a lock; readers take copies.
+
+    Who sent a message is its key (``stats/<service>/<id>``, the key the router's access rules let
+    that identity put), never its payload: a payload that names another service or id is counted in
+    ``rejected`` (and passed to ``on_reject``) and dropped.
     """
 
     def __init__(self, session, run: str, services: str = "**", on_reject: Callable | None = None,
@@ -42,6 +59,7 @@ class StatsBoard:
         self._bytes = 0
         self.max_entries, self.max_bytes, self.expire_s = max_entries, max_bytes, expire_s
         self.evicted = 0
+        self.rejected = 0  # malformed stats, or stats whose payload names another sender than the key
         self._alive: set[str] = set()
         self._on_reject = on_reject
         self._put = zenoh.SampleKind.PUT
@@ -52,8 +70,10 @@ class StatsBoard:
     def _on_stats(self, sample) -> None:
         payload = sample.payload.to_bytes()
         try:
-            st = protocol.decode_stats(payload)
+            st = decode_keyed(self.keys, sample.key_expr, payload)
         except protocol.ProtocolError as exc:
+            with self._lock:
+                self.rejected += 1
             if self._on_reject is not None:
                 self._on_reject("stats", exc)
             return

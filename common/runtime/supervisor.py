@@ -85,12 +85,20 @@ class Supervisor:
             actors = [c.id for c in self.children if c.service == "actor"]
             settings["access_control"] = bus.acl_config(self.config.run, actors)
         self.session = bus.open_session(mode="router", listen=[self.config.listen], **settings)
-        self.board = StatsBoard(self.session, self.config.run)
+        # Stats are filed by key (only an identity's own key passes the router's rules): a payload that
+        # names another service (an actor posing as the replay with a huge total_inserted would "reach"
+        # max_steps) is counted and dropped, never totalled.
+        self.board = StatsBoard(self.session, self.config.run, on_reject=self._on_rejected_stats)
         # A shutdown on the bus (on a secure bus only the operator identity may send one) stops the
         # whole run cleanly instead of being taken for crashes to restart.
         self._control = self.session.declare_subscriber(self.keys.control, control_handler(
             self._on_shutdown, lambda what, exc: log.warning("rejected a %s message: %s", what, exc)))
         self._stats_pub = self.session.declare_publisher(self.keys.stats("supervisor", "0"))
+
+    def _on_rejected_stats(self, what: str, exc: Exception) -> None:
+        n = self.board.rejected if self.board is not None else 0
+        if n <= 5 or n % 1000 == 0:  # floods must not flood the log
+            log.warning("rejected %s message #%d: %s", what, n, exc)
 
     def _on_shutdown(self) -> None:
         if not self.stop_requested.is_set():
@@ -202,7 +210,8 @@ class Supervisor:
             return
         fields = {"status": self.status, "restarts": sum(c.restarts for c in self.children),
                   "persist_errors": self.persist_errors, "failed": self.failed or "",
-                  "children": len(self.children), "alive": len(self.board.alive()), "pid": os.getpid()}
+                  "children": len(self.children), "alive": len(self.board.alive()), "pid": os.getpid(),
+                  "stats_rejected": self.board.rejected}
         self._stats_pub.put(protocol.encode_stats("supervisor", "0", fields))
 
     def write_state(self) -> None:

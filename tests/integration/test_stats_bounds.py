@@ -46,3 +46,22 @@ def test_a_string_or_none_in_any_stats_field_changes_nothing(tmp_path, endpoint)
         assert number({"a": float("nan")}, "a", -1) == -1 and number({"a": 3}, "a") == 3
     finally:
         sup.session.close()
+
+
+def test_stats_filed_under_another_services_key_are_rejected_not_believed(router, endpoint):
+    """The key names the sender (the router's access rules check the key, not the payload): a payload that
+    names another service, or another id, is counted and dropped."""
+    board = StatsBoard(router, "sb")
+    keys = protocol.Keys("sb")
+    with bus.open_session(mode="client", connect=[endpoint]) as s:
+        mine = keys.stats("actor", "0")
+        bus.wait_for_subscriber(s, mine, 10)
+        block = zenoh.CongestionControl.BLOCK
+        s.put(mine, protocol.encode_stats("replay", "0", {"total_inserted": 10**15}), congestion_control=block)
+        s.put(mine, protocol.encode_stats("actor", "1", {"env_steps": 10**15}), congestion_control=block)
+        s.put(mine, protocol.encode_stats("actor", "0", {"env_steps": 5}), congestion_control=block)  # a fence
+        wait_until(lambda: board.get("actor", "0"), 10, "the actor's own stats")
+    assert board.get("replay", "0") == {} and board.get("actor", "1") == {}
+    assert set(board.latest()) == {("actor", "0")} and board.get("actor", "0")["env_steps"] == 5
+    assert board.rejected == 2
+    board.close()
