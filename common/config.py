@@ -368,7 +368,10 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
         _merge(data, PRESETS[preset])
     if path is not None:
         try:
-            from_file = tomllib.loads(Path(path).read_text())
+            from_file = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+        except UnicodeDecodeError as exc:
+            raise ConfigError(f"cannot read config {path}: not UTF-8 text (byte {exc.start}); "
+                              "a config is a TOML file") from None
         except (OSError, tomllib.TOMLDecodeError) as exc:
             raise ConfigError(f"cannot read config {path}: {exc}") from exc
         for section, values in from_file.items():
@@ -427,6 +430,12 @@ def required_error_buffer(samples_per_insert: float, insert_batch: int, sample_b
     return max(1.0, samples_per_insert, (insert_batch * samples_per_insert + sample_batch) / 2.0)
 
 
+# bus.max_message_size, when not 0 (Zenoh's default), must fit the largest message the run may send: a
+# weights message of protocol.MAX_WEIGHT_ELEMENTS float32 (64 MiB) plus 1 MiB for its header and names.
+# Anything smaller lets the learner publish weights that every link drops (and below 1024 no session opens).
+MIN_MESSAGE_SIZE = 4 * (1 << 24) + (1 << 20)
+
+
 def _validate(c: RunConfig) -> None:
     """Every rule in one place: ranges per field and the rules that tie fields together."""
     from common.agent.types import MAX_N_STEPS
@@ -450,7 +459,9 @@ def _validate(c: RunConfig) -> None:
         (c.listen.startswith("tls/") == c.bus.secure,
          f"listen = {c.listen!r} and bus.secure = {c.bus.secure}: a secure bus listens on tls/... only, "
          "a plain one on tcp/..."),
-        rng("bus.max_message_size", c.bus.max_message_size, 0),
+        (c.bus.max_message_size == 0 or c.bus.max_message_size >= MIN_MESSAGE_SIZE,
+         f"bus.max_message_size = {c.bus.max_message_size!r} is too small: 0 (Zenoh's default) or at least "
+         f"{MIN_MESSAGE_SIZE} bytes (a full weights message, 64 MiB, and its header)"),
         (min(e.depth_shape) >= 16 and all(v % 16 == 0 for v in e.depth_shape),
          f"env.depth_shape = {list(e.depth_shape)} must be positive multiples of 16 (the encoder's stride)"),
         (0.05 <= e.gap_width[0] <= e.gap_width[1], f"env.gap_width = {list(e.gap_width)} needs 0.05 <= min <= max"),
@@ -511,8 +522,8 @@ def _validate(c: RunConfig) -> None:
         rng("distill.epochs", d.epochs, 1),
         rng("supervisor.restart_backoff_s", sv.restart_backoff_s, 0.0),
         rng("supervisor.stop_timeout_s", sv.stop_timeout_s, 1.0),
-        (all(ch.isalnum() or ch in "-_" for ch in c.run) and 0 < len(c.run) <= 64,
-         f"run = {c.run!r} must be 1-64 letters, digits, - or _"),
+        (c.run.isascii() and all(ch.isalnum() or ch in "-_" for ch in c.run) and 0 < len(c.run) <= 64,
+         f"run = {c.run!r} must be 1-64 ASCII letters, digits, - or _"),
     ]
     for ok, message in checks:
         if not ok:

@@ -23,6 +23,24 @@ from mac import (
     vae_cmd,
 )
 
+
+def _one_line_errors() -> None:
+    """Usage errors as click prints them, the message on one `Error: ...` line (greppable, never wrapped
+    inside a box at the terminal's width); help keeps typer's rich layout."""
+    from typer import rich_utils
+
+    rich_error = rich_utils.rich_format_error
+
+    def show(exc) -> None:
+        if type(exc).__name__ == "NoArgsIsHelpError":  # `mac` alone: the help, as typer shows it
+            rich_error(exc)
+        else:
+            exc.show()
+
+    rich_utils.rich_format_error = show  # typer.core looks it up at each error
+
+
+_one_line_errors()
 app = typer.Typer(
     help="MAC: morphology-aware control of a squeezable quadrotor, trained by distributed DDPG.",
     no_args_is_help=True,

@@ -111,3 +111,41 @@ def test_text_forms_from_the_command_line_are_accepted():
 def test_fractional_ints_and_non_finite_floats_are_refused(key, bad, match):
     with pytest.raises(ConfigError, match=match):
         load_config(None, {key: bad})
+
+
+def test_a_config_file_that_is_not_utf8_is_a_config_error_naming_the_file(tmp_path):
+    f = tmp_path / "binary.toml"
+    f.write_bytes(b"\x8c\x93\xff run = 1\n")
+    with pytest.raises(ConfigError, match=r"cannot read config .*binary\.toml: not UTF-8 text"):
+        load_config(f)
+
+
+@pytest.mark.parametrize("name", ["r\u00e9sum\u00e9", "\u0661\u0662", "run\u00b2", "a.b", "../x", "", "x" * 65])
+def test_run_names_are_ascii_letters_digits_dash_and_underscore(name):
+    assert name == "" or not name.isascii() or not name.replace("-", "").replace("_", "").isalnum() or len(name) > 64
+    with pytest.raises(ConfigError, match=r"run = .* must be 1-64 ASCII letters, digits, - or _"):
+        load_config(None, {"run": name} if name else {"run": ""})
+
+
+def test_good_run_names_pass_and_are_zenoh_keys():
+    from common.wire import protocol
+
+    for name in ("a", "Run-1_x", "x" * 64):
+        assert load_config(None, {"run": name}).run == name
+        protocol.Keys(name)
+
+
+@pytest.mark.parametrize("size", [1, 100, 1023, 1024, (1 << 20), (64 << 20)])
+def test_a_max_message_size_below_the_largest_weights_message_is_refused(size):
+    with pytest.raises(ConfigError, match=rf"bus\.max_message_size = {size} .*at least \d+ bytes"):
+        load_config(None, {"bus.max_message_size": size})
+
+
+def test_max_message_size_zero_is_zenohs_default_and_the_minimum_fits_every_weights_message():
+    from common.config import MIN_MESSAGE_SIZE
+    from common.wire import protocol
+
+    assert load_config(None, {"bus.max_message_size": 0}).bus.max_message_size == 0
+    assert MIN_MESSAGE_SIZE > 4 * protocol.MAX_WEIGHT_ELEMENTS  # float32 payload plus headers
+    assert load_config(None, {"bus.max_message_size": MIN_MESSAGE_SIZE}).bus.max_message_size == MIN_MESSAGE_SIZE
+    assert load_config(None).bus.max_message_size >= MIN_MESSAGE_SIZE  # the default passes its own rule
