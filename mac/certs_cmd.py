@@ -22,14 +22,15 @@ def certs(
                                             "for this run name (as common.wire.bus.acl_config builds it).")] = None,
     table: Annotated[bool, typer.Option("--table", help="Print every key expression with the identities and "
                                         "message kinds the access control allows on it (needs --run).")] = False,
-    host: Annotated[list[str] | None, typer.Option("--host", help="Another address or DNS name every "
-                                                   "certificate names, e.g. the router's 10.0.0.5 (repeatable).")]
+    host: Annotated[list[str] | None, typer.Option("--host", help="Another address or DNS name the "
+                                                   "router's certificate names, e.g. 10.0.0.5 (repeatable).")]
     = None,
 ) -> None:
     """Make (or keep) the bus CA and the router, replay, learner, operator and actor-<i> certificates.
 
     Valid existing files are kept, so re-running with more --actors adds only the new ones. Keys are
-    EC P-256, written 0600; the router's certificate names 127.0.0.1 and localhost. A service uses its
+    EC P-256, written 0600; only the router's certificate is a TLS server's (serverAuth, names 127.0.0.1,
+    localhost, router and each --host), the others are clients' only (clientAuth). A service uses its
     files through common.wire.certs.load_identity(OUT, NAME).tls; see docs/secure-bus.md.
     """
     from common.wire import bus

@@ -8,12 +8,13 @@ was not signed by the run's CA is refused at the TLS handshake.
 Layout of the folder :func:`make_certs` writes (mode 0700)::
 
     ca.pem  ca.key                  the CA (keep ca.key off the hosts that only run services)
-    router.pem  router.key          SAN IP 127.0.0.1 and DNS localhost (what clients connect to)
+    router.pem  router.key          serverAuth; SAN IP 127.0.0.1, DNS localhost, DNS router (+ --host)
     replay.pem  replay.key   ...    one pair per identity; keys 0600, certificates 0644
 
-Keys are EC P-256 (PKCS#8 PEM), which Zenoh's rustls accepts; certificates carry both the server and
-the client extended key usages, so any identity can listen or connect. Made with ``cryptography``, no
-``openssl`` binary involved.
+Keys are EC P-256 (PKCS#8 PEM), which Zenoh's rustls accepts. Only the router's certificate is a TLS
+server's (extended key usage serverAuth, and the host names clients connect to as SANs); every other
+identity's is a client's only (clientAuth, no SANs), so an actor's key cannot pose as the router: a client
+refuses it in the handshake. Made with ``cryptography``, no ``openssl`` binary involved.
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ from common.wire.bus import TlsFiles
 log = logging.getLogger(__name__)
 
 SERVICE_IDENTITIES = ("router", "replay", "learner", "operator")
+ROUTER = "router"  # the one identity that listens: the only server certificate
 CA_NAME = "ca"
 ACL_FILE = "acl.json"  # the router's access control for one run, next to the certificates
 CA_COMMON_NAME = "MAC bus CA"
@@ -206,13 +208,40 @@ def _reusable(cert_path: Path, key_path: Path, ca_cert: x509.Certificate | None,
         return f"{key_path} does not match {cert_path}"
     if key_path.stat().st_mode & 0o077:
         return f"{key_path} is readable by group or others"
-    if hosts:
-        try:
-            have = set(cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value)
-        except x509.ExtensionNotFound:
-            have = set()
-        if not set(_host_sans(hosts)) <= have:
-            return f"{cert_path} does not name every host of {list(hosts)}"
+    if name is not None and name != CA_COMMON_NAME:
+        why = usage_problem(cert, name)
+        if why:
+            return f"{cert_path}: {why}"
+    if hosts and name == ROUTER and not set(_host_sans(hosts)) <= set(_sans(cert)):
+        return f"{cert_path} does not name every host of {list(hosts)}"
+    return None
+
+
+def _sans(cert: x509.Certificate) -> list[x509.GeneralName]:
+    try:
+        return list(cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value)
+    except x509.ExtensionNotFound:
+        return []
+
+
+def _usages(cert: x509.Certificate) -> set:
+    try:
+        return set(cert.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value)
+    except x509.ExtensionNotFound:
+        return set()  # no EKU at all: TLS libraries take it for any usage
+
+
+def usage_problem(cert: x509.Certificate, name: str) -> str | None:
+    """Why ``cert`` is not what identity ``name`` must carry, or None: the router serverAuth only and its host
+    names; every other identity clientAuth only and no host names (it must never pass for a server)."""
+    want = {ExtendedKeyUsageOID.SERVER_AUTH} if name == ROUTER else {ExtendedKeyUsageOID.CLIENT_AUTH}
+    have = _usages(cert)
+    if have != want:
+        names = sorted(getattr(u, '_name', u.dotted_string) for u in have) or ["none (any usage)"]
+        return (f"extended key usage {', '.join(names)}; {name!r} needs "
+                f"{'serverAuth' if name == ROUTER else 'clientAuth'} only (made by an older mac certs?)")
+    if name != ROUTER and _sans(cert):
+        return f"names hosts (SANs) though {name!r} is no server (made by an older mac certs?)"
     return None
 
 
@@ -245,10 +274,11 @@ def _issue(name: str, ca_cert: x509.Certificate, ca_key: ec.EllipticCurvePrivate
            valid_days: int, hosts: Sequence[str] = ()) -> tuple[x509.Certificate, ec.EllipticCurvePrivateKey]:
     key = ec.generate_private_key(ec.SECP256R1())
     now = _now()
-    # Every identity carries the loopback names: rustls checks the server's name, and a service that
-    # listens (a peer, or a second router) then needs no other certificate.
-    sans = [*_LOOPBACK_SANS, x509.DNSName(name), *_host_sans(hosts)]
-    cert = (
+    # Only the router is a TLS server: serverAuth and the names clients connect to (rustls checks both).
+    # Every other identity is a client only, so its key cannot pose as the router.
+    server = name == ROUTER
+    usage = ExtendedKeyUsageOID.SERVER_AUTH if server else ExtendedKeyUsageOID.CLIENT_AUTH
+    builder = (
         x509.CertificateBuilder()
         .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)]))
         .issuer_name(ca_cert.subject)
@@ -260,14 +290,14 @@ def _issue(name: str, ca_cert: x509.Certificate, ca_key: ec.EllipticCurvePrivate
         .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=False, crl_sign=False,
                                      content_commitment=False, key_encipherment=False, data_encipherment=False,
                                      key_agreement=False, encipher_only=False, decipher_only=False), critical=True)
-        .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]),
-                       critical=False)
-        .add_extension(x509.SubjectAlternativeName(sans), critical=False)
+        .add_extension(x509.ExtendedKeyUsage([usage]), critical=False)
         .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
         .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False)
-        .sign(ca_key, hashes.SHA256())
     )
-    return cert, key
+    if server:
+        sans = [*_LOOPBACK_SANS, x509.DNSName(name), *_host_sans(hosts)]
+        builder = builder.add_extension(x509.SubjectAlternativeName(sans), critical=False)
+    return builder.sign(ca_key, hashes.SHA256()), key
 
 
 def _write_pair(out: Path, name: str, cert: x509.Certificate, key: ec.EllipticCurvePrivateKey) -> None:
@@ -303,7 +333,8 @@ def make_certs(
     CA or within :data:`RENEW_BEFORE_DAYS` of its end is remade. A CA that must be remade takes every
     identity with it. ``force`` remakes everything. With ``run``, ``acl.json`` (the router's
     ``access_control`` for that run, :func:`common.wire.bus.acl_config`) is written too. ``hosts``: more
-    addresses or DNS names every certificate names (a router reached at 10.0.0.5, say).
+    addresses or DNS names the router's certificate names (a router reached at 10.0.0.5, say); no other
+    identity is a server, so no other certificate names a host.
     """
     if isinstance(actors, int) and actors < 0:
         raise ValueError(f"actors must be >= 0, got {actors}")
@@ -367,6 +398,9 @@ def load_identity(cert_dir: str | os.PathLike[str], name: str, check: bool = Tru
             raise CertError(f"{ident.cert}: {exc}") from exc
         if not _same_key(cert, key):
             raise CertError(f"{ident.key} does not match {ident.cert}")
+        why = usage_problem(cert, name)
+        if why:
+            log.warning("%s: %s; remake it with `mac certs --out %s`", ident.cert, why, out)
     if ident.key.stat().st_mode & 0o077:
         log.warning("%s is readable by group or others; it should be 0600", ident.key)
     return ident

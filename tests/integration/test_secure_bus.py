@@ -183,6 +183,25 @@ def test_a_certified_client_connects_by_ip_and_by_name(secure):
             assert list(op.info.routers_zid()) == [router.zid()]
 
 
+@pytest.mark.parametrize("impostor", ["actor-0", "operator"])
+def test_a_router_with_another_identitys_certificate_is_refused_by_clients(pki, impostor):
+    """A key that is not the router's cannot pose as the router: the TLS handshake fails (its certificate has
+    no server usage and names no host), so no client of the run ever opens a session to it."""
+    ids, _ = pki
+    endpoint = bus.free_tls_endpoint()
+    with bus.open_session(mode="router", listen=[endpoint], tls=ids[impostor].tls) as fake:
+        with pytest.raises(zenoh.ZError, match="Unable to connect"):
+            zenoh.open(bus.zenoh_config(mode="client", connect=[endpoint], tls=ids["learner"].tls))
+        assert list(fake.info.peers_zid()) == [] and list(fake.info.routers_zid()) == []
+    # the real router's certificate, on a fresh port: the same client gets in
+    endpoint, real = _router(ids, bus.acl_config(RUN, ACTORS))
+    try:
+        with clients(endpoint, ids, "learner") as (learner,):
+            assert list(learner.info.routers_zid()) == [real.zid()]
+    finally:
+        real.close()
+
+
 # -------------------------------------------------------------------------------------------- who puts
 
 

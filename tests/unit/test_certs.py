@@ -63,6 +63,53 @@ def test_common_names_sans_and_chain(made):
         certs.verify_cert(_cert(ids["actor-0"].cert), ca, "operator")
 
 
+def _usages(cert: x509.Certificate) -> set:
+    return set(cert.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value)
+
+
+def test_only_the_router_is_a_server(made, tmp_path):
+    """serverAuth and host names (SANs) for the router only; every other identity is a TLS client only."""
+    from cryptography.x509.oid import ExtendedKeyUsageOID as EKU
+
+    out, ids = made
+    assert _usages(_cert(ids["router"].cert)) == {EKU.SERVER_AUTH}
+    for name in NAMES[1:]:
+        cert = _cert(ids[name].cert)
+        assert _usages(cert) == {EKU.CLIENT_AUTH}, name
+        with pytest.raises(x509.ExtensionNotFound):
+            cert.extensions.get_extension_for_class(x509.SubjectAlternativeName)
+    # --host names go on the router's certificate alone
+    hosted = certs.make_certs(tmp_path / "h", 1, hosts=["10.0.0.5", "router"])
+    sans = _cert(hosted["router"].cert).extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert ipaddress.ip_address("10.0.0.5") in sans.get_values_for_type(x509.IPAddress)
+    assert "router" in sans.get_values_for_type(x509.DNSName)
+    with pytest.raises(x509.ExtensionNotFound):
+        _cert(hosted["actor-0"].cert).extensions.get_extension_for_class(x509.SubjectAlternativeName)
+
+
+def test_a_certificate_with_old_usages_is_remade(tmp_path):
+    """Folders made before: every identity carried server and client usage and the loopback names. Those are
+    remade on the next make_certs (an actor's key must stop being a router's), the CA kept."""
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.x509.oid import ExtendedKeyUsageOID as EKU
+
+    out = tmp_path / "c"
+    certs.make_certs(out, 1)
+    ca_before = (out / "ca.pem").read_bytes()
+    ca_cert, ca_key = _cert(out / "ca.pem"), certs._read_key(out / "ca.key")
+    old = _cert(out / "actor-0.pem")
+    builder = x509.CertificateBuilder().subject_name(old.subject).issuer_name(ca_cert.subject) \
+        .public_key(old.public_key()).serial_number(x509.random_serial_number()) \
+        .not_valid_before(old.not_valid_before_utc).not_valid_after(old.not_valid_after_utc) \
+        .add_extension(x509.ExtendedKeyUsage([EKU.SERVER_AUTH, EKU.CLIENT_AUTH]), critical=False) \
+        .add_extension(x509.SubjectAlternativeName([x509.DNSName("localhost")]), critical=False)
+    (out / "actor-0.pem").unlink()
+    (out / "actor-0.pem").write_bytes(builder.sign(ca_key, hashes.SHA256()).public_bytes(serialization.Encoding.PEM))
+    certs.make_certs(out, 1)
+    assert (out / "ca.pem").read_bytes() == ca_before
+    assert _usages(_cert(out / "actor-0.pem")) == {EKU.CLIENT_AUTH}
+
+
 def test_a_second_ca_does_not_vouch_for_ours(made, tmp_path):
     out, ids = made
     other = certs.make_certs(tmp_path / "other", 1)
