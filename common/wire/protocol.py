@@ -49,6 +49,14 @@ CONTROL_COMMANDS = frozenset({"shutdown"})
 
 _NAME_RE = re.compile(r"[A-Za-z0-9_-]+")
 _INT_MAX = (1 << 63) - 1
+_INT_MIN = -(1 << 63)
+# Stream numbers (see Stream): row indices (first row, base, first + n, the replay's received and durable
+# marks) stay at or below 2**53 (exact in a float, in JSON, in any stats sum over many actors: no counter
+# of the replay can overflow int64 from them); an incarnation is an opaque random id of at most 2**62
+# (an actor draws randbits(62) + 1), never added to anything.
+MAX_STREAM_ROW = 1 << 53
+MAX_INCARNATION = 1 << 62
+MAX_STREAM_INT = MAX_STREAM_ROW  # (the row bound, under its older name)
 
 
 class ProtocolError(ValueError):
@@ -332,9 +340,9 @@ def encode_transitions(actor_id: str, batch: TransitionBatch, stream: Stream | N
     _check_name("actor id", actor_id)
     body: dict[str, Any] = {"actor": actor_id, "fields": _batch_to_wire(batch)}
     if stream is not None:
-        for name, x in zip(Stream._fields, stream, strict=True):
-            if type(x) is not int or not 0 <= x <= _INT_MAX:
-                raise ValueError(f"stream {name}: expected an int in [0, 2**63), got {x!r}")
+        problem = stream_problem(list(stream), len(batch))
+        if problem:
+            raise ValueError(f"stream: {problem}")
         body["stream"] = list(stream)
     return _pack("transitions", body)
 
@@ -346,14 +354,25 @@ def decode_transition_message(
     msg = _unpack(payload, "transitions")
     actor = _get_name(msg, "actor")
     stream = msg.get("stream")
+    batch = _batch_from_wire(msg.get("fields"), obs_dim, act_dim, max_batch, copy)
     if stream is not None:
-        if type(stream) is not list or len(stream) != 3 or not all(type(x) is int and 0 <= x <= _INT_MAX
-                                                                   for x in stream):
-            raise ProtocolError(f"stream: expected [incarnation, first_seq, base] of ints >= 0, got {_short(stream)}")
-        if stream[2] > stream[1]:
-            raise ProtocolError(f"stream: base {stream[2]} lies after first_seq {stream[1]}")
+        problem = stream_problem(stream, len(batch))
+        if problem:
+            raise ProtocolError(f"stream: {problem}")
         stream = Stream(*stream)
-    return TransitionsMessage(actor, _batch_from_wire(msg.get("fields"), obs_dim, act_dim, max_batch, copy), stream)
+    return TransitionsMessage(actor, batch, stream)
+
+
+def stream_problem(stream: object, n: int) -> str:
+    """Why ``[incarnation, first_seq, base]`` of an n-row message is out of bounds ("" when it is fine)."""
+    if type(stream) is not list or len(stream) != 3 or not all(type(x) is int for x in stream):
+        return f"expected [incarnation, first_seq, base] of ints, got {_short(stream)}"
+    inc, first, base = stream
+    if not 0 <= inc <= MAX_INCARNATION:
+        return f"incarnation expected in [0, 2**62], got {inc}"
+    if not 0 <= base <= first or first + n > MAX_STREAM_ROW:
+        return f"expected 0 <= base {base} <= first_seq {first} and first_seq + {n} rows <= 2**53"
+    return ""
 
 
 def decode_transitions(
@@ -477,8 +496,8 @@ def _clean_scalar(key: str, x: object) -> object:
         return _clean_scalar(key, x)
     if type(x) not in _SCALARS:
         raise ValueError(f"stats field {key!r}: expected int/float/str/bool/None, got {type(x).__name__}")
-    if type(x) is int and not -_INT_MAX - 1 <= x <= _INT_MAX:
-        raise ValueError(f"stats field {key!r}: int out of int64 range, got {x}")
+    if type(x) is int and not _INT_MIN <= x <= _INT_MAX:  # a counter saturates: stats never fail on it
+        return max(_INT_MIN, min(_INT_MAX, x))
     if type(x) is str and len(x) > MAX_STR_LEN:
         raise ValueError(f"stats field {key!r}: str longer than {MAX_STR_LEN} chars")
     return x
@@ -558,8 +577,16 @@ def encode_flow(insert_ok: bool, size: int, epoch: int = 0, actors: Mapping[str,
     actors = dict(actors or {})
     if len(actors) > MAX_STATS_FIELDS - 8:
         raise ValueError(f"actors: at most {MAX_STATS_FIELDS - 8} actors per flow message, got {len(actors)}")
-    marks = {_check_name("actor id", a): [int(v) for v in m] for a, m in actors.items()}
+    marks = {_check_name("actor id", a): _check_mark(a, m) for a, m in actors.items()}
     return _pack("flow", {"insert_ok": insert_ok, "size": size, "epoch": epoch, "actors": marks})
+
+
+def _check_mark(actor: str, m: object) -> list[int]:
+    vals = list(m) if isinstance(m, tuple | list) else None
+    if (vals is None or len(vals) != 3 or not all(type(v) is int for v in vals) or not 0 <= vals[0] <= MAX_INCARNATION
+            or not all(0 <= v <= MAX_STREAM_ROW for v in vals[1:])):
+        raise ValueError(f"actors[{actor}]: expected [incarnation <= 2**62, received, durable <= 2**53], got {_short(m)}")
+    return vals
 
 
 def decode_flow_state(payload: bytes) -> Flow:

@@ -124,6 +124,7 @@ class ReplayServer:
         self.samples = RateMeter()
         self.batches = RateMeter()
         self.not_ready = 0
+        self.encode_errors = 0  # stats or flow messages that failed to encode (counted, logged, never fatal)
         self.per_actor: dict[str, int] = {}
         self._insert_ok = True
         self._snapshot_thread: threading.Thread | None = None
@@ -234,9 +235,25 @@ class ReplayServer:
 
     # main thread -----------------------------------------------------------------------------
     def publish_flow(self) -> None:
-        with self.lock:
-            payload = protocol.encode_flow(self._insert_ok, self.buffer.size, self.epoch, self.tracker.marks())
+        try:
+            with self.lock:
+                payload = protocol.encode_flow(self._insert_ok, self.buffer.size, self.epoch, self.tracker.marks())
+        except (ValueError, TypeError, OverflowError) as exc:
+            self._encode_failed("flow", exc)
+            return
         self._flow.put(payload)
+
+    def _encode_failed(self, what: str, exc: Exception) -> None:
+        """A message of ours that does not encode is a bug or a poisoned state: count it, log it, go on."""
+        self.encode_errors += 1
+        if self.encode_errors <= 5 or self.encode_errors % 1000 == 0:
+            log.error("replay: the %s message does not encode (%s); encode_errors=%d", what, exc, self.encode_errors)
+
+    def _publish_stats(self, force: bool = False) -> None:
+        try:
+            self.shell.maybe_publish_stats(self.stats, force=force)
+        except (ValueError, TypeError, OverflowError) as exc:
+            self._encode_failed("stats", exc)
 
     def commit(self) -> None:
         """Group commit: fsync the log, then advance the durable watermarks to what it holds."""
@@ -284,6 +301,7 @@ class ReplayServer:
                 "log": self.log is not None,
                 "log_bytes": self.log.bytes_written if self.log else 0,
                 "epoch": self.epoch,
+                "encode_errors": self.encode_errors,
             }
 
     def _snapshot_copy(self) -> tuple[dict, dict, dict]:
@@ -337,7 +355,7 @@ class ReplayServer:
         last_snapshot = last_commit = time.monotonic()
         last_flow = 0.0
         while not self.shell.stop.wait(0.05):
-            self.shell.maybe_publish_stats(self.stats)
+            self._publish_stats()
             now = time.monotonic()
             if now - last_commit >= self.commit_interval_s:
                 self.commit()
@@ -360,7 +378,7 @@ class ReplayServer:
             except OSError as exc:
                 self._log_failed(exc)
         self.publish_flow()
-        self.shell.maybe_publish_stats(self.stats, force=True)
+        self._publish_stats(force=True)
 
 
 def run(config: RunConfig, connect: list[str], service_id: str = "0", resume: bool = False) -> None:

@@ -13,7 +13,11 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
-from common.wire.protocol import ActorMark, Stream
+import logging
+
+from common.wire.protocol import MAX_INCARNATION, MAX_STREAM_ROW, ActorMark, Stream
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -97,7 +101,17 @@ class StreamTracker:
     @classmethod
     def from_state(cls, state: dict) -> StreamTracker:
         t = cls()
-        t.actors = {a: ActorStream(**s) for a, s in state.get("actors", {}).items()}
+        for a, s in state.get("actors", {}).items():
+            try:
+                st = ActorStream(**s)
+                ok = 0 <= st.incarnation <= MAX_INCARNATION and all(
+                    type(v) is int and 0 <= v <= MAX_STREAM_ROW for v in (st.received, st.durable, st.sent, st.logged))
+            except TypeError:
+                ok = False
+            if not ok:  # saved before stream numbers were bounded: it would poison every flow message
+                log.error("replay snapshot: actor %r has stream numbers out of bounds (%.200r); dropped", a, s)
+                continue
+            t.actors[a] = st
         t.lost = int(state.get("lost", 0))
         t.duplicates = int(state.get("duplicates", 0))
         t.out_of_order = int(state.get("out_of_order", 0))

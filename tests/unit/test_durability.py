@@ -131,7 +131,7 @@ def test_stream_and_flow_marks_travel_and_bad_ones_are_refused():
     m = P.decode_transition_message(P.encode_transitions("0", b, P.Stream(5, 9, 3)), OBS_DIM, P.ACT_DIM)
     assert m.stream == P.Stream(5, 9, 3) and len(m.batch) == 3
     assert P.decode_transition_message(P.encode_transitions("0", b), OBS_DIM, P.ACT_DIM).stream is None
-    with pytest.raises(P.ProtocolError, match="base"):
+    with pytest.raises((P.ProtocolError, ValueError), match="base"):  # refused when encoding, and decoding
         P.decode_transition_message(P.encode_transitions("0", b, P.Stream(5, 2, 3)), OBS_DIM, P.ACT_DIM)
     f = P.decode_flow_state(P.encode_flow(True, 10, 77, {"0": P.ActorMark(5, 12, 9)}))
     assert f.epoch == 77 and f.actors == {"0": P.ActorMark(5, 12, 9)}

@@ -119,7 +119,7 @@ def test_rows_a_failed_append_kept_out_of_the_log_are_never_called_durable(tmp_p
 @pytest.mark.parametrize("stream", [
     P.Stream(7, 2**63 - 1, 0),  # first row at the int64 edge: first + n overflows
     P.Stream(7, 2**62, 2**62),  # base and first far past any real stream
-    P.Stream(2**62, 0, 0),  # incarnation past the bound
+    P.Stream(2**62 + 1, 0, 0),  # incarnation past the bound (actors draw randbits(62) + 1)
 ])
 def test_stream_numbers_beyond_the_bound_are_refused(stream):
     b = make_batch(3)
@@ -127,7 +127,7 @@ def test_stream_numbers_beyond_the_bound_are_refused(stream):
         P.decode_transition_message(_raw_transitions("0", b, stream), OBS_DIM, P.ACT_DIM)
     with pytest.raises(ValueError):
         P.encode_transitions("0", b, stream)
-    ok = P.Stream(P.MAX_STREAM_INT, P.MAX_STREAM_INT - 3, 0)
+    ok = P.Stream(P.MAX_INCARNATION, P.MAX_STREAM_ROW - 3, 0)
     assert P.decode_transition_message(P.encode_transitions("0", b, ok), OBS_DIM, P.ACT_DIM).stream == ok
 
 
