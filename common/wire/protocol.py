@@ -585,7 +585,8 @@ def _check_mark(actor: str, m: object) -> list[int]:
     vals = list(m) if isinstance(m, tuple | list) else None
     if (vals is None or len(vals) != 3 or not all(type(v) is int for v in vals) or not 0 <= vals[0] <= MAX_INCARNATION
             or not all(0 <= v <= MAX_STREAM_ROW for v in vals[1:])):
-        raise ValueError(f"actors[{actor}]: expected [incarnation <= 2**62, received, durable <= 2**53], got {_short(m)}")
+        raise ValueError(f"actors[{actor}]: expected [incarnation <= 2**62, received, durable <= 2**53], "
+                         f"got {_short(m)}")
     return vals
 
 

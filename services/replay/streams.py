@@ -11,9 +11,8 @@ actor's ``base`` (the oldest row it still holds) has moved past what the replay 
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-
 import logging
+from dataclasses import asdict, dataclass
 
 from common.wire.protocol import MAX_INCARNATION, MAX_STREAM_ROW, ActorMark, Stream
 
