@@ -24,7 +24,7 @@ from common.agent.learner import DDPG
 from common.agent.spec import OBS_DIM
 from common.agent.types import ACT_DIM
 from common.config import RunConfig
-from common.persist import Persister, clean_temp, load_generations, previous
+from common.persist import Persister, clean_temp, fsync_dir, load_generations, previous
 from common.service import RateMeter, ServiceShell
 from common.stats import StatsBoard, number
 from common.wire import protocol
@@ -46,17 +46,18 @@ def _cpu_copy(obj):
 
 
 class VersionFile:
-    """The highest weights version ever published, rewritten in place before each publish.
-
-    A plain write (no fsync) survives a kill -9 of the process (the page cache holds it); it is
-    fsync'ed at shutdown.
-    """
+    """The highest weights version ever published, rewritten in place and fsync'ed before each publish
+    (a power cut right after a publish must not bring a lower version back); the file's folder is fsync'ed
+    when the file is created. One fsync of 24 bytes per publish (every `publish_every` updates)."""
 
     WIDTH = 24
 
     def __init__(self, path: Path):
         path.parent.mkdir(parents=True, exist_ok=True)
+        created = not path.exists()
         self._fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        if created:
+            fsync_dir(path.parent)
         raw = os.pread(self._fd, self.WIDTH, 0)
         try:
             self.highest = int(raw.decode().strip() or 0)
@@ -71,6 +72,7 @@ class VersionFile:
         self.highest = version
         try:
             os.pwrite(self._fd, str(version).ljust(self.WIDTH).encode(), 0)
+            os.fsync(self._fd)
         except OSError as exc:
             log.error("could not record weights version %d: %s", version, exc)
             return False

@@ -18,6 +18,8 @@ import threading
 from collections.abc import Iterator
 from pathlib import Path
 
+from common.persist import fsync_dir
+
 log = logging.getLogger(__name__)
 
 MAGIC = b"MACL"
@@ -60,7 +62,15 @@ def read_segments(folder: Path, first: int) -> Iterator[bytes]:
 
 
 def _open_segment(path: Path) -> int:
-    return os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    """Open (create) a segment and fsync its folder: after a power cut the new name is still there, so the
+    frames group-committed into it (and called durable) are found by recovery."""
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    try:
+        fsync_dir(path.parent)
+    except OSError:
+        os.close(fd)
+        raise
+    return fd
 
 
 class ReplayLog:
