@@ -65,8 +65,13 @@ actor: make more with \`mac certs --actors N --run RUN\` and restart the router 
     install -d -m 0700 -o "$user" -g "$group" "$dst"
     install -m 0644 -o "$user" -g "$group" "$src/ca.pem" "$src/$ident.pem" "$dst/"
     install -m 0600 -o "$user" -g "$group" "$src/$ident.key" "$dst/"
-    if [ "$ident" = router ] && [ -f "$src/acl.json" ]; then
-        install -m 0644 -o "$user" -g "$group" "$src/acl.json" "$dst/"
+    if [ "$ident" = router ]; then  # mac router --certs refuses to run without its access rules (unless --no-acl)
+        if [ -f "$src/acl.json" ]; then
+            install -m 0644 -o "$user" -g "$group" "$src/acl.json" "$dst/"
+        elif [ "${MAC_NO_ACL:-0}" != 1 ]; then
+            die "$src/acl.json is missing: make the access rules with \`mac certs --out DIR --run RUN\` (or set \
+MAC_NO_ACL=1 and give mac router --no-acl: mutual TLS without access control)"
+        fi
     fi
     echo "entrypoint: bus identity $ident" >&2
 fi

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import signal
+import subprocess
+import sys
 
 import pytest
 import zenoh
@@ -11,8 +14,8 @@ from common.runtime import runlock
 from common.runtime.runs import read_state
 from common.stats import StatsBoard
 from common.wire import bus, protocol
-from common.wire.certs import load_identity
-from tests.integration.conftest import wait_until, write_config
+from common.wire.certs import load_identity, make_certs
+from tests.integration.conftest import ROOT, wait_until, write_config
 from tests.integration.test_mac_up import mac
 
 pytestmark = pytest.mark.timeout(400)
@@ -57,3 +60,81 @@ def test_an_actor_cannot_file_stats_as_the_replay_and_stop_a_live_run(tmp_path, 
         down = mac("down", "--run", run, "--run-dir", str(run_dir))
     assert down.returncode == 0, down.stderr
     assert not runlock.holders(run_dir / run)
+
+
+# ------------------------------------------------------------------------------ a router started without rules
+def _router_proc(tmp_path, *args: str) -> subprocess.Popen:
+    log = open(tmp_path / "router.log", "ab")
+    return subprocess.Popen([sys.executable, "-m", "mac.cli", "router", *args], cwd=ROOT, stdout=log,
+                            stderr=subprocess.STDOUT)
+
+
+def _stop(proc: subprocess.Popen) -> int:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    try:
+        return proc.wait(30)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        return proc.wait()
+
+
+def _connects(endpoint: str, tls) -> bool:
+    try:
+        with bus.open_session(mode="client", connect=[endpoint], tls=tls):
+            return True
+    except zenoh.ZError:
+        return False
+
+
+def test_a_locked_router_without_access_rules_refuses_to_start(tmp_path):
+    """--certs without acl.json used to serve mutual TLS with no access control at all: any actor's certificate
+    could then put weights and control. Now it stops at once and says which file is missing and which flag
+    (--no-acl) asks for that on purpose."""
+    folder = tmp_path / "certs"
+    ids = make_certs(folder, 1)  # no --run: no acl.json
+    endpoint = bus.free_tls_endpoint()
+    proc = _router_proc(tmp_path, "--listen", endpoint, "--certs", str(folder))
+    try:
+        wait_until(lambda: proc.poll() is not None or _connects(endpoint, ids["actor-0"].tls), 30,
+                   "the router to exit (or to let actor-0 in)")
+        assert proc.poll() is not None, "a router without access rules let actor-0 in"
+    finally:
+        code = _stop(proc)
+    log = (tmp_path / "router.log").read_text()
+    assert code != 0 and str(folder / "acl.json") in log and "--no-acl" in log, log
+
+    proc = _router_proc(tmp_path, "--listen", endpoint, "--certs", str(folder), "--no-acl")  # asked for on purpose
+    try:
+        wait_until(lambda: proc.poll() is not None or _connects(endpoint, ids["actor-0"].tls), 30, "--no-acl router")
+        assert proc.poll() is None, (tmp_path / "router.log").read_text()
+    finally:
+        assert _stop(proc) == 0
+    assert "without access control" in (tmp_path / "router.log").read_text().lower()
+
+
+def test_the_router_bounds_messages_by_default_and_by_flag(tmp_path):
+    from common.config import BusConfig
+    from mac.router_cmd import router_config
+
+    cfg = router_config(None, [bus.free_tcp_endpoint()])
+    assert json.loads(cfg.get_json("transport/link/rx/max_message_size")) == BusConfig.max_message_size
+
+    endpoint = bus.free_tcp_endpoint()
+    proc = _router_proc(tmp_path, "--listen", endpoint, "--max-message-size", str(256 << 10))
+    try:
+        wait_until(lambda: proc.poll() is not None or _connects(endpoint, None), 30, "the router to listen")
+        assert proc.poll() is None, (tmp_path / "router.log").read_text()
+        key = protocol.Keys("big").transitions("0")
+        got: list[bytes] = []
+        with bus.open_session(mode="client", connect=[endpoint]) as reader, \
+                bus.open_session(mode="client", connect=[endpoint]) as writer:
+            reader.declare_subscriber(key, lambda s: got.append(s.payload.to_bytes()))
+            bus.wait_for_subscriber(writer, key, 10.0)
+            block = zenoh.CongestionControl.BLOCK
+            writer.put(key, b"x" * (512 << 10), congestion_control=block)  # over the bound, on a fresh link
+            writer.put(key, b"fence", congestion_control=block)
+            wait_until(lambda: b"fence" in got, 10, "the fence")
+        assert got == [b"fence"]
+    finally:
+        assert _stop(proc) == 0
