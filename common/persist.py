@@ -31,6 +31,15 @@ class CorruptFileError(RuntimeError):
     """Neither the file nor its previous generation could be loaded."""
 
 
+class ConfigMismatchError(RuntimeError):
+    """A whole, loadable file written under other settings (obs_dim, capacity, hidden sizes) than the run's
+    config. It is not corrupt: never set aside, never silently replaced. The service refuses to start and
+    exits with :data:`EXIT_CONFIG`; the operator restores the config, or starts without --resume."""
+
+
+EXIT_CONFIG = 78  # sysexits.h EX_CONFIG: a restart cannot help (the same file meets the same config)
+
+
 def previous(path: Path) -> Path:
     return path.with_name(path.name + PREV_SUFFIX)
 
@@ -105,6 +114,8 @@ def load_generations(path: Path, load: Callable[[Path], T], what: str = "file") 
             continue
         try:
             value = load(candidate)
+        except ConfigMismatchError:  # a good file for another config: refuse, keep it where it is
+            raise
         except Exception as exc:  # any parse error: torch, numpy, zipfile, json, ...
             aside.append(set_aside(candidate, exc))
             continue

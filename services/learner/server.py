@@ -24,7 +24,15 @@ from common.agent.learner import DDPG
 from common.agent.spec import OBS_DIM
 from common.agent.types import ACT_DIM
 from common.config import RunConfig
-from common.persist import Persister, clean_temp, fsync_dir, load_generations, previous
+from common.persist import (
+    EXIT_CONFIG,
+    ConfigMismatchError,
+    Persister,
+    clean_temp,
+    fsync_dir,
+    load_generations,
+    previous,
+)
 from common.service import RateMeter, ServiceShell
 from common.stats import StatsBoard, number
 from common.wire import protocol
@@ -208,7 +216,13 @@ class LearnerServer:
             log.info("learner: no checkpoint at %s; starting from scratch", self.checkpoint_file)
             return
         state, used = loaded
-        self.ddpg.load_state_dict(state["ddpg"])
+        try:
+            self.ddpg.load_state_dict(state["ddpg"])
+        except (ValueError, KeyError, RuntimeError) as exc:  # another obs_dim / hidden / algo than the config's
+            raise ConfigMismatchError(
+                f"the learner checkpoint {used} does not fit the run's config ({exc}); refusing to start. Restore "
+                f"the config ([agent] hidden, algo, [env] obs_mode/proprio), or move {used.name} away / start "
+                f"without --resume to begin afresh") from exc
         self.version = int(state["version"])
         self.version_offset = int(state.get("version_offset", 0))
         log.info("learner resumed from %s: %d updates, version %d", used, self.ddpg.updates, self.version)
@@ -385,9 +399,13 @@ def run(config: RunConfig, connect: list[str], service_id: str = "0", resume: bo
         ddpg = DDPG(config.obs_dim, ACT_DIM, config.agent, device=lc.device, seed=config.seed)
         sampler = PrefetchSampler(shell, config.agent.batch_size, lc.prefetch, lc.batches_per_query,
                                   obs_dim=config.obs_dim)
-        server = LearnerServer(
-            shell, ddpg, sampler, publish_every=lc.publish_every, checkpoint_file=config.paths.checkpoint,
-            checkpoint_interval_s=lc.checkpoint_interval_s, log_every=lc.log_every,
-            tb_dir=config.paths.tb("learner"), resume=resume, policy_file=config.paths.policy,
-        )
+        try:
+            server = LearnerServer(
+                shell, ddpg, sampler, publish_every=lc.publish_every, checkpoint_file=config.paths.checkpoint,
+                checkpoint_interval_s=lc.checkpoint_interval_s, log_every=lc.log_every,
+                tb_dir=config.paths.tb("learner"), resume=resume, policy_file=config.paths.policy,
+            )
+        except ConfigMismatchError as exc:  # a restart would meet the same file: say so once and stop
+            log.error("%s", exc)
+            raise SystemExit(EXIT_CONFIG) from exc
         server.serve()

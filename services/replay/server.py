@@ -25,7 +25,16 @@ from common.agent.rate_limiter import RateLimiter
 from common.agent.spec import OBS_DIM
 from common.agent.types import ACT_DIM
 from common.config import RunConfig
-from common.persist import Persister, atomic_write, clean_temp, load_generations, previous
+from common.persist import (
+    EXIT_CONFIG,
+    PREV_SUFFIX,
+    ConfigMismatchError,
+    Persister,
+    atomic_write,
+    clean_temp,
+    load_generations,
+    previous,
+)
 from common.service import RateMeter, ServiceShell
 from common.wire import protocol
 from services.replay.log import ReplayLog, read_segments
@@ -53,10 +62,19 @@ def save_snapshot(path: Path, arrays: dict, meta: dict) -> None:
     atomic_write(path, lambda tmp: write_snapshot(tmp, arrays, meta))
 
 
-def load_snapshot(path: Path, limiter_settings: dict) -> tuple[ReplayBuffer, RateLimiter, dict]:
+def load_snapshot(path: Path, limiter_settings: dict,
+                  expect: dict | None = None) -> tuple[ReplayBuffer, RateLimiter, dict]:
+    """``expect`` ({"capacity": ..., "obs_dim": ...}): the run's config; a snapshot written under other values
+    raises ConfigMismatchError (it is whole: it is kept, not set aside, and the replay refuses to start)."""
     with np.load(path, allow_pickle=False) as z:
         state = {k: z[k] for k in z.files if not k.startswith("meta_")}
         meta = {k[5:]: z[k].item() for k in z.files if k.startswith("meta_")}
+    wrong = {k: (meta.get(k), v) for k, v in (expect or {}).items() if meta.get(k) != v}
+    if wrong:
+        told = ", ".join(f"{k} {got} (config: {want})" for k, (got, want) in wrong.items())
+        raise ConfigMismatchError(
+            f"the replay snapshot {path} was written with {told}; refusing to start. Restore the run's config, or "
+            f"move {path.name} (and {path.name}{PREV_SUFFIX}) away / start without --resume to begin afresh")
     state.update({k: meta[k] for k in ("capacity", "obs_dim", "act_dim", "pos", "size", "total_inserted")})
     buffer = ReplayBuffer.from_state(state)
     lim_state = {k[8:]: v for k, v in meta.items() if k.startswith("limiter_")}
@@ -99,7 +117,8 @@ class ReplayServer:
         log_from = 0
         if resume:
             t0 = time.perf_counter()
-            loaded = load_generations(snapshot_file, lambda p: load_snapshot(p, settings), "replay snapshot")
+            expect = {"capacity": capacity, "obs_dim": obs_dim}
+            loaded = load_generations(snapshot_file, lambda p: load_snapshot(p, settings, expect), "replay snapshot")
             if loaded is not None:
                 (self.buffer, self.limiter, meta), used = loaded
                 self.tracker = StreamTracker.from_state(json.loads(meta.get("streams", "{}")))
@@ -382,14 +401,23 @@ class ReplayServer:
 
 
 def run(config: RunConfig, connect: list[str], service_id: str = "0", resume: bool = False) -> None:
-    """Run the replay service until stopped (SIGTERM/SIGINT or a shutdown on the bus)."""
-    rc, ag = config.replay, config.agent
+    """Run the replay service until stopped (SIGTERM/SIGINT or a shutdown on the bus). A snapshot written under
+    another capacity or obs_dim ends it at once with EXIT_CONFIG (78) and one clear error line."""
     with ServiceShell("replay", service_id, config, connect) as shell:
-        server = ReplayServer(
-            shell, capacity=ag.capacity, samples_per_insert=ag.samples_per_insert,
-            min_size_to_sample=ag.min_size_to_sample, error_buffer=ag.error_buffer,
-            max_sample_batch=rc.max_sample_batch, snapshot_file=config.paths.snapshot,
-            snapshot_interval_s=rc.snapshot_interval_s, seed=config.seed, resume=resume,
-            log_enabled=rc.log, commit_interval_s=rc.commit_interval_s, obs_dim=config.obs_dim,
-        )
+        try:
+            server = _make_server(shell, config, resume)
+        except ConfigMismatchError as exc:
+            log.error("%s", exc)
+            raise SystemExit(EXIT_CONFIG) from exc
         server.serve()
+
+
+def _make_server(shell: ServiceShell, config: RunConfig, resume: bool) -> ReplayServer:
+    rc, ag = config.replay, config.agent
+    return ReplayServer(
+        shell, capacity=ag.capacity, samples_per_insert=ag.samples_per_insert,
+        min_size_to_sample=ag.min_size_to_sample, error_buffer=ag.error_buffer,
+        max_sample_batch=rc.max_sample_batch, snapshot_file=config.paths.snapshot,
+        snapshot_interval_s=rc.snapshot_interval_s, seed=config.seed, resume=resume,
+        log_enabled=rc.log, commit_interval_s=rc.commit_interval_s, obs_dim=config.obs_dim,
+    )

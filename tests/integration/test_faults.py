@@ -241,3 +241,39 @@ def test_a_reward_of_3e38_is_rejected_and_the_learner_keeps_its_pid_and_finite_w
     _, tensors = versions[-1]
     assert all(np.isfinite(t).all() for t in tensors.values())
     assert watch.get("replay")["total_inserted"] == 128
+
+
+def test_a_snapshot_or_checkpoint_of_another_config_is_refused_clearly_and_kept(tmp_path, endpoint, router,
+                                                                                 services):
+    """Item 12b: resumed under another capacity (replay) or hidden sizes (learner), the service says why once
+    and exits with EX_CONFIG (78: the supervisor need not retry); the files are whole, so they are not set aside."""
+    import numpy as np
+    import zenoh
+
+    from common.agent.spec import OBS_DIM
+    from common.persist import EXIT_CONFIG
+    from common.wire import protocol
+
+    config = _config(tmp_path, endpoint, "mm")
+    watch = StatsWatch(router, "mm")
+    replay = services.start("replay", config, endpoint)
+    learner = services.start("learner", config, endpoint)
+    watch.wait(lambda w: w.get("replay")["pid"] == replay.pid and w.get("learner")["pid"] == learner.pid, 60, "up")
+    batch = protocol.TransitionBatch.zeros(32, OBS_DIM)
+    batch.obs[:] = np.random.default_rng(0).normal(size=batch.obs.shape)
+    router.put(protocol.Keys("mm").transitions("0"), protocol.encode_transitions("0", batch),
+               congestion_control=zenoh.CongestionControl.BLOCK)
+    watch.wait(lambda w: w.get("replay")["size"] == 32, 30, "rows stored")
+    assert services.stop(learner) == 0 and services.stop(replay) == 0
+    run = tmp_path / "runs" / "mm"
+    snap, ckpt = run / "replay" / "replay.npz", run / "learner" / "checkpoint.pt"
+    assert snap.exists() and ckpt.exists()
+    other = _config(tmp_path, endpoint, "mm", agent={"capacity": 30000, "hidden": [64, 64]})
+    replay = services.start("replay", other, endpoint, resume=True)
+    learner = services.start("learner", other, endpoint, resume=True)
+    assert replay.wait(60) == EXIT_CONFIG and learner.wait(60) == EXIT_CONFIG
+    assert "capacity 20000 (config: 30000)" in services.log("replay") and "refusing to start" in services.log("replay")
+    text = services.log("learner")
+    assert "does not fit the run's config" in text and "hidden" in text and "Traceback" not in text
+    assert snap.exists() and ckpt.exists()
+    assert not list(run.glob("*/*.corrupt-*"))
