@@ -13,13 +13,14 @@ from typing import Annotated
 
 import typer
 
-from common.config import RUN_DIR, ConfigError, RunConfig, RunPaths, load_config, to_toml
+from common.config import DEFAULT_ENDPOINT, RUN_DIR, ConfigError, RunConfig, RunPaths, load_config, to_toml
 from common.runtime import runlock
 from common.runtime.runs import (
     RunError,
     check_run_name,
     clear_run_folder,
     fresh_run_name,
+    local_endpoint,
     operator_settings,
     pick_run,
     read_state,
@@ -127,7 +128,9 @@ def up(
     morphology: Annotated[str | None, typer.Option(help="squeezable, fixed (X) or fixed-h (H).")] = None,
     max_steps: Annotated[int | None, typer.Option(help="Stop after this many env steps in all (0: never).")] = None,
     seed: Annotated[int | None, typer.Option(help="Seed of envs, nets and sampling.")] = None,
-    listen: Annotated[str | None, typer.Option(help="Router endpoint (default tcp/127.0.0.1:7447).")] = None,
+    listen: Annotated[str | None, typer.Option(help="Router endpoint (default: a Unix socket in the run folder, "
+                                                    "runs/<run>/bus/router.sock, only this user can open; with "
+                                                    "--secure tls/127.0.0.1:7447), e.g. tcp/127.0.0.1:7447.")] = None,
     config: Annotated[Path | None, typer.Option(help="TOML config file; CLI options override it.")] = None,
     preset: Annotated[str | None, typer.Option(help="Recipe under the config file: paper (Table 1, the paper's "
                                                     "episode rules), mac (the recommended recipe) or mac-state "
@@ -160,6 +163,10 @@ def up(
         name = _usage(pick_run, None, Path(cfg.run_dir), live_only=False) if resume \
             else fresh_run_name(Path(cfg.run_dir))
         cfg = resolve_config(config, resume, {**overrides, "run": name}, preset)
+    if listen is None and not cfg.bus.secure and cfg.listen == DEFAULT_ENDPOINT:
+        # No endpoint asked for: a Unix socket in the run folder (0700), not a TCP port every local user reaches.
+        cfg = resolve_config(config, resume, {**overrides, "run": cfg.run,
+                                              "listen": _usage(local_endpoint, cfg.path)}, preset)
     try:
         lock_fd = runlock.acquire(cfg.path)  # before anything is written: a second `mac up` changes nothing
     except runlock.RunBusy as exc:

@@ -35,6 +35,21 @@ def fresh_run_name(run_dir: Path) -> str:
     return name
 
 
+BUS_SOCKET = ("bus", "router.sock")  # under the run folder; the folder `bus/` is made 0700
+
+
+def local_endpoint(run_path: Path) -> str:
+    """The default router endpoint of a plain (not --secure) run: a Unix socket in the run's 0700 ``bus/``
+    folder, which only the run's user can open (no TCP port any local user or host-network container could
+    reach). RunError when the run folder's path is too long for a socket."""
+    from common.wire import bus
+
+    try:
+        return bus.unix_endpoint(Path(run_path).resolve().joinpath(*BUS_SOCKET))
+    except ValueError as exc:
+        raise RunError(str(exc)) from None
+
+
 def secure_endpoint(listen: str) -> str:
     """The router endpoint of a secure run: tls/ on the same host and port."""
     return "tls/" + listen.split("/", 1)[1] if listen.startswith("tcp/") else listen

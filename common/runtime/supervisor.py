@@ -84,6 +84,7 @@ class Supervisor:
         if self.config.bus.secure and self.config.bus.access_control:  # default deny: each identity its own keys
             actors = [c.id for c in self.children if c.service == "actor"]
             settings["access_control"] = bus.acl_config(self.config.run, actors)
+        bus.private_socket_dir(self.config.listen)  # a Unix socket (mac up's default): its folder 0700
         self.session = bus.open_session(mode="router", listen=[self.config.listen], **settings)
         # Stats are filed by key (only an identity's own key passes the router's rules): a payload that
         # names another service (an actor posing as the replay with a huge total_inserted would "reach"

@@ -1,7 +1,8 @@
 """Zenoh sessions from explicit settings, and waits on discovery conditions.
 
 Defaults touch loopback only: multicast scouting is off, nothing listens unless told, and endpoints
-are explicit (``tcp/127.0.0.1:7447``). A star (one router, services as clients) is the robust layout;
+are explicit (``tcp/127.0.0.1:7447``, or ``unixsock-stream/<path>``: :func:`unix_endpoint`, what
+`mac up` listens on by default). A star (one router, services as clients) is the robust layout;
 peers that share a listener find each other through gossip, which can be turned off.
 
 Typical use::
@@ -169,6 +170,30 @@ def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
         s.bind((host, 0))
         port = s.getsockname()[1]
     return f"tcp/{host}:{port}"
+
+
+UNIX_PREFIX = "unixsock-stream/"
+_SUN_PATH_MAX = 107  # bytes of a Unix socket's path (sockaddr_un.sun_path, less its NUL)
+
+
+def unix_endpoint(path: str | Path) -> str:
+    """``unixsock-stream/<absolute path>``: a Zenoh endpoint only processes that may enter the socket's folder
+    (and write the socket) can open. ValueError when the path is too long for a Unix socket."""
+    absolute = Path(path).absolute()
+    if len(str(absolute).encode()) > _SUN_PATH_MAX:
+        raise ValueError(f"{absolute}: too long for a Unix socket ({len(str(absolute).encode())} bytes, at most "
+                         f"{_SUN_PATH_MAX}); use a shorter run folder or an explicit --listen tcp/127.0.0.1:PORT")
+    return UNIX_PREFIX + str(absolute)
+
+
+def private_socket_dir(endpoint: str) -> None:
+    """For a ``unixsock-stream/`` endpoint about to be listened on: its folder exists with mode 0700 (only
+    this user may reach the socket). Other endpoints: nothing."""
+    if not endpoint.startswith(UNIX_PREFIX):
+        return
+    folder = Path(endpoint.removeprefix(UNIX_PREFIX)).parent
+    folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+    folder.chmod(0o700)
 
 
 def free_tls_endpoint(host: str = "127.0.0.1") -> str:

@@ -3,9 +3,14 @@
 from __future__ import annotations
 
 import json
+import os
+import shutil
 import signal
+import stat
 import subprocess
 import sys
+import tempfile
+from pathlib import Path
 
 import pytest
 import zenoh
@@ -138,3 +143,98 @@ def test_the_router_bounds_messages_by_default_and_by_flag(tmp_path):
         assert got == [b"fence"]
     finally:
         assert _stop(proc) == 0
+
+
+# ------------------------------------------------------------------------------------- the default transport
+HOSTILE = """
+import json, sys, zenoh
+c = zenoh.Config()
+for k, v in (("mode", "client"), ("connect/endpoints", [sys.argv[1]]), ("scouting/multicast/enabled", False)):
+    c.insert_json5(k, json.dumps(v))
+try:
+    s = zenoh.open(c)
+except Exception as exc:
+    print("refused:", exc)
+    sys.exit(3)
+s.put(sys.argv[2], sys.argv[3].encode("latin-1"))
+s.close()
+print("sent")
+"""
+
+
+def _listening_tcp_of(pid: int) -> set[str]:
+    """The TCP ports process `pid` listens on (its socket inodes among /proc/net/tcp*'s LISTEN rows)."""
+    inodes = set()
+    for fd in Path(f"/proc/{pid}/fd").iterdir():
+        try:
+            target = os.readlink(fd)
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    ports = set()
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        for line in Path(table).read_text().splitlines()[1:]:
+            f = line.split()
+            if f[3] == "0A" and f[9] in inodes:  # 0A: LISTEN
+                ports.add(f[1])
+    return ports
+
+
+@pytest.mark.skipif(os.geteuid() != 0 or not shutil.which("setpriv"), reason="plays another local user: needs root")
+def test_the_default_bus_is_a_socket_only_the_runs_user_can_open(tmp_path):
+    """`mac up` without --listen used to listen on tcp/127.0.0.1:7447, where any local user (or host-network
+    container) could send shutdown or forge weights. Its default is now a Unix socket in a 0700 folder of the
+    run: another user gets no session, the run's own services and mac status do."""
+    base = Path(tempfile.mkdtemp(prefix="mac-hostile-"))  # others may enter it, as a home or /srv might allow
+    base.chmod(0o755)
+    run, run_dir = "local", base / "runs"
+    try:
+        config = write_config(tmp_path, bus.free_tcp_endpoint(), run=run, agent={"error_buffer": 1e9})
+        config.write_text("\n".join(ln for ln in config.read_text().splitlines() if not ln.startswith("listen"))
+                          + "\n")  # the defaults' transport
+        up = mac("up", "--actors", "1", "--config", str(config), "--run-dir", str(run_dir), "--detach")
+        assert up.returncode == 0, up.stderr[-3000:]
+        try:
+            state = read_state(run_dir / run)
+            endpoint = state["listen"]
+            assert endpoint.startswith("unixsock-stream/"), f"mac up's default transport is {endpoint}"
+            sock = Path(endpoint.removeprefix("unixsock-stream/"))
+            assert sock.is_socket() and (run_dir / run).resolve() in sock.parents
+            assert stat.S_IMODE(sock.parent.stat().st_mode) == 0o700
+            assert _listening_tcp_of(state["supervisor_pid"]) == set(), "the supervisor listens on TCP"
+            # another local user: no session, so no shutdown
+            hostile = subprocess.run(["setpriv", "--reuid=nobody", "--regid=nogroup", "--clear-groups", "--",
+                                      sys.executable, "-c", HOSTILE, endpoint, protocol.Keys(run).control,
+                                      protocol.encode_control("shutdown").decode("latin-1")],
+                                     capture_output=True, text=True, timeout=60, cwd="/")
+            assert hostile.returncode == 3, (hostile.stdout, hostile.stderr[-2000:])
+            wait_until(lambda: _status(run, run_dir).get("replay", {}).get("total_inserted", 0) > 0, 180,
+                       "the run training over its socket")
+            assert (read_state(run_dir / run) or {}).get("status") == "running"
+        finally:
+            down = mac("down", "--run", run, "--run-dir", str(run_dir))
+        assert down.returncode == 0, down.stderr
+        assert not runlock.holders(run_dir / run)
+    finally:
+        shutil.rmtree(base, ignore_errors=True)
+
+
+def _status(run: str, run_dir: Path) -> dict:
+    out = mac("status", "--run", run, "--run-dir", str(run_dir), "--json", "--once", "--wait", "3")
+    assert out.returncode == 0, out.stderr[-2000:]
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_an_explicit_tcp_listen_is_still_what_mac_up_uses(tmp_path, endpoint):
+    run, run_dir = "tcp", tmp_path / "runs"
+    config = write_config(tmp_path, bus.free_tcp_endpoint(), run=run)
+    up = mac("up", "--actors", "1", "--config", str(config), "--listen", endpoint, "--detach")
+    assert up.returncode == 0, up.stderr[-3000:]
+    try:
+        assert (read_state(run_dir / run) or {}).get("listen") == endpoint
+        assert not (run_dir / run / "bus").exists()
+        wait_until(lambda: _status(run, run_dir).get("learner"), 120, "the learner's stats over TCP")
+    finally:
+        down = mac("down", "--run", run, "--run-dir", str(run_dir))
+    assert down.returncode == 0, down.stderr
