@@ -14,6 +14,7 @@ from typing import Annotated
 import typer
 
 from common.config import DEFAULT_ENDPOINT, RUN_DIR, ConfigError, RunConfig, RunPaths, load_config, to_toml
+from common.persist import atomic_write
 from common.runtime import runlock
 from common.runtime.runs import (
     RunError,
@@ -145,10 +146,14 @@ def up(
     certs: Annotated[Path | None, typer.Option(help="With --secure: certificates from mac certs (default: made in "
                                                     "the run folder's certs/).")] = None,
     detach: Annotated[bool, typer.Option(help="Return once every service is alive; stop with mac down.")] = False,
+    start_timeout: Annotated[float, typer.Option(help="With --detach: seconds for every service to come up; past "
+                                                      "them the run is stopped and mac up fails.")] = 180.0,
 ) -> None:
     """Start a training run: a Zenoh router, the replay, the learner and N actors, supervised."""
     if resume and fresh:
         raise typer.BadParameter("--resume and --fresh exclude each other")
+    if not start_timeout > 0:
+        raise typer.BadParameter(f"{start_timeout} is not a positive number of seconds", param_hint="'--start-timeout'")
     if run is not None:
         _usage(check_run_name, run)
     overrides = {"actors": actors, "run": run, "run_dir": str(run_dir) if run_dir else None,
@@ -186,7 +191,8 @@ def up(
             made = make_certs(cfg.cert_dir, cfg.actors, run=cfg.run, hosts=extra)
             log.info("certificates for %d identities in %s", len(made), cfg.cert_dir)
         saved = cfg.paths.config
-        saved.write_text(to_toml(cfg))
+        text = to_toml(cfg)  # whole or not at all: a kill mid-write must not leave a config --resume refuses
+        atomic_write(saved, lambda tmp: tmp.write_text(text), keep_previous=False)
         if not detach:
             raise typer.Exit(supervise(cfg, saved, resume, show_progress=sys.stderr.isatty(), lock_fd=lock_fd))
         cmd = [sys.executable, "-m", "mac.cli", "supervise", "--config-file", str(saved)]
@@ -198,17 +204,46 @@ def up(
                                     start_new_session=True, pass_fds=(lock_fd,), env=env)
     finally:
         os.close(lock_fd)  # the supervisor (and through it every service) holds the lock from here on
-    deadline = time.monotonic() + 180.0
-    while time.monotonic() < deadline:
-        state = read_state(cfg.path)
-        if proc.poll() is not None:
-            raise typer.Exit(_fail(f"the supervisor exited with {proc.returncode}; see {cfg.paths.supervisor_log}"))
-        if state and state.get("supervisor_pid") == proc.pid and state.get("status") == "running":
-            typer.echo(f"run {cfg.run} is up: {len(state['services'])} services, router {cfg.listen}, "
-                       f"supervisor pid {proc.pid}; watch: mac status --run {cfg.run}; stop: mac down --run {cfg.run}")
-            return
+    deadline = time.monotonic() + start_timeout
+    try:
+        while time.monotonic() < deadline:
+            state = read_state(cfg.path)
+            if proc.poll() is not None:
+                raise typer.Exit(_fail(f"the supervisor exited with {proc.returncode}; see {cfg.paths.supervisor_log}"))
+            if state and state.get("supervisor_pid") == proc.pid and state.get("status") == "running":
+                typer.echo(f"run {cfg.run} is up: {len(state['services'])} services, router {cfg.listen}, supervisor "
+                           f"pid {proc.pid}; watch: mac status --run {cfg.run}; stop: mac down --run {cfg.run}")
+                return
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        _stop_started(proc, cfg)
+        raise typer.Exit(_fail(f"interrupted; stopped the run {cfg.run}")) from None
+    freed = _stop_started(proc, cfg)
+    raise typer.Exit(_fail(f"services did not all come up within {start_timeout:g} s (--start-timeout); stopped the "
+                           f"run {cfg.run}" + ("" if freed else f" (its lock {runlock.lock_path(cfg.path)} is still "
+                                                                "held)") + f"; see the logs in {cfg.paths.logs}"))
+
+
+def _stop_started(proc: subprocess.Popen, cfg: RunConfig) -> bool:
+    """Stop the run a `mac up --detach` started (its supervisor stops the services in order), and wait until
+    none of its processes holds the run lock; what is still there after the supervisor's stop timeouts is killed."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + 3 * cfg.supervisor.stop_timeout_s + 10.0  # actors, learner, replay in turn
+    while not runlock.is_free(cfg.path) and time.monotonic() < deadline:
         time.sleep(0.2)
-    raise typer.Exit(_fail("services did not all come up within 180 s; see the logs in " + str(cfg.paths.logs)))
+    for pid in runlock.holders(cfg.path):
+        log.error("process %d of run %s did not stop; killing it", pid, cfg.run)
+        _signal(pid, signal.SIGKILL)
+    deadline = time.monotonic() + 10.0
+    while not runlock.is_free(cfg.path) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    try:
+        proc.wait(10.0)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+    return runlock.is_free(cfg.path)
 
 
 def show_config(
