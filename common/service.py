@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from common.config import RunConfig
+from common.runtime import runlock
 from common.wire import bus, protocol
 
 log = logging.getLogger(__name__)
@@ -139,6 +140,27 @@ class RateMeter:
 
 PARENT_ENV = "MAC_PARENT_PID"  # set by the supervisor: its pid; the service dies with it
 
+FOLDER_SERVICES = ("replay", "learner")  # services that own a folder of the run (<run>/<name>/): one process each
+SERVICE_LOCK = "service.lock"
+SERVICE_BUSY_EXIT = 73  # (EX_CANTCREAT) another process holds the service's folder: a restart cannot help
+
+
+def lock_service_folder(name: str, config: RunConfig) -> int | None:
+    """Hold ``<run>/<name>/service.lock`` (flock) for this process's life, so two replays (or learners) never
+    share a folder (snapshots overwriting each other, log segments deleted under the other). Another holder:
+    log who, and exit with SERVICE_BUSY_EXIT before touching the folder. None for services without a folder."""
+    if name not in FOLDER_SERVICES:
+        return None
+    folder = Path(config.path) / name
+    fd = runlock.try_lock_file(folder / SERVICE_LOCK)
+    if fd is None:
+        pids = [p for p in runlock.file_holders(folder / SERVICE_LOCK) if p != os.getpid()]
+        who = ", ".join(map(str, pids)) if pids else "unknown (not visible from here)"
+        log.error("%s is in use by %s process(es) %s; not starting a second %s on it (stop that one first)",
+                  folder, name, who, name)
+        raise SystemExit(SERVICE_BUSY_EXIT)
+    return fd
+
 
 def die_with_parent() -> None:
     """Get SIGTERM when the supervisor that started this process dies (Linux parent-death signal),
@@ -198,4 +220,5 @@ def service_main(name: str, run: Callable[..., None], argv: list[str] | None = N
     die_with_parent()
     bus.init_zenoh_logging()  # Zenoh's own errors (RUST_LOG overrides the level)
     config = load_config(args.config)
+    lock_service_folder(name, config)  # the descriptor stays open: the folder is this process's until it exits
     run(config, connect=args.connect or [config.listen], service_id=args.id, resume=args.resume)

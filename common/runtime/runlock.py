@@ -30,7 +30,12 @@ def lock_path(run_root: Path) -> Path:
 
 def holders(run_root: Path) -> list[int]:
     """Pids of the processes that hold the run's lock file open (the run's processes)."""
-    target = os.path.realpath(lock_path(run_root))
+    return file_holders(lock_path(run_root))
+
+
+def file_holders(path: Path) -> list[int]:
+    """Pids of the processes that hold the file `path` open."""
+    target = os.path.realpath(path)
     pids = []
     for entry in os.scandir("/proc"):
         if not entry.name.isdigit():
@@ -52,7 +57,13 @@ def holders(run_root: Path) -> list[int]:
 
 def try_lock(run_root: Path) -> int | None:
     """The locked descriptor, or None when another process of the run holds it."""
-    path = lock_path(run_root)
+    return try_lock_file(lock_path(run_root))
+
+
+def try_lock_file(path: Path) -> int | None:
+    """An exclusive flock on `path` (created, folders too), or None when another process holds it. The lock
+    lasts as long as the descriptor (not inherited by exec'ed children: O_CLOEXEC); the kernel frees it at exit."""
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
     try:
