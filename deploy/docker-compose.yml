@@ -11,7 +11,8 @@
 # after a restart or `up` again, the learner continues from its checkpoint and the replay from its snapshot, both
 # in the `runs` volume. The router's port is published on 127.0.0.1 only unless MAC_PUBLISH_ADDR opens it (actors
 # on other hosts: deploy/README.md). Certificates: MAC_CERTS (default ./certs), mounted read-only at /certs-in;
-# deploy/entrypoint.sh gives each container its own identity only. Run settings: config/mac.toml.
+# deploy/entrypoint.sh gives each container its own identity only. The CA's key is never in it: `mac certs` keeps
+# it in certs-ca/ next to it, which no container mounts. Run settings: config/mac.toml.
 
 x-mac-service: &mac-service
   image: ${MAC_IMAGE:-mac-squeeze:latest}
@@ -23,6 +24,12 @@ x-mac-service: &mac-service
       BASE: ${MAC_BASE:-python:3.11-slim}
   # No `init: true`: the image's entrypoint is tini, PID 1, which forwards SIGTERM to the service.
   restart: unless-stopped
+  # No privilege beyond what deploy/entrypoint.sh needs as root to hand the service its own identity (read the
+  # mounted 0600 keys, install them owned by mac, claim a lock, switch user); setpriv drops even those before
+  # the service runs, and no-new-privileges keeps any setuid file from giving them back.
+  cap_drop: [ALL]
+  cap_add: [CHOWN, DAC_OVERRIDE, FOWNER, SETUID, SETGID]
+  security_opt: ["no-new-privileges:true"]
 
 services:
   router:

@@ -13,7 +13,7 @@
 #                                       for its whole life (fd 9), so two live actors never share an identity and a
 #                                       restarted container takes a free one again. ACTOR_ID is exported for
 #                                       actor-entrypoint.sh.
-# and then runs COMMAND as mac (setpriv). MAC_CERTS_DIR, MAC_CLAIMS and MAC_USER change those three places. After the drop the mounted keys are unreadable again: a service holds
+# and then runs COMMAND as mac (setpriv, with no capability left and no_new_privs: no setuid file gives root back). MAC_CERTS_DIR, MAC_CLAIMS and MAC_USER change those three places. After the drop the mounted keys are unreadable again: a service holds
 # only its own key, never the CA's or the operator's. Without MAC_IDENTITY or /certs-in (a plain-TCP run) it only
 # drops root. Run as another user already (compose `user:`), it copies nothing and runs COMMAND as it is.
 set -eu
@@ -76,4 +76,4 @@ MAC_NO_ACL=1 and give mac router --no-acl: mutual TLS without access control)"
     echo "entrypoint: bus identity $ident" >&2
 fi
 
-exec setpriv --reuid="$user" --regid="$group" --init-groups -- "$@"
+exec setpriv --reuid="$user" --regid="$group" --init-groups --no-new-privs --inh-caps=-all -- "$@"

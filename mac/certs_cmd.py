@@ -14,8 +14,9 @@ log = logging.getLogger("mac.certs")
 def certs(
     out: Annotated[Path, typer.Option("--out", "-o", help="Folder to write the CA, certificates and keys into "
                                       "(made with mode 0700).")],
-    actors: Annotated[int, typer.Option("--actors", "-n", min=0,
-                                        help="Actor identities to make: actor-0 .. actor-N-1.")] = 4,
+    actors: Annotated[int | None, typer.Option("--actors", "-n", min=0,
+                                               help="Actor identities to make: actor-0 .. actor-N-1 (default: as "
+                                               "many as the folder has, revoked ones included, or 4).")] = None,
     force: Annotated[bool, typer.Option("--force", help="Remake the CA and every certificate, even valid "
                                         "ones (every identity then needs its new files).")] = False,
     run: Annotated[str | None, typer.Option("--run", help="Also write acl.json: the router's access control "
@@ -25,6 +26,12 @@ def certs(
     host: Annotated[list[str] | None, typer.Option("--host", help="Another address or DNS name the "
                                                    "router's certificate names, e.g. 10.0.0.5 (repeatable).")]
     = None,
+    revoke: Annotated[list[str] | None, typer.Option("--revoke", help="Revoke an actor identity, e.g. actor-3 "
+                                                     "(repeatable): its files are deleted, it is listed in "
+                                                     "revoked.json and acl.json gives it no rules; restart the "
+                                                     "router. Its id is never made again.")] = None,
+    ca_dir: Annotated[Path | None, typer.Option(help="Folder that keeps the CA's key (0700), apart from OUT, which "
+                                                "services are given. Default: OUT-ca next to OUT.")] = None,
 ) -> None:
     """Make (or keep) the bus CA and the router, replay, learner, operator and actor-<i> certificates.
 
@@ -40,14 +47,26 @@ def certs(
         raise typer.BadParameter("--table needs --run (the key expressions are under mac/<run>/)")
     before = {p.name: p.stat().st_mtime_ns for p in out.glob("*")} if out.is_dir() else {}
     try:
-        identities = certs_lib.make_certs(out, actors, run=run, force=force, hosts=host or ())
+        if actors is None:
+            known = certs_lib.existing_actor_ids(out)
+            actors = int(known[-1]) + 1 if known else 4
+        identities = certs_lib.make_certs(out, actors, run=run, force=force, hosts=host or (),
+                                          ca_dir=ca_dir or certs_lib.ca_key_dir(out), revoke=revoke or (),
+                                          skip_revoked=True)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from None
     except (certs_lib.CertError, OSError) as exc:
         typer.echo(f"mac certs: {exc}", err=True)
         raise typer.Exit(1) from None
+    for name in revoke or ():
+        typer.echo(f"revoked {name}: no certificate in {out}, no access rules"
+                   + (" in acl.json; restart the router to apply them" if run else
+                      "; give --run to rewrite acl.json, then restart the router"))
     written = sorted(p.name for p in out.glob("*") if before.get(p.name) != p.stat().st_mtime_ns)
     log.info("identities in %s: %s", out, ", ".join(identities))
     if table:
-        for key, ident, flow, messages in bus.acl_table(run, [str(i) for i in range(actors)]):
+        ids = [i.removeprefix("actor-") for i in identities if i.startswith("actor-")]
+        for key, ident, flow, messages in bus.acl_table(run, ids):
             typer.echo(f"{key:40} {ident:10} {flow:8} {', '.join(messages)}")
     kept = len(identities) + 1 - len({n.rsplit(".", 1)[0] for n in written if n.endswith(".pem")})
     typer.echo(f"{out}: {len(identities)} identities and the CA; wrote {len(written)} file(s), kept {kept} "

@@ -7,9 +7,10 @@ was not signed by the run's CA is refused at the TLS handshake.
 
 Layout of the folder :func:`make_certs` writes (mode 0700)::
 
-    ca.pem  ca.key                  the CA (keep ca.key off the hosts that only run services)
+    ca.pem                          the CA's certificate (its key: <folder>-ca/ca.key, or none; see make_certs)
     router.pem  router.key          serverAuth; SAN IP 127.0.0.1, DNS localhost, DNS router (+ --host)
     replay.pem  replay.key   ...    one pair per identity; keys 0600, certificates 0644
+    acl.json  revoked.json          the router's access rules for one run; revoked actor identities
 
 Keys are EC P-256 (PKCS#8 PEM), which Zenoh's rustls accepts. Only the router's certificate is a TLS
 server's (extended key usage serverAuth, and the host names clients connect to as SANs); every other
@@ -44,6 +45,7 @@ SERVICE_IDENTITIES = ("router", "replay", "learner", "operator")
 ROUTER = "router"  # the one identity that listens: the only server certificate
 CA_NAME = "ca"
 ACL_FILE = "acl.json"  # the router's access control for one run, next to the certificates
+REVOKED_FILE = "revoked.json"  # identities revoked (mac certs --revoke): no certificate, no access rules
 CA_COMMON_NAME = "MAC bus CA"
 VALID_DAYS = 365
 CA_VALID_DAYS = 3650
@@ -317,6 +319,59 @@ def _prepare_dir(out: Path) -> None:
         out.chmod(0o700)
 
 
+def ca_key_dir(out_dir: str | os.PathLike[str]) -> Path:
+    """Where `mac certs` keeps the CA's key for identities folder ``out_dir``: the sibling folder
+    ``<out_dir>-ca/`` (0700), never inside what services are given (compose mounts ``out_dir`` whole)."""
+    out = Path(out_dir)
+    return out.parent / f"{out.name}-ca"
+
+
+def revoked(cert_dir: str | os.PathLike[str]) -> list[str]:
+    """The identities revoked in ``cert_dir`` (``revoked.json``; `mac certs --revoke`), sorted."""
+    path = Path(cert_dir) / REVOKED_FILE
+    try:
+        names = json.loads(path.read_text())
+    except FileNotFoundError:
+        return []
+    except (OSError, ValueError) as exc:
+        raise CertError(f"{path}: not a JSON list of identity names: {exc}") from exc
+    if not isinstance(names, list) or not all(isinstance(n, str) and _IDENTITY_RE.fullmatch(n) for n in names):
+        raise CertError(f"{path}: expected a JSON list of identity names, got {names!r:.200}")
+    return sorted(set(names))
+
+
+def existing_actor_ids(cert_dir: str | os.PathLike[str]) -> list[str]:
+    """Numeric ids of the actors ``cert_dir`` has certificates for or has revoked, sorted by number."""
+    out = Path(cert_dir)
+    names = [p.stem for p in out.glob("actor-*.pem")] + revoked(out) if out.is_dir() else []
+    ids = {n.removeprefix("actor-") for n in names if re.fullmatch(r"actor-[0-9]+", n)}
+    return sorted(ids, key=int)
+
+
+def _check_revocable(name: str) -> str:
+    _check_identity(name)
+    if not re.fullmatch(r"actor-[A-Za-z0-9_-]+", name):
+        raise ValueError(f"only actor identities can be revoked (a new actor takes a new id), got {name!r}; "
+                         "for a service's identity make a new CA (mac certs --force)")
+    return name
+
+
+def _load_ca_key(ca_cert: x509.Certificate, paths: Sequence[Path]) -> ec.EllipticCurvePrivateKey | None:
+    """The CA's key from the first of ``paths`` that holds it (and matches ``ca_cert``), else None."""
+    for path in paths:
+        if not path.exists():
+            continue
+        try:
+            key = _read_key(path)
+        except CertError as exc:
+            log.warning("ignoring %s: %s", path, exc)
+            continue
+        if _same_key(ca_cert, key):
+            return key
+        log.warning("ignoring %s: it is not the key of the CA certificate", path)
+    return None
+
+
 def make_certs(
     out_dir: str | os.PathLike[str],
     actors: int | Sequence[str | int],
@@ -325,6 +380,9 @@ def make_certs(
     force: bool = False,
     valid_days: int = VALID_DAYS,
     hosts: Sequence[str] = (),
+    ca_dir: str | os.PathLike[str] | None = None,
+    revoke: Sequence[str] = (),
+    skip_revoked: bool = False,
 ) -> dict[str, Identity]:
     """Make (or keep) the CA and every identity's certificate in ``out_dir``; returns them by name.
 
@@ -335,32 +393,76 @@ def make_certs(
     ``access_control`` for that run, :func:`common.wire.bus.acl_config`) is written too. ``hosts``: more
     addresses or DNS names the router's certificate names (a router reached at 10.0.0.5, say); no other
     identity is a server, so no other certificate names a host.
+
+    The CA's key never lies in ``out_dir`` (what services are given). ``ca_dir``: the folder that keeps it
+    (`mac certs` passes :func:`ca_key_dir`, ``<out_dir>-ca/``); None keeps none (`mac up --secure`, whose
+    services all read the run folder): valid certificates are then kept, and an identity that must be made
+    means a new CA and every identity remade. A ``ca.key`` left in ``out_dir`` by an older version is moved
+    to ``ca_dir`` (or, without one, deleted once used).
+
+    ``revoke``: actor identities to revoke (added to ``revoked.json``; their files are deleted and they get
+    no access rules, so a router on the new ``acl.json`` passes nothing of a kept copy of their pair).
+    Revoked actors are never made again: ``skip_revoked`` leaves them out of ``actors``, else asking for
+    one is a :class:`CertError`.
     """
     if isinstance(actors, int) and actors < 0:
         raise ValueError(f"actors must be >= 0, got {actors}")
     if valid_days < 1:
         raise ValueError(f"valid_days must be >= 1, got {valid_days}")
-    actor_ids = _actor_ids(actors)
-    names = [_check_identity(n) for n in identity_names(actor_ids)]
+    revoke = [_check_revocable(n) for n in revoke]
     out = Path(out_dir)
     _prepare_dir(out)
-    ca_pem, ca_key_path = out / f"{CA_NAME}.pem", out / f"{CA_NAME}.key"
+    gone = sorted(set(revoked(out)) | set(revoke))
+    actor_ids = _actor_ids(actors)
+    asked = [a for a in actor_ids if bus.identity("actor", a) in gone]
+    if asked and not skip_revoked and not revoke:
+        raise CertError(f"{', '.join(bus.identity('actor', a) for a in asked)} is revoked in {out / REVOKED_FILE}: "
+                        "give the actors other ids")
+    actor_ids = [a for a in actor_ids if bus.identity("actor", a) not in gone]
+    names = [_check_identity(n) for n in identity_names(actor_ids)]
+    if revoke:
+        _write_new(out / REVOKED_FILE, json.dumps(gone, indent=2).encode() + b"\n", 0o644)
+        for name in revoke:
+            for stale in (out / f"{name}.pem", out / f"{name}.key"):
+                stale.unlink(missing_ok=True)
+            log.warning("revoked %s: its files are deleted and it gets no access rules (restart the router)", name)
 
-    why = "--force" if force else _reusable(ca_pem, ca_key_path, None, CA_COMMON_NAME)
-    if why is None:
-        ca_cert, ca_key = _read_cert(ca_pem), _read_key(ca_key_path)
-        log.info("kept CA %s", ca_pem)
-        remake_all = False
-    else:
+    ca_pem, legacy_key = out / f"{CA_NAME}.pem", out / f"{CA_NAME}.key"
+    key_home = Path(ca_dir) if ca_dir is not None else None
+    ca_key_path = key_home / f"{CA_NAME}.key" if key_home is not None else None
+    ca_cert = None if force else _valid_ca(ca_pem)
+    ca_key = None
+    if ca_cert is not None:
+        ca_key = _load_ca_key(ca_cert, [p for p in (ca_key_path, legacy_key) if p is not None])
+    todo = {}
+    for name in names:
+        cert_path, key_path = out / f"{name}.pem", out / f"{name}.key"
+        todo[name] = "new CA" if ca_cert is None else _reusable(cert_path, key_path, ca_cert, name, hosts)
+    if ca_cert is None or (ca_key is None and any(why is not None for why in todo.values())):
+        why = "--force" if force else ("no valid CA" if ca_cert is None else "an identity to make and no CA key kept")
         ca_cert, ca_key = _make_ca(max(CA_VALID_DAYS, valid_days))
-        _write_pair(out, CA_NAME, ca_cert, ca_key)
-        log.info("wrote CA %s (%s)", ca_pem, why)
-        remake_all = True
+        ca_pem.unlink(missing_ok=True)
+        _write_new(ca_pem, ca_cert.public_bytes(serialization.Encoding.PEM), 0o644)
+        log.info("wrote CA %s (%s); every identity is remade", ca_pem, why)
+        todo = dict.fromkeys(names, "new CA")
+    else:
+        log.info("kept CA %s", ca_pem)
+    if ca_key is not None and ca_key_path is not None and not (ca_key_path.exists()
+                                                                and _load_ca_key(ca_cert, [ca_key_path])):
+        _prepare_dir(key_home)
+        ca_key_path.unlink(missing_ok=True)
+        _write_new(ca_key_path, _key_pem(ca_key), 0o600)
+        _fsync_dir(key_home)
+        log.info("wrote the CA key %s (apart from %s, which services are given)", ca_key_path, out)
+    if legacy_key.exists():
+        legacy_key.unlink()
+        log.warning("removed %s: the CA key no longer lies beside the identities%s", legacy_key,
+                    f" (it is in {ca_key_path})" if ca_key_path is not None else "")
 
     identities: dict[str, Identity] = {}
     for name in names:
         cert_path, key_path = out / f"{name}.pem", out / f"{name}.key"
-        why = "new CA" if remake_all else _reusable(cert_path, key_path, ca_cert, name, hosts)
+        why = todo[name]
         if why is None:
             log.info("kept %s", cert_path)
         else:
@@ -376,6 +478,19 @@ def make_certs(
         log.info("wrote %s (access control for run %s)", out / ACL_FILE, run)
     _fsync_dir(out)
     return identities
+
+
+def _valid_ca(ca_pem: Path) -> x509.Certificate | None:
+    """The CA certificate when it can be kept (self-signed, CN, valid beyond the renewal margin), else None."""
+    if not ca_pem.exists():
+        return None
+    try:
+        cert = _read_cert(ca_pem)
+        verify_cert(cert, cert, CA_COMMON_NAME, at=_now() + dt.timedelta(days=RENEW_BEFORE_DAYS))
+    except CertError as exc:
+        log.info("CA %s cannot be kept: %s", ca_pem, exc)
+        return None
+    return cert
 
 
 def load_identity(cert_dir: str | os.PathLike[str], name: str, check: bool = True) -> Identity:

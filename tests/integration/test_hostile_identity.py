@@ -238,3 +238,101 @@ def test_an_explicit_tcp_listen_is_still_what_mac_up_uses(tmp_path, endpoint):
     finally:
         down = mac("down", "--run", run, "--run-dir", str(run_dir))
     assert down.returncode == 0, down.stderr
+
+
+# --------------------------------------------------------------------------------------- revoking an identity
+def test_a_revoked_actor_keeps_its_files_and_gets_nothing_through(tmp_path):
+    """actor-1's key is stolen (a copy of its pair survives). `mac certs --revoke actor-1` drops its rules from
+    the router's acl.json: a router started on them lets the thief connect (the certificate still verifies) but
+    passes none of its messages, while actor-0 goes on."""
+    folder, run = tmp_path / "certs", "rv"
+    ids = make_certs(folder, 2, run=run)
+    stolen = tmp_path / "stolen"
+    stolen.mkdir(mode=0o700)
+    for f in (ids["actor-1"].cert, ids["actor-1"].key, ids["actor-1"].ca):
+        shutil.copy(f, stolen / f.name)
+    out = mac("certs", "--out", str(folder), "--run", run, "--revoke", "actor-1")
+    assert out.returncode == 0, out.stderr[-2000:]
+    endpoint = bus.free_tls_endpoint()
+    proc = _router_proc(tmp_path, "--listen", endpoint, "--certs", str(folder))
+    keys = protocol.Keys(run)
+    try:
+        replay_tls = load_identity(folder, "replay").tls
+        wait_until(lambda: proc.poll() is not None or _connects(endpoint, replay_tls), 30, "the router to listen")
+        assert proc.poll() is None, (tmp_path / "router.log").read_text()
+        got: list[tuple[str, bytes]] = []
+        block = zenoh.CongestionControl.BLOCK
+        with bus.open_session(mode="client", connect=[endpoint], tls=replay_tls) as replay, \
+                bus.open_session(mode="client", connect=[endpoint], tls=load_identity(folder, "operator").tls) as op, \
+                bus.open_session(mode="client", connect=[endpoint], tls=load_identity(folder, "actor-0").tls) as a0, \
+                bus.open_session(mode="client", connect=[endpoint],
+                                 tls=load_identity(stolen, "actor-1").tls) as thief:
+            replay.declare_subscriber(keys.transitions_all, lambda s: got.append((str(s.key_expr),
+                                                                                  s.payload.to_bytes())))
+            bus.wait_for_subscriber(a0, keys.transitions("0"), 10.0)
+            a0.put(keys.transitions("0"), b"legit", congestion_control=block)
+            wait_until(lambda: (keys.transitions("0"), b"legit") in got, 10, "actor-0's batch")
+            for key in (keys.transitions("1"), keys.stats("actor", "1"), keys.control):
+                thief.put(key, b"forged", congestion_control=block)
+            token = thief.liveliness().declare_token(keys.alive("actor", "1"))
+            a0.put(keys.transitions("0"), b"fence", congestion_control=block)
+            wait_until(lambda: (keys.transitions("0"), b"fence") in got, 10, "actor-0's fence")
+            with pytest.raises(TimeoutError):
+                bus.wait_for_liveliness(op, keys.alive("actor", "1"), timeout_s=1.0)
+            token.undeclare()
+        assert [p for _, p in got] == [b"legit", b"fence"]
+    finally:
+        assert _stop(proc) == 0
+
+
+# ------------------------------------------------------------------------------------ the compose stack's lock
+DEPLOY = ROOT / "deploy"
+
+
+def _service_blocks(text: str) -> dict[str, str]:
+    """Top-level `services:` entries of a compose file, as their text (no YAML reader needed)."""
+    body = text.split("\nservices:\n", 1)[1].split("\nvolumes:", 1)[0]
+    blocks: dict[str, str] = {}
+    for chunk in ("\n" + body).split("\n  ")[1:]:
+        if chunk and not chunk.startswith(" ") and chunk.split(":", 1)[0].isidentifier():
+            name = chunk.split(":", 1)[0]
+            blocks[name] = chunk
+        elif blocks:
+            blocks[list(blocks)[-1]] += "\n  " + chunk
+    return blocks
+
+
+def test_compose_services_run_without_capabilities_and_never_see_the_ca_key():
+    text = (DEPLOY / "docker-compose.yml").read_text()
+    anchor = text.split("x-mac-service: &mac-service", 1)[1].split("\nservices:", 1)[0]
+    assert "cap_drop: [ALL]" in anchor and '"no-new-privileges:true"' in anchor, anchor
+    added = anchor.split("cap_add: [", 1)[1].split("]", 1)[0].replace(" ", "").split(",")
+    assert set(added) <= {"CHOWN", "DAC_OVERRIDE", "FOWNER", "SETUID", "SETGID"}, added
+    blocks = _service_blocks(text)
+    assert set(blocks) == {"router", "replay", "learner", "actor"}
+    for name, block in blocks.items():
+        assert "<<: *mac-service" in block, name
+        assert "cap_add" not in block and "privileged" not in block and "security_opt" not in block, name
+        assert "ca.key" not in block and "certs-ca" not in block, name
+    for f in ("docker-compose.yml", "docker-compose.podman.yml"):
+        assert "cap_add" not in (DEPLOY / f).read_text().split("\nservices:", 1)[1], f
+    last = (DEPLOY / "entrypoint.sh").read_text().rstrip().splitlines()[-1]
+    assert "--no-new-privs" in last and "--inh-caps=-all" in last, last
+
+
+@pytest.mark.skipif(os.geteuid() != 0 or not shutil.which("setpriv"), reason="entrypoint.sh drops root: run as root")
+def test_the_entrypoint_leaves_the_service_no_capability_and_no_way_back_to_root(tmp_path):
+    base = Path(tempfile.mkdtemp(prefix="mac-entry-"))
+    base.chmod(0o755)
+    try:
+        make_certs(base / "certs", 1, run="compose")
+        env = {"PATH": os.environ["PATH"], "MAC_IDENTITY": "replay", "MAC_CERTS_IN": str(base / "certs"),
+               "MAC_CERTS_DIR": str(base / "held"), "MAC_USER": "nobody"}
+        out = subprocess.run(["sh", str(DEPLOY / "entrypoint.sh"), "grep", "-E", "^(CapEff|CapPrm|NoNewPrivs)",
+                              "/proc/self/status"], env=env, capture_output=True, text=True, timeout=30)
+        assert out.returncode == 0, out.stderr
+        status = dict(line.split(":\t") for line in out.stdout.splitlines())
+        assert status == {"CapPrm": "0000000000000000", "CapEff": "0000000000000000", "NoNewPrivs": "1"}, status
+        assert sorted(os.listdir(base / "held")) == ["ca.pem", "replay.key", "replay.pem"]
+    finally:
+        shutil.rmtree(base, ignore_errors=True)

@@ -23,6 +23,8 @@ def test_a_secure_run_trains_and_only_certified_identities_get_in(tmp_path, endp
         assert f"router {tls}" in up.stdout
         certs = run_dir / "sec" / "certs"
         assert (certs / "ca.pem").exists() and (certs / "operator.key").stat().st_mode & 0o077 == 0
+        # Every service reads the run folder as the run's user: no CA key there (nor anywhere mac up keeps one)
+        assert not [p for p in (run_dir / "sec").rglob("*") if p.name.startswith("ca") and p.suffix == ".key"]
 
         def status():
             out = mac("status", "--run", "sec", "--run-dir", str(run_dir), "--json", "--once", "--wait", "3")

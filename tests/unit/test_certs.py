@@ -19,7 +19,7 @@ NAMES = ["router", "replay", "learner", "operator", "actor-0", "actor-1", "actor
 @pytest.fixture(scope="module")
 def made(tmp_path_factory):
     out = tmp_path_factory.mktemp("certs") / "bus"
-    return out, certs.make_certs(out, 3, run="t1")
+    return out, certs.make_certs(out, 3, run="t1", ca_dir=certs.ca_key_dir(out))
 
 
 def _cert(path) -> x509.Certificate:
@@ -34,7 +34,9 @@ def test_every_identity_is_made_with_private_modes(made):
     out, ids = made
     assert sorted(ids) == sorted(NAMES)
     assert _mode(out) == 0o700
-    assert _mode(out / "ca.key") == 0o600 and _mode(out / "ca.pem") == 0o644
+    assert _mode(out / "ca.pem") == 0o644 and not (out / "ca.key").exists()
+    ca_key = certs.ca_key_dir(out) / "ca.key"
+    assert _mode(ca_key) == 0o600 and _mode(ca_key.parent) == 0o700
     for name, ident in ids.items():
         assert ident.cert == out / f"{name}.pem" and ident.key == out / f"{name}.key" and ident.ca == out / "ca.pem"
         assert _mode(ident.key) == 0o600, name
@@ -94,9 +96,9 @@ def test_a_certificate_with_old_usages_is_remade(tmp_path):
     from cryptography.x509.oid import ExtendedKeyUsageOID as EKU
 
     out = tmp_path / "c"
-    certs.make_certs(out, 1)
+    certs.make_certs(out, 1, ca_dir=certs.ca_key_dir(out))
     ca_before = (out / "ca.pem").read_bytes()
-    ca_cert, ca_key = _cert(out / "ca.pem"), certs._read_key(out / "ca.key")
+    ca_cert, ca_key = _cert(out / "ca.pem"), certs._read_key(certs.ca_key_dir(out) / "ca.key")
     old = _cert(out / "actor-0.pem")
     builder = x509.CertificateBuilder().subject_name(old.subject).issuer_name(ca_cert.subject) \
         .public_key(old.public_key()).serial_number(x509.random_serial_number()) \
@@ -105,7 +107,7 @@ def test_a_certificate_with_old_usages_is_remade(tmp_path):
         .add_extension(x509.SubjectAlternativeName([x509.DNSName("localhost")]), critical=False)
     (out / "actor-0.pem").unlink()
     (out / "actor-0.pem").write_bytes(builder.sign(ca_key, hashes.SHA256()).public_bytes(serialization.Encoding.PEM))
-    certs.make_certs(out, 1)
+    certs.make_certs(out, 1, ca_dir=certs.ca_key_dir(out))
     assert (out / "ca.pem").read_bytes() == ca_before
     assert _usages(_cert(out / "actor-0.pem")) == {EKU.CLIENT_AUTH}
 
@@ -123,9 +125,10 @@ def test_a_second_ca_does_not_vouch_for_ours(made, tmp_path):
 
 def test_second_run_keeps_files_adds_actors_and_force_remakes(tmp_path):
     out = tmp_path / "c"
-    first = certs.make_certs(out, 1)
+    apart = certs.ca_key_dir(out)
+    first = certs.make_certs(out, 1, ca_dir=apart)
     before = {p.name: p.read_bytes() for p in out.iterdir()}
-    again = certs.make_certs(out, 2)
+    again = certs.make_certs(out, 2, ca_dir=apart)
     after = {p.name: p.read_bytes() for p in out.iterdir()}
     assert sorted(again) == sorted([*first, "actor-1"])
     assert all(after[name] == data for name, data in before.items())  # nothing kept was rewritten
@@ -133,11 +136,11 @@ def test_second_run_keeps_files_adds_actors_and_force_remakes(tmp_path):
     certs.verify_cert(_cert(again["actor-1"].cert), _cert(out / "ca.pem"), "actor-1")
 
     (out / "learner.key").unlink()  # a broken pair is remade, the rest kept
-    certs.make_certs(out, 2)
+    certs.make_certs(out, 2, ca_dir=apart)
     assert (out / "learner.pem").read_bytes() != before["learner.pem"]
     assert (out / "replay.pem").read_bytes() == before["replay.pem"]
 
-    certs.make_certs(out, 2, force=True)
+    certs.make_certs(out, 2, force=True, ca_dir=apart)
     assert (out / "ca.pem").read_bytes() != before["ca.pem"]
     assert (out / "replay.key").read_bytes() != before["replay.key"]
     ca = _cert(out / "ca.pem")
@@ -149,7 +152,7 @@ def test_a_new_ca_remakes_every_identity(tmp_path):
     out = tmp_path / "c"
     certs.make_certs(out, 1)
     old_actor = (out / "actor-0.pem").read_bytes()
-    (out / "ca.key").unlink()
+    (out / "ca.pem").unlink()
     certs.make_certs(out, 1)
     assert (out / "actor-0.pem").read_bytes() != old_actor
     certs.load_identity(out, "actor-0")  # signed by the new CA
@@ -195,10 +198,94 @@ def test_certs_command_writes_keeps_and_prints_the_table(tmp_path):
     out = tmp_path / "c"
     first = runner.invoke(app, ["--out", str(out), "--actors", "2", "--run", "r1"])
     assert first.exit_code == 0, first.output
-    assert "6 identities and the CA; wrote 15 file(s), kept 0" in first.output
+    assert "6 identities and the CA; wrote 14 file(s), kept 0" in first.output  # ca.key: in c-ca/, not in c/
+    assert (tmp_path / "c-ca" / "ca.key").is_file()
     again = runner.invoke(app, ["--out", str(out), "-n", "2", "--run", "r1", "--table"])
     assert again.exit_code == 0, again.output
     assert "kept 7 certificate(s)" in again.output
     assert any(line.split()[:3] == ["mac/r1/control", "operator", "ingress"] for line in again.output.splitlines())
     assert runner.invoke(app, ["--out", str(out), "--table"]).exit_code != 0  # --table needs --run
     assert "--actors" in runner.invoke(app, ["--help"]).output
+
+
+# ------------------------------------------------------------------------------------------ the CA key
+def _private_keys_of_the_ca(folder, ca_pem) -> list:
+    """Files under ``folder`` that hold the CA's private key."""
+    from cryptography.hazmat.primitives import serialization
+
+    fmt = (serialization.Encoding.DER, serialization.PublicFormat.SubjectPublicKeyInfo)
+    ca_pub = _cert(ca_pem).public_key().public_bytes(*fmt)
+    found = []
+    for p in folder.rglob("*"):
+        try:
+            key = serialization.load_pem_private_key(p.read_bytes(), password=None)
+        except (ValueError, TypeError, OSError):
+            continue
+        if key.public_key().public_bytes(*fmt) == ca_pub:
+            found.append(p)
+    return found
+
+
+def test_the_ca_key_is_kept_apart_from_the_identities_folder(tmp_path):
+    """What services are given (the identities' folder, mounted whole into every compose container) holds no
+    CA key; the key lives in <out>-ca/ (0700), where `mac certs` finds it to add identities."""
+    out = tmp_path / "certs"
+    apart = certs.ca_key_dir(out)
+    assert apart == tmp_path / "certs-ca"
+    certs.make_certs(out, 2, run="r", ca_dir=apart)
+    assert _private_keys_of_the_ca(out, out / "ca.pem") == []
+    assert _private_keys_of_the_ca(tmp_path / "certs-ca", out / "ca.pem") == [tmp_path / "certs-ca" / "ca.key"]
+    ca = (out / "ca.pem").read_bytes()
+    certs.make_certs(out, 3, run="r", ca_dir=apart)  # one more actor, same CA: the key was found apart
+    assert (out / "ca.pem").read_bytes() == ca
+    certs.verify_cert(_cert(out / "actor-2.pem"), _cert(out / "ca.pem"), "actor-2")
+    # a folder of the old layout (ca.key beside the identities): the key is moved out, the CA kept
+    (tmp_path / "certs-ca" / "ca.key").rename(out / "ca.key")
+    certs.make_certs(out, 3, run="r", ca_dir=apart)
+    assert not (out / "ca.key").exists() and (tmp_path / "certs-ca" / "ca.key").is_file()
+    assert (out / "ca.pem").read_bytes() == ca
+
+
+def test_without_a_kept_ca_key_the_ca_is_new_only_when_an_identity_must_be_made(tmp_path):
+    """mac up --secure keeps no CA key at all (every service of a run reads the run folder as the same user):
+    valid certificates are kept, and one more identity means a new CA and every identity remade."""
+    out = tmp_path / "run" / "certs"
+    certs.make_certs(out, 1, ca_dir=None)
+    assert _private_keys_of_the_ca(tmp_path, out / "ca.pem") == []
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    certs.make_certs(out, 1, ca_dir=None)
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    certs.make_certs(out, 2, ca_dir=None)
+    assert (out / "ca.pem").read_bytes() != before["ca.pem"]
+    for name in ("router", "actor-0", "actor-1"):
+        certs.load_identity(out, name)
+    assert _private_keys_of_the_ca(tmp_path, out / "ca.pem") == []
+
+
+def test_revoking_an_identity_drops_its_rules_and_files(tmp_path):
+    import typer
+    from typer.testing import CliRunner
+
+    from mac import certs_cmd
+
+    app = typer.Typer()
+    app.command()(certs_cmd.certs)
+    runner = CliRunner()
+    out = tmp_path / "c"
+    assert runner.invoke(app, ["--out", str(out), "--actors", "3", "--run", "r1"]).exit_code == 0
+    res = runner.invoke(app, ["--out", str(out), "--run", "r1", "--revoke", "actor-1"])
+    assert res.exit_code == 0, res.output
+    assert "revoked actor-1" in res.output
+    assert json.loads((out / "revoked.json").read_text()) == ["actor-1"]
+    assert not (out / "actor-1.pem").exists() and not (out / "actor-1.key").exists()
+    acl = json.loads((out / "acl.json").read_text())
+    assert acl == bus.acl_config("r1", ["0", "2"])  # the other actors keep theirs (the count came from the folder)
+    assert "actor-1" not in {s["id"] for s in acl["subjects"]}
+    # making the folder again never brings a revoked identity back
+    assert runner.invoke(app, ["--out", str(out), "--actors", "3", "--run", "r1"]).exit_code == 0
+    assert not (out / "actor-1.pem").exists()
+    assert json.loads((out / "acl.json").read_text()) == bus.acl_config("r1", ["0", "2"])
+    # a library caller that asks for a revoked actor by count is told so
+    with pytest.raises(certs.CertError, match="actor-1 is revoked"):
+        certs.make_certs(out, 3, run="r1", skip_revoked=False)
+    assert runner.invoke(app, ["--out", str(out), "--revoke", "ca"]).exit_code != 0
