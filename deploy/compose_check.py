@@ -9,9 +9,10 @@
 whose update count grows, between two looks; with --min-updates the learner's first count must be at least N
 (a resumed run). It prints the last summary as one JSON line. `rates` prints env steps/s (all actors) and learner
 updates/s over one window, with the load average. `locked` checks that the bus is locked (plain TCP refused, an
-actor's certificate cannot stop or steer the run). `mac-up` starts `mac up --actors N --secure --detach` on a free
-loopback port with the same run config, waits and measures the same way, then stops it with `mac down`. CERTS: the
-stack's certificates (`mac certs`); status connects as their operator identity.
+actor's certificate cannot stop or steer the run, nor file stats as the replay). `mac-up` starts
+`mac up --actors N --secure --detach` on a free loopback port with the same run config, waits and measures
+the same way, then stops it with `mac down`. CERTS: the stack's certificates (`mac certs`); status connects as
+their operator identity.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+FORGED_INSERTS = 10**15  # what `locked` files as the replay's total_inserted from an actor's certificate
 
 
 def mac_cmd() -> list[str]:
@@ -126,7 +128,8 @@ def free_port() -> int:
 def locked(connect: str, run: str, certs: str, actor_id: str) -> dict:
     """The stack's bus is locked: plain TCP to its port gets no session; with an actor's certificate, puts on
     `control`, `weights` and another actor's transitions change nothing (the run keeps moving, no service
-    restarts). Raises SystemExit naming what got through."""
+    restarts), and stats filed on its own key as the replay's are not believed. Raises SystemExit naming what
+    got through."""
     sys.path.insert(0, str(ROOT))
     import zenoh
 
@@ -146,8 +149,11 @@ def locked(connect: str, run: str, certs: str, actor_id: str) -> dict:
     tls = certs_lib.load_identity(certs, bus.identity("actor", actor_id)).tls
     with bus.open_session(mode="client", connect=[connect], tls=tls) as session:
         other = str(int(actor_id) + 1000)
+        # its own stats key, filed as the replay's: counted and dropped by every reader (common.stats)
+        forged_stats = protocol.encode_stats("replay", "0", {"total_inserted": FORGED_INSERTS, "size": FORGED_INSERTS})
         for key, payload in ((keys.control, protocol.encode_control("shutdown")),
-                             (keys.weights, b"\x00" * 64), (keys.transitions(other), b"\x00" * 64)):
+                             (keys.weights, b"\x00" * 64), (keys.transitions(other), b"\x00" * 64),
+                             (keys.stats("actor", actor_id), forged_stats)):
             session.put(key, payload)
     time.sleep(5.0)
     after = wait_moving(connect, run, len(before["actors"]), 60.0, certs=certs)
@@ -159,6 +165,8 @@ def locked(connect: str, run: str, certs: str, actor_id: str) -> dict:
         raise SystemExit(f"counters went back after the actor's puts (a service restarted): {went_back}")
     if other in {a["id"] for a in after["actors"]}:
         raise SystemExit(f"actor {other} appeared from another actor's certificate")
+    if now["inserts"] >= FORGED_INSERTS:
+        raise SystemExit(f"the replay's stats show the actor's forged total_inserted {now['inserts']}")
     return {"plain_tcp": "refused", "actor_puts": "no effect", "updates": [was["updates"], now["updates"]],
             "inserts": [was["inserts"], now["inserts"]]}
 

@@ -61,6 +61,10 @@ def test_an_actor_cannot_file_stats_as_the_replay_and_stop_a_live_run(tmp_path, 
         summary = json.loads(out.stdout.strip().splitlines()[-1])
         assert 0 < summary["replay"]["total_inserted"] < 10**15
         assert (read_state(run_dir / run) or {}).get("status") == "running"
+        # the compose stack's lock check (make compose-test) does the same on the live stack
+        from deploy.compose_check import locked
+
+        assert locked(tls, run, str(certs), "0")["actor_puts"] == "no effect"
     finally:
         down = mac("down", "--run", run, "--run-dir", str(run_dir))
     assert down.returncode == 0, down.stderr
