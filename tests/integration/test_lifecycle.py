@@ -49,6 +49,23 @@ def test_a_second_service_on_the_same_folder_exits_with_a_clear_error(tmp_path, 
     assert third.poll() is None
 
 
+@pytest.mark.xfail(strict=True, reason="needs the one-line edit to common/runtime/supervisor.py (check_children: "
+                   "SERVICE_BUSY_EXIT fails the run at once instead of restarting); see the hardening issue, item 10")
+def test_a_run_whose_replay_folder_is_taken_fails_at_once_without_a_restart_loop(tmp_path, endpoint):
+    config = write_config(tmp_path, endpoint, run="taken", supervisor={"restart_backoff_s": 0.5, "max_restarts": 5})
+    run = tmp_path / "runs" / "taken"
+    fd = runlock.try_lock_file(run / "replay" / service.SERVICE_LOCK)  # as a hand-started replay on the folder would
+    try:
+        out = mac("up", "--actors", "1", "--max-steps", "100", "--config", str(config))
+    finally:
+        os.close(fd)
+    state = read_state(run)
+    assert out.returncode == 3, out.stderr[-3000:]
+    assert state["status"] == "failed" and state["services"]["replay/0"]["last_exit"] == service.SERVICE_BUSY_EXIT
+    assert state["services"]["replay/0"]["restarts"] == 0, state["services"]["replay/0"]
+    assert "folder is in use" in state["failed"], state["failed"]
+
+
 # ------------------------------------------------------------------- item 11: mac up --detach --start-timeout
 def test_detach_that_times_out_stops_what_it_started_and_frees_the_lock(tmp_path, endpoint):
     # The learner can never start (no such device): a crash loop that the supervisor never gives up on,
