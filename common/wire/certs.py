@@ -447,8 +447,7 @@ def make_certs(
         todo = dict.fromkeys(names, "new CA")
     else:
         log.info("kept CA %s", ca_pem)
-    if ca_key is not None and ca_key_path is not None and not (ca_key_path.exists()
-                                                                and _load_ca_key(ca_cert, [ca_key_path])):
+    if ca_key is not None and ca_key_path is not None and not _holds_key(ca_key_path, ca_key):
         _prepare_dir(key_home)
         ca_key_path.unlink(missing_ok=True)
         _write_new(ca_key_path, _key_pem(ca_key), 0o600)
@@ -478,6 +477,13 @@ def make_certs(
         log.info("wrote %s (access control for run %s)", out / ACL_FILE, run)
     _fsync_dir(out)
     return identities
+
+
+def _holds_key(path: Path, key: ec.EllipticCurvePrivateKey) -> bool:
+    try:
+        return _key_pem(_read_key(path)) == _key_pem(key)
+    except CertError:
+        return False
 
 
 def _valid_ca(ca_pem: Path) -> x509.Certificate | None:
