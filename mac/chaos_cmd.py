@@ -31,7 +31,7 @@ from common.runtime import runlock
 from common.runtime.chaos import ChaosMonitor
 from common.runtime.runs import RunError, live_services, pick_run, read_config, read_state
 from common.service import bus_settings
-from common.stats import StatsBoard
+from common.stats import StatsBoard, decode_keyed
 from common.wire import bus, protocol
 
 log = logging.getLogger("mac.chaos")
@@ -75,8 +75,8 @@ def chaos(
 
         def on_stats(sample) -> None:
             try:
-                st = protocol.decode_stats(sample.payload.to_bytes())
-            except protocol.ProtocolError:
+                st = decode_keyed(keys, sample.key_expr, sample.payload.to_bytes())
+            except (protocol.ProtocolError, ValueError):  # a bad key or a payload that is not its sender's
                 return
             monitor.on_stats(st.service, st.id, st.fields)
 
