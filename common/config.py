@@ -203,6 +203,14 @@ class ReplayConfig:
     snapshot_interval_s: float = 300.0
     log: bool = True  # append-only log of accepted batches: a kill -9 loses nothing durable
     commit_interval_s: float = 1.0  # group commit (fsync) of the log; actors resend what is not durable
+    # Hostile or runaway actors (docs: services/replay/server.py, "Admission"). An actor id not heard from for
+    # actor_expiry_s (once its rows are durable) leaves the stream marks, the flow messages and the snapshot.
+    actor_expiry_s: float = 3600.0
+    max_actors: int = 1024  # actor ids tracked at once; rows from more are refused (rejected_quota)
+    max_rows_per_s_per_actor: float = 20000.0  # token bucket, burst 2 s (an actor makes ~100-3000/s); 0: off
+    # an actor may hold at most max(max_share_per_actor, 1 / active actors) of a full buffer (rejected_quota)
+    max_share_per_actor: float = 0.5
+    check_reward_bound: bool = True  # refuse rows beyond protocol.reward_bound(env, n_step) (rejected_bounds)
 
 
 @dataclass(frozen=True)
@@ -216,6 +224,9 @@ class LearnerConfig:
     checkpoint_interval_s: float = 30.0  # written off the update thread: a kill -9 loses at most this much
     log_every: int = 100  # updates between TensorBoard points
     torch_threads: int = 1
+    # `weights` queries answered per second per querier (burst: 2 s worth + 2 per configured actor); more are
+    # refused with a short error (weights_queries_refused); actors get the weights on the next publish anyway
+    weights_queries_per_s: float = 2.0
 
 
 @dataclass(frozen=True)
@@ -472,7 +483,7 @@ def _validate(c: RunConfig) -> None:
         rng("env.squeeze_cost", e.squeeze_cost, 0.0),
         rng("env.heading_penalty", e.heading_penalty, 0.0),
         rng("env.lateral_weight", e.lateral_weight, 1.0),
-        rng("actors", c.actors, 0),
+        rng("actors", c.actors, 0, r.max_actors),
         rng("stats_interval_s", c.stats_interval_s, 0.05),
         rng("actor.envs_per_actor", a.envs_per_actor, 1, 256),
         rng("actor.publish_batch", a.publish_batch, 1, MAX_BATCH),
@@ -482,6 +493,10 @@ def _validate(c: RunConfig) -> None:
         rng("actor.torch_threads", a.torch_threads, 1),
         rng("actor.resend_buffer", a.resend_buffer, a.publish_batch),
         rng("replay.commit_interval_s", r.commit_interval_s, 0.01, 60.0),
+        rng("replay.actor_expiry_s", r.actor_expiry_s, 1.0),
+        rng("replay.max_actors", r.max_actors, 1, 65536),
+        rng("replay.max_rows_per_s_per_actor", r.max_rows_per_s_per_actor, 0.0),
+        rng("replay.max_share_per_actor", r.max_share_per_actor, 0.0, 1.0),
         rng("supervisor.max_restarts", sv.max_restarts, 1),
         rng("supervisor.restart_window_s", sv.restart_window_s, 1.0),
         rng("agent.capacity", g.capacity, 1),
@@ -504,6 +519,7 @@ def _validate(c: RunConfig) -> None:
         (lr.checkpoint_interval_s == 0 or lr.checkpoint_interval_s >= 1.0,
          f"learner.checkpoint_interval_s = {lr.checkpoint_interval_s} is out of range; allowed: 0 (off) or >= 1"),
         rng("learner.log_every", lr.log_every, 1),
+        rng("learner.weights_queries_per_s", lr.weights_queries_per_s, 0.01),
         (lr.device in ("cpu", "cuda") or lr.device.startswith("cuda:"),
          f"learner.device = {lr.device!r} is not allowed; cpu, cuda or cuda:N"),
         rng("teacher.n_envs", t.n_envs, 1, 256),

@@ -39,6 +39,22 @@ MAX_BATCH = 4096
 # them is rejected: one 3e38 reward would turn every network NaN.
 MAX_ABS_REWARD = 1e4
 MAX_ABS_OBS = 1e4
+# The route distance a drone can cover in one env step, with a wide margin (velocity actions <= 2 m/s, a
+# control step of a few tens of ms, physics overshoot): the progress term's per-step bound uses it.
+MAX_STEP_PROGRESS_M = 1.0
+
+
+def reward_bound(env: Any, n_step: int) -> float:
+    """The largest |n-step reward| the env can produce, from its reward weights (``EnvConfig``); the one place
+    that knows it (the replay refuses rows beyond it, `rejected_bounds`). Per step, every term at its largest
+    at once: progress ``progress_weight x lateral_weight x MAX_STEP_PROGRESS_M``, ``success_bonus``,
+    ``collision_penalty``, ``gap_bonus``, ``time_penalty``, ``squeeze_cost`` (xi normalised <= 1),
+    ``heading_penalty x pi`` (|yaw| <= pi); an n-step reward sums at most ``n_step`` of them (gamma <= 1).
+    With the paper's weights and 1-step returns: 160, against the protocol-wide MAX_ABS_REWARD of 1e4."""
+    per_step = (abs(env.progress_weight) * max(1.0, env.lateral_weight) * MAX_STEP_PROGRESS_M
+                + abs(env.success_bonus) + abs(env.collision_penalty) + abs(env.gap_bonus) + abs(env.time_penalty)
+                + abs(env.squeeze_cost) + abs(env.heading_penalty) * math.pi)
+    return min(MAX_ABS_REWARD, per_step * max(1, int(n_step)))
 MAX_NAME_LEN = 64
 MAX_WEIGHT_TENSORS = 64
 MAX_WEIGHT_ELEMENTS = 1 << 24  # total float32 elements in one weights message (64 MiB)
@@ -564,21 +580,51 @@ class Flow(NamedTuple):
     size: int
     epoch: int  # random per replay process start: a new value means a restarted replay
     actors: dict[str, ActorMark]
+    page: int = 0  # the marks are split over `pages` messages: actor a's mark is in page flow_page(a, pages)
+    pages: int = 1
 
 
-def encode_flow(insert_ok: bool, size: int, epoch: int = 0, actors: Mapping[str, ActorMark] | None = None) -> bytes:
+MAX_FLOW_ACTORS = MAX_STATS_FIELDS - 8  # marks in one flow message (a msgpack map the decoder bounds)
+MAX_FLOW_PAGES = 4096
+
+
+def flow_page(actor: str, pages: int) -> int:
+    """The flow page that carries ``actor``'s mark (stable: CRC-32 of the id, so every side agrees)."""
+    return zlib.crc32(actor.encode()) % pages if pages > 1 else 0
+
+
+def paginate_marks(actors: Mapping[str, ActorMark]) -> list[dict[str, ActorMark]]:
+    """Split marks into pages of at most MAX_FLOW_ACTORS, each actor in page ``flow_page(actor, len(pages))``."""
+    pages = max(1, -(-len(actors) // (MAX_FLOW_ACTORS // 2)))
+    while True:
+        out: list[dict[str, ActorMark]] = [{} for _ in range(pages)]
+        for a, m in actors.items():
+            out[flow_page(a, pages)][a] = m
+        if max(len(p) for p in out) <= MAX_FLOW_ACTORS or pages >= MAX_FLOW_PAGES:
+            return out
+        pages *= 2
+
+
+def encode_flow(insert_ok: bool, size: int, epoch: int = 0, actors: Mapping[str, ActorMark] | None = None,
+                page: int = 0, pages: int = 1) -> bytes:
     """Replay -> actors: whether inserts are welcome now, the stored item count, and per actor the
-    received and durable watermarks (actors resend what is not durable yet after a replay restart)."""
+    received and durable watermarks (actors resend what is not durable yet after a replay restart).
+    More actors than MAX_FLOW_ACTORS go out in several messages (`paginate_marks`), page of pages."""
     if type(insert_ok) is not bool:
         raise ValueError(f"insert_ok: expected a bool, got {insert_ok!r}")
     for name, x in (("size", size), ("epoch", epoch)):
         if type(x) is not int or not 0 <= x <= _INT_MAX:
             raise ValueError(f"{name}: expected an int >= 0, got {x!r}")
+    if type(pages) is not int or type(page) is not int or not 0 <= page < pages <= MAX_FLOW_PAGES:
+        raise ValueError(f"page {page!r} of {pages!r}: expected 0 <= page < pages <= {MAX_FLOW_PAGES}")
     actors = dict(actors or {})
-    if len(actors) > MAX_STATS_FIELDS - 8:
-        raise ValueError(f"actors: at most {MAX_STATS_FIELDS - 8} actors per flow message, got {len(actors)}")
+    if len(actors) > MAX_FLOW_ACTORS:
+        raise ValueError(f"actors: at most {MAX_FLOW_ACTORS} actors per flow message, got {len(actors)}")
     marks = {_check_name("actor id", a): _check_mark(a, m) for a, m in actors.items()}
-    return _pack("flow", {"insert_ok": insert_ok, "size": size, "epoch": epoch, "actors": marks})
+    body = {"insert_ok": insert_ok, "size": size, "epoch": epoch, "actors": marks}
+    if pages > 1:
+        body.update(page=page, pages=pages)
+    return _pack("flow", body)
 
 
 def _check_mark(actor: str, m: object) -> list[int]:
@@ -605,7 +651,9 @@ def decode_flow_state(payload: bytes) -> Flow:
         if type(m) is not list or len(m) != 3 or not all(type(x) is int and 0 <= x <= _INT_MAX for x in m):
             raise ProtocolError(f"actors[{a}]: expected [incarnation, received, durable], got {_short(m)}")
         actors[a] = ActorMark(*m)
-    return Flow(ok, _get_int(msg, "size", 0, _INT_MAX), _get_int(msg, "epoch", 0, _INT_MAX), actors)
+    pages = _get_int(msg, "pages", 1, MAX_FLOW_PAGES) if "pages" in msg else 1
+    page = _get_int(msg, "page", 0, pages - 1) if "page" in msg else 0
+    return Flow(ok, _get_int(msg, "size", 0, _INT_MAX), _get_int(msg, "epoch", 0, _INT_MAX), actors, page, pages)
 
 
 def decode_flow(payload: bytes) -> tuple[bool, int]:

@@ -199,6 +199,8 @@ class ActorServer:
             self.shell.reject("flow", exc)
             return
         self.insert_ok = flow.insert_ok
+        if flow.pages > 1 and protocol.flow_page(self.writer.actor_id, flow.pages) != flow.page:
+            return  # the marks of many actors come in pages: ours is always in the same one
         with self._flow_lock:
             self._flow = flow
 

@@ -166,8 +166,18 @@ class PrefetchSampler:
 class LearnerServer:
     def __init__(self, shell: ServiceShell, ddpg: DDPG, sampler: PrefetchSampler, publish_every: int,
                  checkpoint_file: Path, checkpoint_interval_s: float, log_every: int, tb_dir: Path | None,
-                 resume: bool, policy_file: Path | None = None):
+                 resume: bool, policy_file: Path | None = None, weights_queries_per_s: float = 0.0,
+                 weights_query_burst: float = 10.0):
         self.shell = shell
+        # `weights` queries: each answer is the full weights message (up to 64 MiB), so they are rate limited
+        # per querier (token bucket; a querier is its source id when it sends one, Zenoh names it no other way,
+        # so queries without one share a bucket). A refusal is a short error reply; the actor gets the weights
+        # with the next publish anyway.
+        self.weights_queries_per_s = weights_queries_per_s
+        self.weights_query_burst = max(1.0, weights_query_burst)
+        self.weights_queries_refused = 0
+        self._query_tokens: dict[str, tuple[float, float]] = {}
+        self._query_lock = threading.Lock()
         self.policy_file = policy_file
         self.ddpg = ddpg
         self.sampler = sampler
@@ -279,8 +289,37 @@ class LearnerServer:
         self._latest_weights = protocol.encode_weights(self.version, weights)
         self._pub.put(self._latest_weights)
 
+    def _querier(self, query) -> str:
+        try:
+            info = query.source_info
+            return str(info.source_id.zid) if info is not None and info.source_id is not None else "anonymous"
+        except Exception:  # an older Zenoh without source info on queries
+            return "anonymous"
+
+    def _allow_query(self, who: str) -> bool:
+        if self.weights_queries_per_s <= 0:
+            return True
+        now = time.monotonic()
+        with self._query_lock:
+            if who not in self._query_tokens and len(self._query_tokens) >= 4096:
+                self._query_tokens.clear()  # a spray of made-up source ids: start over rather than grow
+            tokens, at = self._query_tokens.get(who, (self.weights_query_burst, now))
+            tokens = min(self.weights_query_burst, tokens + (now - at) * self.weights_queries_per_s)
+            ok = tokens >= 1.0
+            self._query_tokens[who] = (tokens - 1.0 if ok else tokens, now)
+            if not ok:
+                self.weights_queries_refused += 1
+                k = self.weights_queries_refused
+        if not ok and (k <= 5 or k % 1000 == 0):
+            log.warning("learner: weights query from %s refused (over %g/s; %d refused)", who,
+                        self.weights_queries_per_s, k)
+        return ok
+
     def _on_weights_query(self, query) -> None:
         with query:
+            if not self._allow_query(self._querier(query)):
+                query.reply_err(b"rate limited: the weights come with the next publish")
+                return
             if self._latest_weights:
                 query.reply(query.key_expr, self._latest_weights)
 
@@ -298,6 +337,7 @@ class LearnerServer:
             "persist_errors": self.persist.errors,
             "skipped_updates": self.ddpg.skipped,
             "checkpoint_age_s": time.time() - self.last_checkpoint,
+            "weights_queries_refused": self.weights_queries_refused,
         }
         out.update({k.replace("/", "_"): v for k, v in self.metrics.items()})
         return out
@@ -404,6 +444,8 @@ def run(config: RunConfig, connect: list[str], service_id: str = "0", resume: bo
                 shell, ddpg, sampler, publish_every=lc.publish_every, checkpoint_file=config.paths.checkpoint,
                 checkpoint_interval_s=lc.checkpoint_interval_s, log_every=lc.log_every,
                 tb_dir=config.paths.tb("learner"), resume=resume, policy_file=config.paths.policy,
+                weights_queries_per_s=lc.weights_queries_per_s,
+                weights_query_burst=2.0 * lc.weights_queries_per_s + 2.0 * max(1, config.actors),
             )
         except ConfigMismatchError as exc:  # a restart would meet the same file: say so once and stop
             log.error("%s", exc)

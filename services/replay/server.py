@@ -6,6 +6,18 @@ when the limiter says inserts are running ahead of sampling, the service raises 
 `replay/flow` and actors pause before their next env step. Sampling: a queryable on
 `replay/sample` answers each request with n uniformly drawn transitions, or "not ready" while the
 limiter holds the learner back.
+
+Admission (a hostile or runaway actor must not hurt the others; each refusal is counted, none raised):
+- ``rejected_bounds``: a batch with |reward| beyond ``protocol.reward_bound(env, n_step)`` (the env's reward
+  weights times n_step) or n_steps beyond ``[agent] n_step``: in the protocol's range, impossible from the env.
+- ``rejected_rate``: an actor id over ``replay.max_rows_per_s_per_actor`` (token bucket, burst 2 s).
+- ``rejected_quota``: an actor holding more than ``max(replay.max_share_per_actor, 1 / active actors)`` of a
+  full buffer (its rows would evict others'), or a new actor id beyond ``replay.max_actors``.
+  A refused numbered message is not lost: the actor still holds it and resends it (the replay's received mark
+  did not move), so quotas and rates slow an actor down and never drop honest rows.
+- An actor id not heard from for ``replay.actor_expiry_s`` leaves the stream marks once its rows are durable
+  (``actors_expired``): it no longer goes out in flow messages nor into snapshots. Flow marks of more actors
+  than one message holds go out in pages (``protocol.paginate_marks``, ``flow_pages``).
 """
 
 from __future__ import annotations
@@ -94,8 +106,26 @@ class ReplayServer:
     def __init__(self, shell: ServiceShell, capacity: int, samples_per_insert: float, min_size_to_sample: int,
                  error_buffer: float, max_sample_batch: int, snapshot_file: Path, snapshot_interval_s: float,
                  seed: int, resume: bool, log_enabled: bool = True, commit_interval_s: float = 1.0,
-                 obs_dim: int = OBS_DIM):
+                 obs_dim: int = OBS_DIM, actor_expiry_s: float = 3600.0, max_actors: int = 1024,
+                 max_rows_per_s_per_actor: float = 0.0, max_share_per_actor: float = 1.0,
+                 reward_bound: float | None = None, max_n_step: int | None = None):
         self.shell = shell
+        self.actor_expiry_s = actor_expiry_s
+        self.max_actors = max_actors
+        self.max_rows_per_s = max_rows_per_s_per_actor
+        self.max_share = max_share_per_actor
+        self.reward_bound = reward_bound
+        self.max_n_step = max_n_step
+        self.rejected_bounds = self.rejected_rate = self.rejected_quota = 0
+        self.actors_expired = 0
+        self.flow_pages = 1
+        self._heard: dict[str, float] = {}  # actor id -> when its last message was admitted (monotonic)
+        self._tokens: dict[str, tuple[float, float]] = {}  # actor id -> (tokens, at)
+        self._owner_idx: dict[str, int] = {}  # actor id -> the index its buffer slots are marked with
+        self._held: dict[int, int] = {}  # index -> rows of that actor in the buffer
+        self._next_idx = 0
+        self._n_active = 1
+        self._n_active_at = -1e9
         self.obs_dim = obs_dim
         self.max_sample_batch = max_sample_batch
         self.snapshot_file = snapshot_file
@@ -136,6 +166,9 @@ class ReplayServer:
             for old in (snapshot_file, previous(snapshot_file)):
                 old.unlink(missing_ok=True)
             clean_temp(snapshot_file)  # (load_generations does it on resume)
+        self._owner = np.full(self.buffer.capacity, -1, np.int32)  # which actor wrote each slot (-1: unknown)
+        now = time.monotonic()
+        self._heard = {a: now for a in self.tracker.actors}  # restored actors get a full expiry window
         self.log = ReplayLog(log_folder, fresh=not resume) if log_enabled else None
         self._prev_log_from = log_from
         self.rng = np.random.default_rng(seed)
@@ -211,12 +244,96 @@ class ReplayServer:
             self.shell.reject("transitions", exc)
             return
         with self.lock:
-            n = self._store(m, payload)
-            if n:
-                self.inserts.add(n)
-                self.per_actor[actor] = self.per_actor.get(actor, 0) + n
+            if self._admit(actor, m):
+                pos = self.buffer._pos
+                n = self._store(m, payload)
+                if n:
+                    self._account(actor, pos, n)
+                    if self.max_rows_per_s > 0:  # only stored rows spend tokens (not duplicates, not a gap's wait)
+                        tokens, at = self._tokens[actor]
+                        self._tokens[actor] = (tokens - n, at)
+                    self.inserts.add(n)
+                    self.per_actor[actor] = self.per_actor.get(actor, 0) + n
             ok = self.limiter.can_insert(1)
         self._set_insert_ok(ok)
+
+    def _admit(self, actor: str, m: protocol.TransitionsMessage) -> bool:
+        """Bounds, actor count, rate and share of the buffer (under the lock); False: refused and counted."""
+        batch, n = m.batch, len(m.batch)
+        if self.reward_bound is not None and float(np.abs(batch.reward).max()) > self.reward_bound:
+            return self._refuse("bounds", actor, f"|reward| {float(np.abs(batch.reward).max()):.3g} beyond the "
+                                f"env's bound {self.reward_bound:g}")
+        if self.max_n_step is not None and int(batch.n_steps.max()) > self.max_n_step:
+            return self._refuse("bounds", actor, f"n_steps {int(batch.n_steps.max())} beyond n_step {self.max_n_step}")
+        now = time.monotonic()
+        if actor not in self._heard and len(self._heard) >= self.max_actors:
+            return self._refuse("quota", actor, f"{len(self._heard)} actor ids tracked already (max_actors)")
+        if self.max_rows_per_s > 0:
+            tokens, at = self._tokens.get(actor, (2.0 * self.max_rows_per_s, now))
+            tokens = min(2.0 * self.max_rows_per_s, tokens + (now - at) * self.max_rows_per_s)
+            self._tokens[actor] = (tokens, now)
+            if n > tokens:
+                return self._refuse("rate", actor, f"over {self.max_rows_per_s:g} rows/s")
+        cap = self.buffer.capacity
+        if self.max_share < 1.0 and self.buffer.size + n > cap:  # its rows would evict someone's
+            if now - self._n_active_at > 0.25:  # actors heard from in the last 30 s
+                self._n_active = sum(1 for t in self._heard.values() if now - t < 30.0) + (actor not in self._heard)
+                self._n_active_at = now
+            quota = cap * max(self.max_share, 1.0 / max(1, self._n_active))
+            held = self._held.get(self._owner_idx.get(actor, -1), 0)
+            if held + n > quota:
+                return self._refuse("quota", actor, f"holds {held} of {cap} rows (quota {quota:.0f})")
+        self._heard[actor] = now
+        return True
+
+    def _refuse(self, why: str, actor: str, detail: str) -> bool:
+        name = f"rejected_{why}"
+        k = getattr(self, name) + 1
+        setattr(self, name, k)
+        if k <= 5 or k % 1000 == 0:
+            log.warning("replay refused a batch of actor %s (%s #%d): %s", actor, name, k, detail)
+        return False
+
+    def _account(self, actor: str, pos: int, n: int) -> None:
+        """The n rows just written from slot `pos` belong to `actor` (for the share of the buffer it holds)."""
+        if self.max_share >= 1.0:
+            return
+        idx = self._owner_idx.get(actor)
+        if idx is None:
+            idx = self._owner_idx[actor] = self._next_idx
+            self._next_idx += 1
+        cap = self.buffer.capacity
+        m = min(n, cap)
+        slots = (pos + (n - m) + np.arange(m)) % cap
+        old = self._owner[slots]
+        vals, counts = np.unique(old[old >= 0], return_counts=True)
+        for v, c in zip(vals.tolist(), counts.tolist(), strict=True):
+            left = self._held.get(v, 0) - c
+            if left > 0:
+                self._held[v] = left
+            else:
+                self._held.pop(v, None)
+        self._owner[slots] = idx
+        self._held[idx] = self._held.get(idx, 0) + m
+
+    def expire_actors(self, now: float | None = None) -> int:
+        """Forget actor ids not heard from for actor_expiry_s whose rows are durable; refresh the active count."""
+        now = time.monotonic() if now is None else now
+        gone = 0
+        with self.lock:
+            for actor, t in list(self._heard.items()):
+                if now - t > self.actor_expiry_s and self.tracker.expire(actor):
+                    del self._heard[actor]
+                    self._tokens.pop(actor, None)
+                    self.per_actor.pop(actor, None)
+                    idx = self._owner_idx.pop(actor, None)
+                    if idx is not None:  # its rows stay in the buffer, counted for nobody
+                        self._held.pop(idx, None)
+                    gone += 1
+            self.actors_expired += gone
+        if gone:
+            log.info("replay: %d actor id(s) not heard from for %.0f s expired", gone, self.actor_expiry_s)
+        return gone
 
     def _on_sample(self, query) -> None:
         with query:
@@ -256,11 +373,15 @@ class ReplayServer:
     def publish_flow(self) -> None:
         try:
             with self.lock:
-                payload = protocol.encode_flow(self._insert_ok, self.buffer.size, self.epoch, self.tracker.marks())
+                pages = protocol.paginate_marks(self.tracker.marks())
+                payloads = [protocol.encode_flow(self._insert_ok, self.buffer.size, self.epoch, marks, i, len(pages))
+                            for i, marks in enumerate(pages)]
+                self.flow_pages = len(pages)
         except (ValueError, TypeError, OverflowError) as exc:
             self._encode_failed("flow", exc)
             return
-        self._flow.put(payload)
+        for payload in payloads:
+            self._flow.put(payload)
 
     def _encode_failed(self, what: str, exc: Exception) -> None:
         """A message of ours that does not encode is a bug or a poisoned state: count it, log it, go on."""
@@ -321,6 +442,12 @@ class ReplayServer:
                 "log_bytes": self.log.bytes_written if self.log else 0,
                 "epoch": self.epoch,
                 "encode_errors": self.encode_errors,
+                "rejected_bounds": self.rejected_bounds,
+                "rejected_rate": self.rejected_rate,
+                "rejected_quota": self.rejected_quota,
+                "actors_expired": self.actors_expired,
+                "actors_tracked": len(self._heard),
+                "flow_pages": self.flow_pages,
             }
 
     def _snapshot_copy(self) -> tuple[dict, dict, dict]:
@@ -371,11 +498,14 @@ class ReplayServer:
             self._write_snapshot(arrays, meta, marks)
 
     def serve(self) -> None:
-        last_snapshot = last_commit = time.monotonic()
+        last_snapshot = last_commit = last_expiry = time.monotonic()
         last_flow = 0.0
         while not self.shell.stop.wait(0.05):
             self._publish_stats()
             now = time.monotonic()
+            if now - last_expiry >= 1.0:
+                self.expire_actors(now)
+                last_expiry = now
             if now - last_commit >= self.commit_interval_s:
                 self.commit()
                 last_commit = now
@@ -420,4 +550,8 @@ def _make_server(shell: ServiceShell, config: RunConfig, resume: bool) -> Replay
         max_sample_batch=rc.max_sample_batch, snapshot_file=config.paths.snapshot,
         snapshot_interval_s=rc.snapshot_interval_s, seed=config.seed, resume=resume,
         log_enabled=rc.log, commit_interval_s=rc.commit_interval_s, obs_dim=config.obs_dim,
+        actor_expiry_s=rc.actor_expiry_s, max_actors=rc.max_actors,
+        max_rows_per_s_per_actor=rc.max_rows_per_s_per_actor, max_share_per_actor=rc.max_share_per_actor,
+        reward_bound=protocol.reward_bound(config.env, ag.n_step) if rc.check_reward_bound else None,
+        max_n_step=ag.n_step,
     )

@@ -61,6 +61,18 @@ class StreamTracker:
         st.received = end
         return slice(skip, n)
 
+    def expire(self, actor: str) -> bool:
+        """Forget ``actor`` (not heard from for long) once every row it delivered is durable; rows it sent but
+        the replay never received are counted lost (nobody will resend them). False: it must wait."""
+        st = self.actors.get(actor)
+        if st is None:
+            return True
+        if st.durable < st.received:
+            return False
+        self.lost += max(0, st.sent - st.received)
+        del self.actors[actor]
+        return True
+
     def received_marks(self) -> dict[str, int]:
         return {a: s.received for a, s in self.actors.items()}
 

@@ -7,6 +7,8 @@ keep their pids, count each refusal in their stats, and honest actors must keep 
 
 from __future__ import annotations
 
+import time
+
 import msgpack
 import numpy as np
 import zenoh
@@ -111,43 +113,46 @@ def test_hundreds_of_actor_ids_neither_kill_the_replay_nor_lose_an_actors_marks(
 
 def test_a_flooding_actor_is_held_to_its_quota_and_rate_and_cannot_evict_honest_rows(tmp_path, endpoint, router,
                                                                                      services):
-    config = _config(tmp_path, endpoint, "flood", agent={"capacity": 4000},
-                     replay={"max_rows_per_s_per_actor": 500.0, "max_share_per_actor": 0.5})
+    config = _config(tmp_path, endpoint, "flood", agent={"capacity": 2000},
+                     replay={"max_rows_per_s_per_actor": 500.0, "max_share_per_actor": 0.3})
     keys = protocol.Keys("flood")
     watch = StatsWatch(router, "flood")
     replay = services.start("replay", config, endpoint)
     watch.wait(lambda w: w.get("replay")["pid"] == replay.pid, 60, "replay up")
     honest = make_batch(64, 1, policy_version=1)
-    honest.episode_id[:] = np.arange(64) + 10_000
     for k in range(10):  # 640 honest rows from one actor
         router.put(keys.transitions("good"), protocol.encode_transitions("good", honest, protocol.Stream(1, 64 * k, 0)),
                    congestion_control=BLOCK)
     watch.wait(lambda w: w.get("replay")["total_inserted"] == 640, 30, "the honest rows")
-    evil = make_batch(64, 2, policy_version=2)
-    for k in range(400):  # 25 600 rows as fast as the bus takes them: 6x the buffer
+    # a numbered flood as fast as the bus takes it: 25 600 rows, 13x the buffer
+    for k, evil in enumerate([make_batch(64, 2, policy_version=2)] * 400):
         router.put(keys.transitions("evil"), protocol.encode_transitions("evil", evil, protocol.Stream(2, 64 * k, 0)),
                    congestion_control=BLOCK)
-    watch.wait(lambda w: w.get("replay")["rejected_rate"] + w.get("replay")["rejected_quota"] > 0, 30,
-               "the flood refused")
+    # and an unnumbered one (no stream: every message stands alone), paced just under the rate limit
+    evil2 = make_batch(64, 3, policy_version=3)
+    for _ in range(40):
+        router.put(keys.transitions("evil2"), protocol.encode_transitions("evil2", evil2), congestion_control=BLOCK)
+        time.sleep(0.1)  # (pacing the attacker, not waiting for the replay)
+    watch.wait(lambda w: w.get("replay")["rejected_rate"] > 0 and w.get("replay")["rejected_quota"] > 0, 30,
+               "the floods refused by rate and by quota")
     st = watch.get("replay")
     assert replay.poll() is None
-    assert st["total_inserted"] < 640 + 0.5 * 4000 + 1000  # far from the 26 240 sent
-    # every honest row is still in the buffer: sample a lot and count the honest episode ids
+    assert st["total_inserted"] < 640 + 2 * 1000 + 40 * 64 // 2  # far from the 28 800 rows sent
     reply = protocol.decode_sample_reply(list(router.get(keys.replay_sample, payload=protocol.encode_sample_request(
         4096, 1), timeout=5.0))[0].ok.payload.to_bytes(), OBS_DIM, protocol.ACT_DIM)
     assert reply.batch is not None
-    share = float(np.mean(reply.batch.policy_version == 1))
-    assert share > 0.2, f"honest rows are {share:.0%} of the buffer"
+    shares = {v: float(np.mean(reply.batch.policy_version == v)) for v in (1, 2, 3)}
+    assert shares[1] > 0.1, f"honest rows are {shares[1]:.0%} of the buffer"  # before: 0 (all evicted)
+    assert shares[3] < 0.3 + 0.05, shares  # the paced flooder holds at most its quota of the full buffer
     assert services.stop(replay) == 0
 
 
 def test_rewards_beyond_the_envs_bound_are_refused_and_counted(tmp_path, endpoint, router, services):
-    from common.agent.bounds import max_abs_reward
-
-    config = _config(tmp_path, endpoint, "bounds")
     from common.config import load_config
 
-    bound = max_abs_reward(load_config(config))
+    config = _config(tmp_path, endpoint, "bounds")
+    cfg = load_config(config)
+    bound = protocol.reward_bound(cfg.env, cfg.agent.n_step)
     assert 100 < bound < 1e4  # the env's terms times n_step: two orders below the protocol's 1e4
     keys = protocol.Keys("bounds")
     watch = StatsWatch(router, "bounds")
@@ -169,6 +174,7 @@ def test_a_weights_query_flood_is_rate_limited_at_the_learner(tmp_path, endpoint
     config = _config(tmp_path, endpoint, "wq", learner={"weights_queries_per_s": 2.0})
     keys = protocol.Keys("wq")
     watch = StatsWatch(router, "wq")
+    services.start("replay", config, endpoint)
     learner = services.start("learner", config, endpoint)
     watch.wait(lambda w: w.get("learner")["pid"] == learner.pid, 60, "learner up")
     answered = 0

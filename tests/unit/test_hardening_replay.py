@@ -7,6 +7,7 @@ import os
 import stat
 import threading
 
+import numpy as np
 import pytest
 
 from common.agent.spec import OBS_DIM
@@ -31,27 +32,15 @@ def router(endpoint):
 
 
 def _server(tmp_path, endpoint, resume=False, **sections):
-    from services.replay.server import ReplayServer
+    from services.replay.server import _make_server
 
     cfg = load_config(write_config(tmp_path, endpoint, run="hr", **sections))
     shell = ServiceShell("replay", "0", cfg, [endpoint], install_signals=False)
-    ag, rc = cfg.agent, cfg.replay
-    server = ReplayServer(shell, capacity=ag.capacity, samples_per_insert=ag.samples_per_insert,
-                          min_size_to_sample=ag.min_size_to_sample, error_buffer=ag.error_buffer,
-                          max_sample_batch=rc.max_sample_batch, snapshot_file=cfg.paths.snapshot,
-                          snapshot_interval_s=0, seed=0, resume=resume, log_enabled=True,
-                          commit_interval_s=rc.commit_interval_s, obs_dim=cfg.obs_dim,
-                          **_extra(cfg))
-    return server, shell, cfg
-
-
-def _extra(cfg) -> dict:
-    """The hardening settings, when the server takes them."""
-    import inspect
-
-    from services.replay.server import ReplayServer
-
-    return {"config": cfg} if "config" in inspect.signature(ReplayServer).parameters else {}
+    try:
+        return _make_server(shell, cfg, resume), shell, cfg
+    except BaseException:
+        shell.close()
+        raise
 
 
 def _message(actor: str, n: int, first: int, inc: int = 7, seed: int = 0):
@@ -247,3 +236,67 @@ def test_the_learner_version_file_is_fsynced_before_the_publish(tmp_path, monkey
     assert (os.stat(path).st_ino, False) in seen, "version 5 recorded without an fsync"
     vf.close()
     assert VersionFile(path).highest == 5
+
+
+# ------------------------------------------------------------------------------ 3: many actors
+
+
+def test_flow_marks_of_many_actors_go_out_in_pages_each_actor_in_its_own():
+    marks = {f"h{i}": P.ActorMark(i, 4, 4) for i in range(1000)}
+    with pytest.raises(ValueError, match="at most"):
+        P.encode_flow(True, 1, 1, marks)  # one message cannot hold them (the decoder's map bound)
+    pages = P.paginate_marks(marks)
+    assert len(pages) > 1 and all(len(p) <= P.MAX_FLOW_ACTORS for p in pages)
+    got = {}
+    for i, page in enumerate(pages):
+        f = P.decode_flow_state(P.encode_flow(True, 1, 1, page, i, len(pages)))
+        assert (f.page, f.pages) == (i, len(pages))
+        assert all(P.flow_page(a, f.pages) == i for a in f.actors)
+        got.update(f.actors)
+    assert got == marks
+    assert P.paginate_marks({}) == [{}] and P.decode_flow_state(P.encode_flow(True, 0, 1, {})).pages == 1
+
+
+def test_the_number_of_actors_in_the_config_is_bounded(tmp_path):
+    from common.config import ConfigError
+
+    with pytest.raises(ConfigError, match="actors"):
+        load_config(overrides={"actors": 5000})
+    with pytest.raises(ConfigError, match="actors"):
+        load_config(overrides={"actors": 20, "replay.max_actors": 10})
+    assert load_config(overrides={"actors": 20, "replay.max_actors": 20}).actors == 20
+
+
+def test_silent_actor_ids_expire_once_durable_and_new_ids_beyond_max_actors_are_refused(tmp_path, endpoint, router):
+    import time
+
+    server, shell, cfg = _server(tmp_path, endpoint, replay={"actor_expiry_s": 5.0, "max_actors": 3},
+                                 **{"": {"actors": 1}})
+    try:
+        for a in ("a", "b", "c", "d"):
+            m, payload = _message(a, 4, 0)
+            with server.lock:
+                if server._admit(a, m):
+                    server._store(m, payload)
+        assert set(server.tracker.actors) == {"a", "b", "c"} and server.rejected_quota == 1
+        assert server.expire_actors(time.monotonic() + 10) == 0  # not durable yet: kept
+        server.commit()
+        assert server.expire_actors(time.monotonic() + 10) == 3 and not server.tracker.actors
+        assert server.stats()["actors_expired"] == 3
+        m, payload = _message("d", 4, 0)
+        with server.lock:
+            assert server._admit("d", m)
+    finally:
+        shell.close()
+
+
+# ------------------------------------------------------------------------------ 5: bounds
+
+
+def test_the_reward_bound_follows_the_envs_weights_and_n_step():
+    from common.config import EnvConfig
+
+    env = EnvConfig()  # progress 10, success 100, collision 50: 160 a step
+    assert P.reward_bound(env, 1) == pytest.approx(160.0)
+    assert P.reward_bound(env, 3) == pytest.approx(480.0)
+    assert P.reward_bound(EnvConfig(gap_bonus=20.0, heading_penalty=1.0), 1) == pytest.approx(180 + np.pi)
