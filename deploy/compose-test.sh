@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # `make compose-test`: the compose stack for real, on Podman (no Docker engine or registry needed).
 #
-#  1. installs podman, podman-compose and debootstrap with apt when missing (run as root);
+#  1. installs podman, runc, podman-compose and debootstrap with apt when missing (run as root); runc always, as
+#     podman's runtime (deploy/podman/env.sh): the crun podman falls back to refuses cgroups v1 / hybrid hosts;
 #  2. builds the local base localhost/mac-base:bookworm from Debian packages once (deploy/build-base.sh; skipped
 #     when it exists) and the project image on top (skipped when its inputs are unchanged; else the layer cache);
 #  3. makes the stack's certificates (`mac certs`), brings it up on its locked bus (`mac router` with mutual TLS and
@@ -14,9 +15,9 @@
 #     checks the exit codes and the files, starts it again and checks that the learner resumed its update count;
 #  5. removes every container, network and volume it made, also on failure (images stay, as the build cache).
 #
-# `deploy/compose-test.sh --can-run` only answers whether podman can run a container here (installing podman when
-# missing and possible): exit 0, or exit 1 with the reason on stderr. .ci/run and tests/integration/test_compose.py
-# use it to skip plainly.
+# `deploy/compose-test.sh --can-run` only answers whether podman can run a container here, with the runtime the test
+# uses (installing podman and runc when missing and possible): exit 0, or exit 1 with the reason on stderr. .ci/run
+# and tests/integration/test_compose.py use it to skip plainly.
 #
 # Environment: MAC_COMPOSE_TOOL (podman-compose, or docker-compose: Debian's docker-compose 1.29 talking to a
 # `podman system service` socket this script starts and stops), MAC_ACTORS (2), MAC_BASE
@@ -55,8 +56,15 @@ apt_install() {
     apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "$@" >/dev/null
 }
 
+need_runtime() {  # podman and runc (always runc: see deploy/podman/env.sh), installed where missing
+    local need=()
+    command -v podman >/dev/null || need+=(podman)
+    command -v runc >/dev/null || need+=(runc)
+    [ ${#need[@]} -eq 0 ] || apt_install "${need[@]}"
+}
+
 can_run() {  # podman runs a container: a rootfs of /usr/bin/true and its libraries, no image or registry needed
-    command -v podman >/dev/null || apt_install podman || return 1
+    need_runtime || return 1
     [ "$(id -u)" = 0 ] || { log "rootless podman is not set up by this script: run it as root"; return 1; }
     . deploy/podman/env.sh
     local dir f out
@@ -75,8 +83,8 @@ if [ "${1:-}" = "--can-run" ]; then
 fi
 
 [ -x "$PY" ] || die "$PY is missing: run make test (or make .venv/.installed-test) first"
+need_runtime || die "cannot install podman and runc"
 missing=()
-command -v podman >/dev/null || missing+=(podman)
 command -v "$TOOL" >/dev/null || missing+=("$TOOL")
 if [[ $MAC_BASE == localhost/mac-base:* ]] && ! command -v debootstrap >/dev/null; then missing+=(debootstrap); fi
 if [ ${#missing[@]} -gt 0 ]; then apt_install "${missing[@]}" || die "cannot install ${missing[*]}"; fi
