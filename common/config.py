@@ -210,7 +210,7 @@ class ReplayConfig:
     max_rows_per_s_per_actor: float = 20000.0  # token bucket, burst 2 s (an actor makes ~100-3000/s); 0: off
     # an actor may hold at most max(max_share_per_actor, 1 / active actors) of a full buffer (rejected_quota)
     max_share_per_actor: float = 0.5
-    check_reward_bound: bool = True  # refuse rows beyond protocol.reward_bound(env, n_step) (rejected_bounds)
+    check_reward_bound: bool = True  # refuse rows beyond protocol.reward_bound / obs_bound (rejected_bounds)
 
 
 @dataclass(frozen=True)

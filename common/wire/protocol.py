@@ -55,6 +55,16 @@ def reward_bound(env: Any, n_step: int) -> float:
                 + abs(env.success_bonus) + abs(env.collision_penalty) + abs(env.gap_bonus) + abs(env.time_penalty)
                 + abs(env.squeeze_cost) + abs(env.heading_penalty) * math.pi)
     return min(MAX_ABS_REWARD, per_step * max(1, int(n_step)))
+
+
+def obs_bound(env: Any) -> float:
+    """The largest |observation entry| the env can produce (``EnvConfig``): in state mode the env clips every
+    entry to ``STATE_BOUND``; in depth mode the VAE's latents declare no range, so the protocol's MAX_ABS_OBS."""
+    if getattr(env, "obs_mode", "depth") == "state":
+        from common.sim.env import STATE_BOUND
+
+        return float(STATE_BOUND)
+    return MAX_ABS_OBS
 MAX_NAME_LEN = 64
 MAX_WEIGHT_TENSORS = 64
 MAX_WEIGHT_ELEMENTS = 1 << 24  # total float32 elements in one weights message (64 MiB)

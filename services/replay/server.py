@@ -9,7 +9,8 @@ limiter holds the learner back.
 
 Admission (a hostile or runaway actor must not hurt the others; each refusal is counted, none raised):
 - ``rejected_bounds``: a batch with |reward| beyond ``protocol.reward_bound(env, n_step)`` (the env's reward
-  weights times n_step) or n_steps beyond ``[agent] n_step``: in the protocol's range, impossible from the env.
+  weights times n_step), |obs| beyond ``protocol.obs_bound(env)`` (state mode: the env's clip) or n_steps
+  beyond ``[agent] n_step``: in the protocol's range, impossible from the env (``replay.check_reward_bound``).
 - ``rejected_rate``: an actor id over ``replay.max_rows_per_s_per_actor`` (token bucket, burst 2 s).
 - ``rejected_quota``: an actor holding more than ``max(replay.max_share_per_actor, 1 / active actors)`` of a
   full buffer (its rows would evict others'), or a new actor id beyond ``replay.max_actors``.
@@ -108,7 +109,7 @@ class ReplayServer:
                  seed: int, resume: bool, log_enabled: bool = True, commit_interval_s: float = 1.0,
                  obs_dim: int = OBS_DIM, actor_expiry_s: float = 3600.0, max_actors: int = 1024,
                  max_rows_per_s_per_actor: float = 0.0, max_share_per_actor: float = 1.0,
-                 reward_bound: float | None = None, max_n_step: int | None = None):
+                 reward_bound: float | None = None, max_n_step: int | None = None, obs_bound: float | None = None):
         self.shell = shell
         self.actor_expiry_s = actor_expiry_s
         self.max_actors = max_actors
@@ -116,6 +117,7 @@ class ReplayServer:
         self.max_share = max_share_per_actor
         self.reward_bound = reward_bound
         self.max_n_step = max_n_step
+        self.obs_bound = obs_bound
         self.rejected_bounds = self.rejected_rate = self.rejected_quota = 0
         self.actors_expired = 0
         self.flow_pages = 1
@@ -265,6 +267,10 @@ class ReplayServer:
                                 f"env's bound {self.reward_bound:g}")
         if self.max_n_step is not None and int(batch.n_steps.max()) > self.max_n_step:
             return self._refuse("bounds", actor, f"n_steps {int(batch.n_steps.max())} beyond n_step {self.max_n_step}")
+        if self.obs_bound is not None:
+            big = max(float(np.abs(batch.obs).max()), float(np.abs(batch.next_obs).max()))
+            if big > self.obs_bound:
+                return self._refuse("bounds", actor, f"|obs| {big:.3g} beyond the env's bound {self.obs_bound:g}")
         now = time.monotonic()
         if actor not in self._heard and len(self._heard) >= self.max_actors:
             return self._refuse("quota", actor, f"{len(self._heard)} actor ids tracked already (max_actors)")
@@ -553,5 +559,5 @@ def _make_server(shell: ServiceShell, config: RunConfig, resume: bool) -> Replay
         actor_expiry_s=rc.actor_expiry_s, max_actors=rc.max_actors,
         max_rows_per_s_per_actor=rc.max_rows_per_s_per_actor, max_share_per_actor=rc.max_share_per_actor,
         reward_bound=protocol.reward_bound(config.env, ag.n_step) if rc.check_reward_bound else None,
-        max_n_step=ag.n_step,
+        max_n_step=ag.n_step, obs_bound=protocol.obs_bound(config.env) if rc.check_reward_bound else None,
     )

@@ -300,3 +300,23 @@ def test_the_reward_bound_follows_the_envs_weights_and_n_step():
     assert P.reward_bound(env, 1) == pytest.approx(160.0)
     assert P.reward_bound(env, 3) == pytest.approx(480.0)
     assert P.reward_bound(EnvConfig(gap_bonus=20.0, heading_penalty=1.0), 1) == pytest.approx(180 + np.pi)
+
+
+def test_observations_beyond_the_envs_bound_are_refused_in_state_mode(tmp_path, endpoint, router):
+    from common.sim.env import STATE_BOUND
+
+    assert P.obs_bound(load_config(overrides={"env.obs_mode": "state"}).env) == STATE_BOUND
+    assert P.obs_bound(load_config().env) == P.MAX_ABS_OBS  # VAE latents declare no range of their own
+    server, shell, cfg = _server(tmp_path, endpoint, env={"obs_mode": "state"})
+    try:
+        good = make_batch(8, 0, obs_dim=cfg.obs_dim)
+        bad = make_batch(8, 1, obs_dim=cfg.obs_dim)
+        bad.next_obs[3, 2] = 50.0  # in the protocol's 1e4, beyond the env's clip at 10
+        for i, b in enumerate((bad, good)):
+            payload = P.encode_transitions("s", b, P.Stream(1, 0, 0))
+            m = P.decode_transition_message(payload, cfg.obs_dim, P.ACT_DIM)
+            with server.lock:
+                assert server._admit("s", m) == (i == 1)
+        assert server.stats()["rejected_bounds"] == 1
+    finally:
+        shell.close()
