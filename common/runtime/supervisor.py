@@ -25,11 +25,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from common.config import RunConfig, RunPaths
-from common.persist import atomic_write
+from common.persist import EXIT_CONFIG, atomic_write
 from common.runtime import runlock
-from common.service import PARENT_ENV, bus_settings, control_handler, service_command
+from common.service import PARENT_ENV, SERVICE_BUSY_EXIT, bus_settings, control_handler, service_command
 from common.stats import StatsBoard, number
 from common.wire import bus, protocol
+
+# Exit codes that say a restart cannot help: the run fails at once instead of crash-looping.
+FATAL_EXITS = {SERVICE_BUSY_EXIT: "its folder is in use by another process (a second replay or learner on it)",
+               EXIT_CONFIG: "its saved state does not fit this config (another capacity, obs_dim or net)"}
 
 log = logging.getLogger("common.runtime.supervisor")
 
@@ -159,6 +163,10 @@ class Supervisor:
                     continue
                 child.last_exit = code
                 child.proc = None
+                if code in FATAL_EXITS:  # a restart meets the same folder or the same file: fail at once
+                    self.failed = f"{child.name} exited with code {code}: {FATAL_EXITS[code]}; see {child.log_path}"
+                    log.error("giving up: %s", self.failed)
+                    return
                 child.backoff_s = min(max(sc.restart_backoff_s, 2 * child.backoff_s), sc.restart_backoff_max_s)
                 child.restart_at = now + child.backoff_s
                 log.warning("%s exited with code %s; restarting in %.1f s (restart #%d)", child.name, code,

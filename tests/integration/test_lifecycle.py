@@ -49,8 +49,6 @@ def test_a_second_service_on_the_same_folder_exits_with_a_clear_error(tmp_path, 
     assert third.poll() is None
 
 
-@pytest.mark.xfail(strict=True, reason="needs the one-line edit to common/runtime/supervisor.py (check_children: "
-                   "SERVICE_BUSY_EXIT fails the run at once instead of restarting); see the hardening issue, item 10")
 def test_a_run_whose_replay_folder_is_taken_fails_at_once_without_a_restart_loop(tmp_path, endpoint):
     config = write_config(tmp_path, endpoint, run="taken", supervisor={"restart_backoff_s": 0.5, "max_restarts": 5})
     run = tmp_path / "runs" / "taken"
