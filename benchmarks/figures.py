@@ -244,9 +244,15 @@ def fill_replay(run: ServiceRun, total: int, batch: int = 256) -> None:
         run.wait(lambda: number(run.stats("replay"), "total_inserted") >= start + n * batch, 300)
 
 
+# The replay's per-actor admission (rows/s, share of a full buffer) off: the synthetic publishers are few
+# and fast on purpose, to measure what the replay itself can take.
+OPEN_ADMISSION = {"max_rows_per_s_per_actor": 0.0, "max_share_per_actor": 1.0}
+
+
 def learner_service_updates_per_s(base: RunConfig, tmp: Path, seconds: float) -> dict:
     no_limit = {"error_buffer": 1e12, "min_size_to_sample": 1000}
-    with ServiceRun(base, [("replay", "0")], tmp, "bench-learner", replay={"snapshot_interval_s": 0.0},
+    with ServiceRun(base, [("replay", "0")], tmp, "bench-learner",
+                    replay={"snapshot_interval_s": 0.0, **OPEN_ADMISSION},
                     agent=no_limit, learner={"checkpoint_interval_s": 0.0}) as run:
         fill_replay(run, 10_000)
         run.sup.add_child("learner", "0")
@@ -260,7 +266,8 @@ def replay_figures(base: RunConfig, tmp: Path, seconds: float, stored: int, publ
     `durable_log=False`: the replay without its append-only log (what durability costs)."""
     no_limit = {"error_buffer": 1e15, "min_size_to_sample": 64, "capacity": max(stored, 10_000)}
     name = f"bench-replay-{stored}" + ("" if durable_log else "-nolog")
-    with ServiceRun(base, [("replay", "0")], tmp, name, replay={"snapshot_interval_s": 0.0, "log": durable_log},
+    with ServiceRun(base, [("replay", "0")], tmp, name,
+                    replay={"snapshot_interval_s": 0.0, "log": durable_log, **OPEN_ADMISSION},
                     agent=no_limit) as run:
         fill_replay(run, stored)
         # Ingest: publishers stream batches of 256 for `seconds`.

@@ -546,6 +546,18 @@ def _validate(c: RunConfig) -> None:
             raise ConfigError(message)
 
 
+def save_config(config: RunConfig, folder: Path | str) -> Path:
+    """Write `config` as `folder`/config.toml (RunPaths), whole or not at all: a kill or a full disk
+    mid-write leaves the previous file, never a truncated one that `--resume` refuses."""
+    from common.persist import atomic_write
+
+    path = RunPaths(Path(folder)).config
+    path.parent.mkdir(parents=True, exist_ok=True)
+    text = to_toml(config)
+    atomic_write(path, lambda tmp: tmp.write_text(text), keep_previous=False)
+    return path
+
+
 def to_toml(config: RunConfig) -> str:
     """TOML text of the config (round-trips through `load_config`)."""
     top, tables = [], []

@@ -28,7 +28,7 @@ x-mac-service: &mac-service
   # mounted 0600 keys, install them owned by mac, claim a lock, switch user); setpriv drops even those before
   # the service runs, and no-new-privileges keeps any setuid file from giving them back.
   cap_drop: [ALL]
-  cap_add: [CHOWN, DAC_OVERRIDE, FOWNER, SETUID, SETGID]
+  cap_add: [CHOWN, DAC_OVERRIDE, FOWNER, SETUID, SETGID, KILL]  # KILL: tini (root, PID 1) forwards stop signals to the service's user
   security_opt: ["no-new-privileges:true"]
 
 services:

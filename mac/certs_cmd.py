@@ -45,6 +45,13 @@ def certs(
 
     if table and run is None:
         raise typer.BadParameter("--table needs --run (the key expressions are under mac/<run>/)")
+    if run is not None:
+        from common.runtime.runs import RunError, check_run_name
+
+        try:
+            check_run_name(run)  # before any file is written
+        except RunError as exc:
+            raise typer.BadParameter(str(exc)) from None
     before = {p.name: p.stat().st_mtime_ns for p in out.glob("*")} if out.is_dir() else {}
     try:
         if actors is None:

@@ -38,7 +38,7 @@ def distill(
     import torch
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from common.config import ConfigError, RunPaths, load_config, to_toml
+    from common.config import ConfigError, load_config, save_config
     from common.local.distill import Distiller
     from common.nets.policy_file import PolicyFileError, load_policy
 
@@ -56,8 +56,7 @@ def distill(
         cfg = load_config(config, overrides, preset=preset)
     except ConfigError as exc:
         raise typer.BadParameter(str(exc)) from exc
-    out.mkdir(parents=True, exist_ok=True)
-    RunPaths(out).config.write_text(to_toml(cfg))
+    save_config(cfg, out)
     d = Distiller.from_config(cfg, pol, seed=seed, out=out)
     with Progress(TextColumn("[bold]distill[/]"), BarColumn(), TextColumn("round {task.completed}/{task.total}"),
                   TextColumn("{task.fields[info]}"), TimeElapsedColumn()) as bar:

@@ -13,8 +13,16 @@ from typing import Annotated
 
 import typer
 
-from common.config import DEFAULT_ENDPOINT, RUN_DIR, ConfigError, RunConfig, RunPaths, load_config, to_toml
-from common.persist import atomic_write
+from common.config import (
+    DEFAULT_ENDPOINT,
+    RUN_DIR,
+    ConfigError,
+    RunConfig,
+    RunPaths,
+    load_config,
+    save_config,
+    to_toml,
+)
 from common.runtime import runlock
 from common.runtime.runs import (
     RunError,
@@ -184,15 +192,16 @@ def up(
         if fresh:
             clear_run_folder(cfg.path)
         if cfg.bus.secure:  # a CA and a certificate per identity (valid ones are kept)
-            from common.wire.certs import make_certs
+            from common.wire.certs import CertError, make_certs
 
             host = cfg.listen.split("/", 1)[1].rsplit(":", 1)[0].strip("[]")
             extra = () if host in ("127.0.0.1", "localhost") else (host,)
-            made = make_certs(cfg.cert_dir, cfg.actors, run=cfg.run, hosts=extra)
+            try:
+                made = make_certs(cfg.cert_dir, cfg.actors, run=cfg.run, hosts=extra)
+            except (CertError, ValueError) as exc:  # e.g. an actor id that was revoked
+                raise typer.BadParameter(f"certificates in {cfg.cert_dir}: {exc}") from None
             log.info("certificates for %d identities in %s", len(made), cfg.cert_dir)
-        saved = cfg.paths.config
-        text = to_toml(cfg)  # whole or not at all: a kill mid-write must not leave a config --resume refuses
-        atomic_write(saved, lambda tmp: tmp.write_text(text), keep_previous=False)
+        saved = save_config(cfg, cfg.path)  # whole or not at all: --resume must never meet half a config
         if not detach:
             raise typer.Exit(supervise(cfg, saved, resume, show_progress=sys.stderr.isatty(), lock_fd=lock_fd))
         cmd = [sys.executable, "-m", "mac.cli", "supervise", "--config-file", str(saved)]

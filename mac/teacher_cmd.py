@@ -25,7 +25,7 @@ def teacher(
     """Train a teacher and evaluate it on held-out scenes (normal start) every teacher.eval_every steps."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from common.config import ConfigError, RunPaths, load_config, to_toml
+    from common.config import ConfigError, load_config, save_config
     from common.local.teacher import TeacherTrainer
 
     overrides = {"env.morphology": morphology, "teacher.steps": steps, "seed": seed}
@@ -33,8 +33,7 @@ def teacher(
         cfg = load_config(config, overrides, preset=preset)
     except ConfigError as exc:
         raise typer.BadParameter(str(exc)) from exc
-    out.mkdir(parents=True, exist_ok=True)
-    RunPaths(out).config.write_text(to_toml(cfg))
+    save_config(cfg, out)
     trainer = TeacherTrainer.from_config(cfg, seed=seed, out=out)
     with Progress(TextColumn("[bold]teacher[/]"), BarColumn(), TextColumn("{task.completed:,.0f}/{task.total:,.0f}"),
                   TextColumn("{task.fields[info]}"), TimeRemainingColumn(), transient=False) as bar:

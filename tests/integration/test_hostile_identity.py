@@ -311,7 +311,7 @@ def test_compose_services_run_without_capabilities_and_never_see_the_ca_key():
     anchor = text.split("x-mac-service: &mac-service", 1)[1].split("\nservices:", 1)[0]
     assert "cap_drop: [ALL]" in anchor and '"no-new-privileges:true"' in anchor, anchor
     added = anchor.split("cap_add: [", 1)[1].split("]", 1)[0].replace(" ", "").split(",")
-    assert set(added) <= {"CHOWN", "DAC_OVERRIDE", "FOWNER", "SETUID", "SETGID"}, added
+    assert set(added) <= {"CHOWN", "DAC_OVERRIDE", "FOWNER", "SETUID", "SETGID", "KILL"}, added  # KILL: tini
     blocks = _service_blocks(text)
     assert set(blocks) == {"router", "replay", "learner", "actor"}
     for name, block in blocks.items():

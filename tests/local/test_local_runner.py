@@ -17,7 +17,9 @@ from common.local.teacher import TeacherTrainer
 from common.nets.policy_file import load_policy
 
 # Figures of the teacher before the move (services/learner/teacher.py at d17f594, its own loop), same settings
-# and seed: the first 296 rows (the whole warm-up) and its first update.
+# and seed: the first 296 rows (the whole warm-up), its first update, and the whole 700-step run.
+OLD_ROWS, OLD_UPDATES = 698, 402
+OLD_DIGEST = "7aca6f39c0e5042bc8f9fa3e9947fdd3aaf6475fb70a327c5f4d16d695a72c91"
 OLD_WARMUP_DIGEST = "69dac56bec08544b186a2f5ea9c3c93740af0458337e0c89fad44f55e87e1f0f"
 OLD_FIRST_UPDATE = {"losses/critic": 1.7196605205535889, "losses/actor": 0.0004939408972859383,
                     "q/mean": 0.002897469326853752, "q/target_mean": -0.7643788456916809,
@@ -53,6 +55,30 @@ def test_a_seeded_run_reproduces_the_code_before_the_move():
     assert first[0] == pytest.approx(OLD_FIRST_UPDATE, rel=1e-6)  # same batch drawn, same TD3 step
     assert (len(tr.buffer), tr.ddpg.updates) == (NEW_ROWS, NEW_UPDATES)
     assert _digest(tr.buffer, len(tr.buffer)) == NEW_DIGEST
+
+
+def test_under_the_old_schedule_the_whole_run_is_the_old_code_bit_for_bit(monkeypatch):
+    """With the old loop's update schedule put back (updates_per_step per env step once warm), the runner
+    replays the old teacher exactly: every row and every update. So the move changed the schedule and nothing
+    else (the actor core, the n-step rows, the buffer draws and the TD3 steps are the old ones)."""
+    from common.local.runner import LocalRunner
+
+    def old_schedule(self):
+        batch = self.core.step()
+        if len(batch):
+            self.buffer.add(batch)
+        n = self.agent.batch_size
+        if self.core.env_steps >= self.agent.warmup_steps and len(self.buffer) >= n:
+            self.debt = getattr(self, "debt", 0.0) + len(self.core.envs) * self.agent.samples_per_insert / n
+            while self.debt >= 1.0:
+                self.learner.update(self.buffer.sample(n, self.rng))
+                self.debt -= 1.0
+
+    monkeypatch.setattr(LocalRunner, "step", old_schedule)
+    tr = TeacherTrainer.from_config(_tiny(), seed=3)
+    tr.train()
+    assert (len(tr.buffer), tr.ddpg.updates) == (OLD_ROWS, OLD_UPDATES)
+    assert _digest(tr.buffer, len(tr.buffer)) == OLD_DIGEST
 
 
 def test_updates_follow_inserted_rows_at_the_replay_ratio():

@@ -14,7 +14,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from common.config import RunConfig, to_toml
+from common.config import RunConfig, save_config
 from common.local.distill import Distiller
 from common.local.experiment.heldout import evaluate_policy
 from common.local.experiment.plan import ExperimentPlan, run_config, run_folder
@@ -99,7 +99,7 @@ def run_experiment(cfg: RunConfig, plan: ExperimentPlan, out: Path, progress: Ca
                    jobs: int = 1) -> dict:
     """Every body x seed not done yet; `jobs` > 1 trains that many runs at once, one process each."""
     out.mkdir(parents=True, exist_ok=True)
-    (out / "config.toml").write_text(to_toml(cfg))
+    save_config(cfg, out)
     (out / "plan.json").write_text(json.dumps(dataclasses.asdict(plan), indent=1))
     t0 = time.monotonic()
     results: dict[tuple[str, int], dict] = {}
