@@ -10,6 +10,12 @@ and every service's stats. At the end (after a settling pause) it reports and ch
 - orphans: processes holding the run's lock that are not the supervisor or one of its children;
 - whether the run reached its ``max_steps`` (when it has one) and did not fail.
 
+With ``--hostile`` a hostile actor joins (common.runtime.hostile): every ``--attack-every`` seconds it makes
+one attack (stream numbers at the int64 edge, hundreds of actor ids, stats forged as the replay, a flood,
+poisoned rewards, a weights-query burst), and the report also checks that the run kept training (learner
+updates and stored rows went up after the first attack), that no forged figure was believed, and what the
+replay and learner refused.
+
 Exit code 0 when every invariant held, 1 when one broke (the report says which).
 """
 
@@ -43,8 +49,14 @@ def chaos(
     minutes: Annotated[float, typer.Option(help="How long to keep killing.", min=0.0)] = 10.0,
     every: Annotated[float, typer.Option(help="Seconds between kills.", min=1.0)] = 30.0,
     seed: Annotated[int, typer.Option(help="Seed of the choice of victims.")] = 0,
-    targets: Annotated[str, typer.Option(help="Services to kill, comma separated: actor, replay, learner.")]
+    targets: Annotated[str, typer.Option(help="Services to kill, comma separated: actor, replay, learner; "
+                                              "none: kill nothing (with --hostile).")]
     = "actor,replay,learner",
+    hostile: Annotated[bool, typer.Option("--hostile", help="Also attack the run as one hostile actor (items of "
+                                          "the hardening issue: stream numbers, actor ids, forged stats, flood, "
+                                          "poisoned rewards, weights queries).")] = False,
+    attack_every: Annotated[float, typer.Option(help="Seconds between the hostile actor's attacks.",
+                                                min=0.5)] = 10.0,
     settle: Annotated[float, typer.Option(help="Seconds to let the run recover after the last kill (a run with "
                                                "max_steps is awaited to its end instead).")] = 20.0,
     as_json: Annotated[bool, typer.Option("--json", help="Print the report as JSON.")] = False,
@@ -56,9 +68,10 @@ def chaos(
         raise typer.BadParameter(str(exc)) from None
     path = run_dir / run
     cfg = read_config(path)
-    kinds = {t.strip() for t in targets.split(",") if t.strip()}
-    if not kinds or not kinds <= {"actor", "replay", "learner"}:
-        raise typer.BadParameter(f"--targets: expected some of actor, replay, learner; got {targets!r}")
+    kinds = {t.strip() for t in targets.split(",") if t.strip()} - {"none"}
+    if not kinds <= {"actor", "replay", "learner"} or not (kinds or hostile):
+        raise typer.BadParameter(f"--targets: expected some of actor, replay, learner (or none with --hostile); "
+                                 f"got {targets!r}")
     if not live_services(path):
         raise typer.BadParameter(f"run {run!r} is not up (no process holds {runlock.lock_path(path)})")
     rng = random.Random(seed)
@@ -83,13 +96,16 @@ def chaos(
         session.declare_subscriber(keys.weights, on_weights)
         session.declare_subscriber(keys.stats_all, on_stats)
         board = StatsBoard(session, run)
+        attacker, own_session = _hostile_actor(session, keys, cfg, rng) if hostile else (None, None)
+        baseline: dict = {}
         from rich.progress import Progress
 
         end = time.monotonic() + minutes * 60.0
         with Progress(transient=True, disable=as_json) as progress:
             task = progress.add_task(f"chaos on {run}", total=minutes * 60.0)
             t0 = time.monotonic()
-            next_kill = t0 + every
+            next_kill = t0 + every if kinds else float("inf")
+            next_attack = t0 + min(attack_every, 5.0)
             while time.monotonic() < end:
                 state = read_state(path) or {}
                 if state.get("status") in ("stopped", "failed"):
@@ -106,6 +122,16 @@ def chaos(
                         except ProcessLookupError:
                             pass
                     next_kill += every
+                if attacker is not None and time.monotonic() >= next_attack:
+                    if not baseline:
+                        baseline = _progress_figures(board)
+                    kind = rng.choice(attacker.available())
+                    try:
+                        sent = attacker.attack(kind)
+                        log.info("hostile actor: %s (%d messages)", kind, sent)
+                    except Exception as exc:  # noqa: BLE001 - a refused put or query must not end chaos
+                        log.info("hostile actor: %s refused on the way (%s)", kind, exc)
+                    next_attack = time.monotonic() + attack_every
                 progress.update(task, completed=time.monotonic() - t0)
                 time.sleep(0.2)
         # Let the restarted services come back and the actors resend (or, for a run with max_steps,
@@ -128,6 +154,11 @@ def chaos(
         orphans = sorted(set(runlock.holders(path)) - expected)
         env_steps = int(replay.get("total_inserted", 0))
         report = monitor.report(replay, orphans, cfg.max_steps, env_steps, state.get("status", "?"))
+        if attacker is not None:
+            report = ChaosMonitor.judge_hostile(report, attacker.sent, baseline, _progress_figures(board),
+                                                replay, board.get("learner"))
+        if own_session is not None:
+            own_session.close()
         board.close()
     if as_json:
         typer.echo(json.dumps(report))
@@ -138,5 +169,35 @@ def chaos(
                    f"{report['versions_monotonic']}  orphans {len(orphans)}  learner restarts {len(lr)} "
                    f"(updates lost {[x['updates_lost'] for x in lr]})  env steps {env_steps:,}"
                    + (f"/{cfg.max_steps:,}" if cfg.max_steps else ""))
+        if "hostile" in report:
+            h = report["hostile"]
+            typer.echo(f"  hostile: {sum(h['attacks'].values())} messages ({h['attacks']}); kept training "
+                       f"{h['kept_training']}; forged stats believed {h['forged_stats_believed']}; refused "
+                       f"{h['refused']}")
         typer.echo("  OK: every invariant held" if report["ok"] else f"  BROKEN: {'; '.join(report['broken'])}")
     raise typer.Exit(0 if report["ok"] else 1)
+
+
+def _progress_figures(board: StatsBoard) -> dict:
+    """What says the run is training: the learner's updates and the rows the replay stored."""
+    return {"updates": int(board.get("learner").get("updates") or 0),
+            "inserted": int(board.get("replay").get("total_inserted") or 0)}
+
+
+def _hostile_actor(session, keys, cfg, rng):
+    """The attacker and the session it uses (to be closed): on a plain bus an extra actor id on the operator's
+    session; on a locked one the last actor's own identity (a stolen or compromised actor), its own session."""
+    import numpy as np
+
+    from common.runtime.hostile import HostileActor
+    from common.wire.protocol import reward_bound
+
+    locked = cfg.bus.secure and cfg.bus.access_control
+    sid = str(max(cfg.actors - 1, 0))
+    own = None
+    if locked:
+        own = bus.open_session(mode="client", connect=[cfg.listen], **bus_settings(cfg, bus.identity("actor", sid)))
+    attacker = HostileActor(own or session, keys, cfg.obs_dim, np.random.default_rng(rng.randrange(1 << 30)),
+                            [sid] if locked else ["hostile"], reward_bound(cfg.env, cfg.agent.n_step),
+                            pick_ids=not locked)
+    return attacker, own

@@ -83,3 +83,23 @@ class ChaosMonitor:
         out["broken"] = broke
         out["ok"] = not broke
         return out
+
+    @staticmethod
+    def judge_hostile(report: dict, attacks: dict, before: dict, after: dict, replay: dict, learner: dict) -> dict:
+        """`report` with the hostile actor's part: the run kept training after the first attack (learner updates
+        and stored rows went up), no forged figure was believed, and what the services refused."""
+        kept = bool(before) and after["updates"] > before["updates"] and after["inserted"] > before["inserted"]
+        believed = int(replay.get("total_inserted") or 0) >= 10**15
+        refused = {k: replay.get(k) for k in ("rejected", "rejected_bounds", "rejected_rate", "rejected_quota",
+                                              "encode_errors", "actors_expired")}
+        refused["weights_queries_refused"] = learner.get("weights_queries_refused")
+        out = {**report, "hostile": {"attacks": {k: v for k, v in attacks.items() if v}, "kept_training": kept,
+                                     "before": before, "after": after, "forged_stats_believed": believed,
+                                     "refused": refused}}
+        broke = list(report["broken"])
+        if not kept:
+            broke.append("the run did not keep training under attack")
+        if believed:
+            broke.append("a forged stats figure was believed")
+        out["broken"], out["ok"] = broke, not broke
+        return out

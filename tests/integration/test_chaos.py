@@ -44,3 +44,28 @@ def test_chaos_run_keeps_every_invariant(tmp_path, endpoint):
     finally:
         mac("down", "--run", "ch", "--run-dir", str(tmp_path / "runs"))
     assert not runlock.holders(tmp_path / "runs" / "ch")
+
+
+def test_chaos_hostile_mode_keeps_training_and_loses_nothing(tmp_path, endpoint):
+    """`mac chaos --hostile` mixes the attacks of one hostile actor into a live run (no kills here): the run keeps
+    training, loses no honest row, believes no forged figure, and the refusals are counted."""
+    config = write_config(tmp_path, endpoint, run="hc", agent={"error_buffer": 1e9, "min_size_to_sample": 64},
+                          replay={"commit_interval_s": 0.5}, actor={"publish_batch": 16, "publish_interval_s": 0.1},
+                          learner={"checkpoint_interval_s": 0})
+    up = mac("up", "--actors", "2", "--config", str(config), "--detach")
+    assert up.returncode == 0, up.stderr[-3000:]
+    try:
+        out = mac("chaos", "--run", "hc", "--run-dir", str(tmp_path / "runs"), "--minutes", "1", "--targets", "none",
+                  "--hostile", "--attack-every", "2", "--seed", "1", "--settle", "30", "--json", timeout=600)
+        report = json.loads(out.stdout.strip().splitlines()[-1])
+        print("hostile chaos:", report)
+        assert out.returncode == 0, (report, out.stderr[-2000:])
+        h = report["hostile"]
+        assert len(h["attacks"]) >= 4, h  # most kinds were tried
+        assert h["kept_training"] and not h["forged_stats_believed"] and report["lost"] == 0
+        assert h["after"]["updates"] > h["before"]["updates"] and report["kills"] == 0
+        refused = h["refused"]
+        assert refused["rejected"] + refused["rejected_bounds"] + refused["rejected_rate"] > 0, refused
+    finally:
+        mac("down", "--run", "hc", "--run-dir", str(tmp_path / "runs"))
+    assert not runlock.holders(tmp_path / "runs" / "hc")
