@@ -13,7 +13,6 @@ import pytest
 
 from common.service import service_command
 from common.stats import StatsBoard
-from common.wire import bus
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -40,16 +39,12 @@ def write_config(tmp_path: Path, endpoint: str, run: str = "it", **sections) -> 
     return path
 
 
-@pytest.fixture
-def endpoint() -> str:
-    return bus.free_tcp_endpoint()
-
-
-@pytest.fixture
-def router(endpoint):
-    """This test's Zenoh router on a free loopback port; services connect to it as clients."""
-    with bus.open_session(mode="router", listen=[endpoint]) as session:
-        yield session
+def config_over(base: dict, tmp_path: Path, endpoint: str, run: str, **sections) -> Path:
+    """write_config with a test file's own `base` sections, then the test's `sections`, merged key by key."""
+    merged = {k: dict(v) for k, v in base.items()}
+    for k, v in sections.items():
+        merged.setdefault(k, {}).update(v)
+    return write_config(tmp_path, endpoint, run=run, **merged)
 
 
 class ServiceProcs:

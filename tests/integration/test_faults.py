@@ -15,17 +15,14 @@ import time
 
 import pytest
 
-from tests.integration.conftest import ROOT, StatsWatch, wait_until, write_config
+from tests.integration.conftest import ROOT, StatsWatch, config_over, wait_until
 
 FAST = {"agent": {"error_buffer": 1e9}, "replay": {"commit_interval_s": 0.5},
         "actor": {"publish_batch": 16, "publish_interval_s": 0.1}}
 
 
 def _config(tmp_path, endpoint, run, **sections):
-    merged = {k: dict(v) for k, v in FAST.items()}
-    for k, v in sections.items():
-        merged.setdefault(k, {}).update(v)
-    return write_config(tmp_path, endpoint, run=run, **merged)
+    return config_over(FAST, tmp_path, endpoint, run, **sections)
 
 
 def _stop_actors_and_check_nothing_lost(services, watch, actors: dict):

@@ -16,7 +16,7 @@ import zenoh
 from common.agent.spec import OBS_DIM
 from common.wire import protocol
 from tests.batches import make_batch
-from tests.integration.conftest import StatsWatch, write_config
+from tests.integration.conftest import StatsWatch, config_over
 
 BLOCK = zenoh.CongestionControl.BLOCK
 FAST = {"agent": {"error_buffer": 1e9, "min_size_to_sample": 64}, "replay": {"commit_interval_s": 0.3},
@@ -24,10 +24,7 @@ FAST = {"agent": {"error_buffer": 1e9, "min_size_to_sample": 64}, "replay": {"co
 
 
 def _config(tmp_path, endpoint, run, **sections):
-    merged = {k: dict(v) for k, v in FAST.items()}
-    for k, v in sections.items():
-        merged.setdefault(k, {}).update(v)
-    return write_config(tmp_path, endpoint, run=run, **merged)
+    return config_over(FAST, tmp_path, endpoint, run, **sections)
 
 
 def _raw(actor: str, batch, stream) -> bytes:

@@ -13,22 +13,10 @@ import pytest
 from common.agent.spec import OBS_DIM
 from common.config import load_config
 from common.service import ServiceShell
-from common.wire import bus
 from common.wire import protocol as P
 from services.replay.log import read_segments
 from tests.batches import make_batch
 from tests.integration.conftest import write_config
-
-
-@pytest.fixture
-def endpoint() -> str:
-    return bus.free_tcp_endpoint()
-
-
-@pytest.fixture
-def router(endpoint):
-    with bus.open_session(mode="router", listen=[endpoint]) as session:
-        yield session
 
 
 def _server(tmp_path, endpoint, resume=False, **sections):
