@@ -24,13 +24,6 @@ OLD_WARMUP_DIGEST = "69dac56bec08544b186a2f5ea9c3c93740af0458337e0c89fad44f55e87
 OLD_FIRST_UPDATE = {"losses/critic": 1.7196605205535889, "losses/actor": 0.0004939408972859383,
                     "q/mean": 0.002897469326853752, "q/target_mean": -0.7643788456916809,
                     "td_error_abs_mean": 0.8495309948921204}
-# After the first update the schedules differ by design: the old loop counted env steps (2 updates per step of
-# 2 envs from step 300 on), the runner counts inserted rows (the replay service's unit), which lag env steps
-# by the n-step windows still open. So from here on the run is pinned to the new code's own figures.
-NEW_ROWS, NEW_UPDATES = 696, 401
-NEW_DIGEST = "d8553fa4b844a53b5dd0a549f5fbd80ad975db74ec0c4fa911d2e3703d1d5b64"
-
-
 def _digest(buffer, k: int) -> str:
     h = hashlib.sha256()
     for name in ("obs", "action", "reward", "next_obs", "terminated", "truncated", "n_steps"):
@@ -40,12 +33,14 @@ def _digest(buffer, k: int) -> str:
 
 def _tiny(**extra):
     return load_config(None, {"teacher.steps": 700, "teacher.n_envs": 2, "agent.warmup_steps": 300,
-                              "agent.min_size_to_sample": 296, "agent.batch_size": 32, "agent.samples_per_insert": 32.0,
+                              "agent.min_size_to_sample": 300, "agent.batch_size": 32, "agent.samples_per_insert": 32.0,
                               "teacher.eval_every": 10**9, "eval.episodes": 1, "agent.hidden": [32, 32], **extra},
                        preset="mac")
 
 
 def test_a_seeded_run_reproduces_the_code_before_the_move():
+    """The local runner (actor core, n-step adder, buffer, rate limiter, learner) replays the old teacher's own
+    loop exactly: the warm-up rows, the first update, and every row and update of the whole run."""
     tr = TeacherTrainer.from_config(_tiny(), seed=3)
     first = []
     update = tr.ddpg.update
@@ -53,41 +48,17 @@ def test_a_seeded_run_reproduces_the_code_before_the_move():
     tr.train()
     assert _digest(tr.buffer, 296) == OLD_WARMUP_DIGEST  # same envs, seeds, uniform actions, n-step rows
     assert first[0] == pytest.approx(OLD_FIRST_UPDATE, rel=1e-6)  # same batch drawn, same TD3 step
-    assert (len(tr.buffer), tr.ddpg.updates) == (NEW_ROWS, NEW_UPDATES)
-    assert _digest(tr.buffer, len(tr.buffer)) == NEW_DIGEST
-
-
-def test_under_the_old_schedule_the_whole_run_is_the_old_code_bit_for_bit(monkeypatch):
-    """With the old loop's update schedule put back (updates_per_step per env step once warm), the runner
-    replays the old teacher exactly: every row and every update. So the move changed the schedule and nothing
-    else (the actor core, the n-step rows, the buffer draws and the TD3 steps are the old ones)."""
-    from common.local.runner import LocalRunner
-
-    def old_schedule(self):
-        batch = self.core.step()
-        if len(batch):
-            self.buffer.add(batch)
-        n = self.agent.batch_size
-        if self.core.env_steps >= self.agent.warmup_steps and len(self.buffer) >= n:
-            self.debt = getattr(self, "debt", 0.0) + len(self.core.envs) * self.agent.samples_per_insert / n
-            while self.debt >= 1.0:
-                self.learner.update(self.buffer.sample(n, self.rng))
-                self.debt -= 1.0
-
-    monkeypatch.setattr(LocalRunner, "step", old_schedule)
-    tr = TeacherTrainer.from_config(_tiny(), seed=3)
-    tr.train()
     assert (len(tr.buffer), tr.ddpg.updates) == (OLD_ROWS, OLD_UPDATES)
     assert _digest(tr.buffer, len(tr.buffer)) == OLD_DIGEST
 
 
-def test_updates_follow_inserted_rows_at_the_replay_ratio():
+def test_updates_follow_env_steps_at_the_replay_ratio():
     tr = TeacherTrainer.from_config(_tiny(**{"agent.samples_per_insert": 16.0, "teacher.steps": 600}), seed=1)
     tr.train()
     lim = tr.runner.limiter
-    # one update of 32 for every two rows past the minimum, never ahead of the ratio
-    assert lim.inserts == len(tr.buffer) and lim.samples == tr.ddpg.updates * 32
-    assert abs(tr.ddpg.updates - (lim.inserts - 296) * 16 / 32) <= 1
+    # one update of 32 for every two env steps from the minimum on, never ahead of the ratio
+    assert lim.inserts == tr.steps == 600 and lim.samples == tr.ddpg.updates * 32
+    assert tr.ddpg.updates == (600 - 300) * 16 // 32 + 1
 
 
 def test_teacher_rows_pair_each_obs_with_its_own_action():
