@@ -24,12 +24,13 @@ def sim(
     import gymnasium as gym
 
     from common.agent.evaluate import fly, write_video
+    from common.sim.registration import ENV_ID
     from common.sim.scripted import ScriptedPilot
 
     if policy not in ("scripted", "random"):
         raise typer.BadParameter(f"--policy must be scripted or random, got {policy!r}")
     env = gym.make(
-        "mac/SqueezeDrone-v0", morphology=morphology, gap_width=gap_width,
+        ENV_ID, morphology=morphology, gap_width=gap_width,
         render_mode="rgb_array" if video else None,
     )
     pilot = ScriptedPilot(env.unwrapped, squeeze=morphology == "squeezable")
