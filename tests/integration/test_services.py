@@ -46,7 +46,9 @@ def test_pipeline_transitions_samples_weights(tmp_path, endpoint, router, servic
     watch.wait(lambda w: w.get("learner")["updates"] >= 20, 60, "learner updates")
     watch.wait(lambda w: w.get("actor")["policy_version"] > 0, 60, "actor to load learner weights")
     assert len(weights_seen) >= 2 and weights_seen == sorted(weights_seen) and weights_seen[-1] > 0
-    assert watch.get("replay")["samples_per_s"] > 0 and watch.get("replay")["total_sampled"] >= 64 * 20
+    # the replay's own stats come on their own clock: wait for them to show what the learner has sampled
+    watch.wait(lambda w: w.get("replay")["total_sampled"] >= 64 * 20, 30, "the replay to count the samples")
+    assert watch.get("replay")["samples_per_s"] > 0
     lag = watch.get("learner")
     assert lag["lag_max"] >= lag["lag_min"] and lag["lag_max"] > 0  # actors act on older weights than the newest
 
