@@ -53,6 +53,25 @@ def control_handler(on_shutdown: Callable[[], None], on_reject: Callable[[str, E
     return handle
 
 
+def signal_setter(event: threading.Event, note: Callable[[int], None] | None = None):
+    """A signal handler that sets `event` (after `note(signum)`, e.g. a log line) from a short thread of its own.
+
+    Python runs a handler in the main thread between two bytecodes, which may be inside `event.wait()` while it
+    holds the event's lock (not reentrant): setting the event right there blocks the main thread on its own lock
+    for good. Seen: a replay that logged "signal 15, stopping", then hung until the supervisor killed it after
+    its stop timeout, its final snapshot never written. Logging from the handler has the same hazard."""
+
+    def handler(signum, _frame) -> None:
+        def work() -> None:
+            if note is not None:
+                note(signum)
+            event.set()
+
+        threading.Thread(target=work, name=f"signal-{signum}", daemon=True).start()
+
+    return handler
+
+
 class ServiceShell:
     """Session (client of the run's router), liveliness token, stats publisher, control channel."""
 
@@ -74,12 +93,11 @@ class ServiceShell:
                                                         control_handler(self._on_shutdown, self.reject))
         if install_signals:
             for sig in (signal.SIGTERM, signal.SIGINT):
-                signal.signal(sig, self._on_signal)
+                signal.signal(sig, signal_setter(self.stop, self._on_signal))
         log.info("%s/%s connected to %s (run %s)", service, service_id, connect, config.run)
 
-    def _on_signal(self, signum, _frame) -> None:
+    def _on_signal(self, signum: int) -> None:
         log.info("%s/%s: signal %d, stopping", self.service, self.id, signum)
-        self.stop.set()
 
     def _on_shutdown(self) -> None:
         log.info("%s/%s: shutdown requested over the bus", self.service, self.id)

@@ -33,6 +33,7 @@ import typer
 import zenoh
 
 from common.config import DEFAULT_ENDPOINT, BusConfig
+from common.service import signal_setter
 from common.wire import bus
 
 log = logging.getLogger("mac.router")
@@ -94,7 +95,7 @@ def router(
     """Run a Zenoh router alone (loopback by default) until SIGTERM or Ctrl-C."""
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda signum, _frame: stop.set())
+        signal.signal(sig, signal_setter(stop))  # never set an Event inside a handler
     try:
         tls = None
         if no_acl and acl is not None:

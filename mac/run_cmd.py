@@ -36,6 +36,7 @@ from common.runtime.runs import (
     secure_endpoint,
 )
 from common.runtime.supervisor import Supervisor
+from common.service import signal_setter
 from common.wire import protocol
 
 log = logging.getLogger("mac.run")
@@ -73,7 +74,7 @@ def supervise(config: RunConfig, config_file: Path, resume: bool, show_progress:
     (3: a service failed)."""
     sup = Supervisor(config, config_file, resume, lock_fd=lock_fd)
     for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: sup.stop_requested.set())
+        signal.signal(sig, signal_setter(sup.stop_requested))  # never set an Event inside a handler
     sup.start()
     live = None
     root = logging.getLogger()
