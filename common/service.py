@@ -135,6 +135,38 @@ class ServiceShell:
         self.close()
 
 
+class TokenBuckets:
+    """Token buckets by key, pure: `rate` tokens/s up to `burst`, a new key full. Callers hold their own lock.
+    At most `max_keys` keys: a spray of made-up keys starts the table over rather than growing it."""
+
+    def __init__(self, rate: float, burst: float, max_keys: int = 4096):
+        self.rate, self.burst, self.max_keys = rate, burst, max_keys
+        self._b: dict[str, tuple[float, float]] = {}  # key -> (tokens, at)
+
+    def level(self, key: str, now: float) -> float:
+        """The key's tokens now (refilled and stored)."""
+        if key not in self._b and len(self._b) >= self.max_keys:
+            self._b.clear()
+        tokens, at = self._b.get(key, (self.burst, now))
+        tokens = min(self.burst, tokens + (now - at) * self.rate)
+        self._b[key] = (tokens, now)
+        return tokens
+
+    def spend(self, key: str, n: float) -> None:
+        tokens, at = self._b[key]
+        self._b[key] = (tokens - n, at)
+
+    def take(self, key: str, n: float, now: float) -> bool:
+        """Spend n tokens if the key has them."""
+        if self.level(key, now) < n:
+            return False
+        self.spend(key, n)
+        return True
+
+    def forget(self, key: str) -> None:
+        self._b.pop(key, None)
+
+
 class RateMeter:
     """Events per second over the last reporting window."""
 

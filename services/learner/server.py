@@ -33,7 +33,7 @@ from common.persist import (
     load_generations,
     previous,
 )
-from common.service import RateMeter, ServiceShell
+from common.service import RateMeter, ServiceShell, TokenBuckets
 from common.stats import StatsBoard, number
 from common.wire import protocol
 
@@ -176,7 +176,7 @@ class LearnerServer:
         self.weights_queries_per_s = weights_queries_per_s
         self.weights_query_burst = max(1.0, weights_query_burst)
         self.weights_queries_refused = 0
-        self._query_tokens: dict[str, tuple[float, float]] = {}
+        self._query_tokens = TokenBuckets(weights_queries_per_s, self.weights_query_burst)
         self._query_lock = threading.Lock()
         self.policy_file = policy_file
         self.ddpg = ddpg
@@ -301,12 +301,7 @@ class LearnerServer:
             return True
         now = time.monotonic()
         with self._query_lock:
-            if who not in self._query_tokens and len(self._query_tokens) >= 4096:
-                self._query_tokens.clear()  # a spray of made-up source ids: start over rather than grow
-            tokens, at = self._query_tokens.get(who, (self.weights_query_burst, now))
-            tokens = min(self.weights_query_burst, tokens + (now - at) * self.weights_queries_per_s)
-            ok = tokens >= 1.0
-            self._query_tokens[who] = (tokens - 1.0 if ok else tokens, now)
+            ok = self._query_tokens.take(who, 1.0, now)
             if not ok:
                 self.weights_queries_refused += 1
                 k = self.weights_queries_refused

@@ -48,7 +48,7 @@ from common.persist import (
     load_generations,
     previous,
 )
-from common.service import RateMeter, ServiceShell
+from common.service import RateMeter, ServiceShell, TokenBuckets
 from common.wire import protocol
 from services.replay.log import ReplayLog, read_segments
 from services.replay.streams import StreamTracker
@@ -122,7 +122,7 @@ class ReplayServer:
         self.actors_expired = 0
         self.flow_pages = 1
         self._heard: dict[str, float] = {}  # actor id -> when its last message was admitted (monotonic)
-        self._tokens: dict[str, tuple[float, float]] = {}  # actor id -> (tokens, at)
+        self._tokens = TokenBuckets(max_rows_per_s_per_actor, 2.0 * max_rows_per_s_per_actor, max_keys=1 << 62)
         self._owner_idx: dict[str, int] = {}  # actor id -> the index its buffer slots are marked with
         self._held: dict[int, int] = {}  # index -> rows of that actor in the buffer
         self._next_idx = 0
@@ -252,8 +252,7 @@ class ReplayServer:
                 if n:
                     self._account(actor, pos, n)
                     if self.max_rows_per_s > 0:  # only stored rows spend tokens (not duplicates, not a gap's wait)
-                        tokens, at = self._tokens[actor]
-                        self._tokens[actor] = (tokens - n, at)
+                        self._tokens.spend(actor, n)
                     self.inserts.add(n)
                     self.per_actor[actor] = self.per_actor.get(actor, 0) + n
             ok = self.limiter.can_insert(1)
@@ -275,10 +274,7 @@ class ReplayServer:
         if actor not in self._heard and len(self._heard) >= self.max_actors:
             return self._refuse("quota", actor, f"{len(self._heard)} actor ids tracked already (max_actors)")
         if self.max_rows_per_s > 0:
-            tokens, at = self._tokens.get(actor, (2.0 * self.max_rows_per_s, now))
-            tokens = min(2.0 * self.max_rows_per_s, tokens + (now - at) * self.max_rows_per_s)
-            self._tokens[actor] = (tokens, now)
-            if n > tokens:
+            if n > self._tokens.level(actor, now):
                 return self._refuse("rate", actor, f"over {self.max_rows_per_s:g} rows/s")
         cap = self.buffer.capacity
         if self.max_share < 1.0 and self.buffer.size + n > cap:  # its rows would evict someone's
@@ -330,7 +326,7 @@ class ReplayServer:
             for actor, t in list(self._heard.items()):
                 if now - t > self.actor_expiry_s and self.tracker.expire(actor):
                     del self._heard[actor]
-                    self._tokens.pop(actor, None)
+                    self._tokens.forget(actor)
                     self.per_actor.pop(actor, None)
                     idx = self._owner_idx.pop(actor, None)
                     if idx is not None:  # its rows stay in the buffer, counted for nobody
