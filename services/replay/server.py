@@ -555,5 +555,12 @@ def _make_server(shell: ServiceShell, config: RunConfig, resume: bool) -> Replay
         actor_expiry_s=rc.actor_expiry_s, max_actors=rc.max_actors,
         max_rows_per_s_per_actor=rc.max_rows_per_s_per_actor, max_share_per_actor=rc.max_share_per_actor,
         reward_bound=protocol.reward_bound(config.env, ag.n_step) if rc.check_reward_bound else None,
-        max_n_step=ag.n_step, obs_bound=protocol.obs_bound(config.env) if rc.check_reward_bound else None,
+        max_n_step=ag.n_step, obs_bound=_tighter_obs_bound(config) if rc.check_reward_bound else None,
     )
+
+
+def _tighter_obs_bound(config: RunConfig) -> float | None:
+    """The env's observation bound where it is tighter than the decoder's MAX_ABS_OBS (state mode); None where it
+    is not (depth mode): the decoder already refused beyond it, so ingest need not scan the rows again."""
+    bound = protocol.obs_bound(config.env)
+    return bound if bound < protocol.MAX_ABS_OBS else None
