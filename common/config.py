@@ -70,6 +70,10 @@ class AgentConfig:
     min_size_to_sample: int = 1_000  # no update before the buffer holds this many transitions
     error_buffer: float = 64_000.0  # slack of the ratio, in sampled transitions
     capacity: int = 500_000  # Table 1
+    # Asymmetric actor-critic (Pinto et al. 2018): in depth mode the critics take the env's privileged state
+    # (carried beside every transition) and the action, the actor its vision input. Training-time only: the
+    # policy file holds the vision actor alone.
+    asymmetric: bool = False
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -187,6 +191,26 @@ class EvalConfig:
     max_episode_steps: int = 0  # time limit of a held-out episode; 0: [env]'s own
 
 
+# The evaluator's block: seeds it flies after every evaluation period, part of the tuning block (best.pt is chosen
+# on it, so it is looked at); final figures come from TEST_SEEDS.
+EVALUATOR_SEEDS = 950_000
+
+
+@dataclass(frozen=True)
+class EvaluatorConfig:
+    """The evaluator service of a run (`[evaluator]`, Acme's evaluator actor): every `every_s` seconds it takes the
+    newest weights, flies `episodes` held-out scenes from `seed` (normal start, deterministic policy) and publishes
+    the figures; the learner keeps the best evaluation's weights as learner/best.pt."""
+
+    enabled: bool = True
+    every_s: float = 120.0  # seconds between the ends of two evaluations
+    episodes: int = 10
+    seed: int = EVALUATOR_SEEDS  # scenes seed .. seed + episodes - 1; never a training seed (checked)
+    max_episode_steps: int = 0  # 0: [eval]'s, else [env]'s
+    nice: int = 10  # the process's niceness: evaluation yields the cores to training
+    torch_threads: int = 1
+
+
 @dataclass(frozen=True)
 class ActorConfig:
     envs_per_actor: int = 1
@@ -194,6 +218,7 @@ class ActorConfig:
     publish_interval_s: float = 0.5  # flush a partial batch after this long
     torch_threads: int = 1
     resend_buffer: int = 20_000  # transitions kept until the replay says they are durable; full: stop stepping
+    weights_period_s: float = 0.0  # take new weights at most this often (Acme's VariableClient period); 0: always
     vae_path: str = ""  # empty: the shipped VAE for env.depth_shape
 
 
@@ -269,6 +294,7 @@ class RunConfig:
     teacher: TeacherConfig = field(default_factory=TeacherConfig)
     distill: DistillConfig = field(default_factory=DistillConfig)
     actor: ActorConfig = field(default_factory=ActorConfig)
+    evaluator: EvaluatorConfig = field(default_factory=EvaluatorConfig)
     replay: ReplayConfig = field(default_factory=ReplayConfig)
     learner: LearnerConfig = field(default_factory=LearnerConfig)
     supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
@@ -293,6 +319,16 @@ class RunConfig:
         from common.agent.spec import ObsSpec
 
         return ObsSpec.of(self.env).dim
+
+    @property
+    def state_dim(self) -> int:
+        """The privileged state's width carried beside each transition: the env's state size with
+        `[agent] asymmetric` in depth mode, else 0 (none)."""
+        if not self.agent.asymmetric or self.env.obs_mode != "depth":
+            return 0
+        from common.agent.spec import ObsSpec
+
+        return ObsSpec(obs_mode="state").dim
 
 
 @dataclass(frozen=True)
@@ -328,6 +364,16 @@ class RunPaths:
     def policy(self) -> Path:
         """The learner's actor as a policy file (`mac eval --policy`), written with each checkpoint."""
         return self.root / "learner" / "policy.pt"
+
+    @property
+    def best(self) -> Path:
+        """The weights of the run's best held-out evaluation as a policy file (the learner keeps it)."""
+        return self.root / "learner" / "best.pt"
+
+    @property
+    def evals(self) -> Path:
+        """The evaluator's record: one JSON line per evaluation."""
+        return self.root / "evaluator" / "evals.jsonl"
 
     @property
     def snapshot(self) -> Path:
@@ -367,6 +413,9 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 # The same recipe run by the distributed service on the privileged state (no camera).
 PRESETS["mac-state"] = {**PRESETS["mac"], "env.obs_mode": "state", "actor.envs_per_actor": 4}
+# The recipe from pixels (`make up`'s): the `mac` rules and TD3, an asymmetric actor-critic (the critics read the
+# privileged state, the actor depth latents, xi and proprioception).
+PRESETS["pixels"] = {**PRESETS["mac"], "env.proprio": True, "agent.asymmetric": True}
 
 
 def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None,
@@ -447,6 +496,19 @@ def required_error_buffer(samples_per_insert: float, insert_batch: int, sample_b
 MIN_MESSAGE_SIZE = 4 * (1 << 24) + (1 << 20)
 
 
+def training_seeds(c: RunConfig) -> tuple[int, int]:
+    """[lo, hi) of the scene seeds a run trains on: the actors' (seed * 10 000 + actor * 100 + env) and the local
+    runner's (seed * 100 000 + env); every later episode draws from its env's own stream, not from a seed number."""
+    lo = min(c.seed * 10_000, c.seed * 100_000)
+    hi = max(c.seed * 10_000 + 100 * max(1, c.actors) + c.actor.envs_per_actor,
+             c.seed * 100_000 + max(c.teacher.n_envs, c.distill.n_envs))
+    return lo, hi
+
+
+def _overlaps(a: tuple[int, int], b: tuple[int, int]) -> bool:
+    return a[0] < b[1] and b[0] < a[1]
+
+
 def _validate(c: RunConfig) -> None:
     """Every rule in one place: ranges per field and the rules that tie fields together."""
     from common.agent.types import MAX_N_STEPS
@@ -467,6 +529,8 @@ def _validate(c: RunConfig) -> None:
     checks = [
         choice("env.morphology", e.morphology, MORPHOLOGIES),
         choice("env.obs_mode", e.obs_mode, OBS_MODES),
+        (not g.asymmetric or e.obs_mode == "depth",
+         "agent.asymmetric = true needs env.obs_mode = \"depth\": in state mode the actor already sees the state"),
         (c.listen.startswith("tls/") == c.bus.secure,
          f"listen = {c.listen!r} and bus.secure = {c.bus.secure}: a secure bus listens on tls/... only, "
          "a plain one on tcp/..."),
@@ -530,6 +594,16 @@ def _validate(c: RunConfig) -> None:
         rng("eval.n_envs", ev.n_envs, 1, 256),
         rng("eval.seed", ev.seed, 0, (1 << 31) - 1),
         rng("eval.max_episode_steps", ev.max_episode_steps, 0),
+        rng("evaluator.every_s", c.evaluator.every_s, 1.0),
+        rng("evaluator.episodes", c.evaluator.episodes, 1, 100_000),
+        rng("evaluator.seed", c.evaluator.seed, 0, (1 << 31) - 1),
+        rng("evaluator.max_episode_steps", c.evaluator.max_episode_steps, 0),
+        rng("evaluator.nice", c.evaluator.nice, 0, 19),
+        rng("evaluator.torch_threads", c.evaluator.torch_threads, 1),
+        rng("actor.weights_period_s", a.weights_period_s, 0.0),
+        (not _overlaps(training_seeds(c), (c.evaluator.seed, c.evaluator.seed + c.evaluator.episodes)),
+         f"evaluator.seed = {c.evaluator.seed}: its {c.evaluator.episodes} scenes overlap the run's training seeds "
+         f"{list(training_seeds(c))}; pick a block outside them"),
         rng("distill.rounds", d.rounds, 1),
         rng("distill.steps_per_round", d.steps_per_round, 1),
         rng("distill.n_envs", d.n_envs, 1, 256),

@@ -19,6 +19,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import zenoh
+
 from common.config import RunConfig
 from common.runtime import runlock
 from common.wire import bus, protocol
@@ -190,7 +192,8 @@ class RateMeter:
 
 PARENT_ENV = "MAC_PARENT_PID"  # set by the supervisor: its pid; the service dies with it
 
-FOLDER_SERVICES = ("replay", "learner")  # services that own a folder of the run (<run>/<name>/): one process each
+# services that own a folder of the run (<run>/<name>/): one process each
+FOLDER_SERVICES = ("replay", "learner", "evaluator")
 SERVICE_LOCK = "service.lock"
 SERVICE_BUSY_EXIT = 73  # (EX_CANTCREAT) another process holds the service's folder: a restart cannot help
 
@@ -272,3 +275,49 @@ def service_main(name: str, run: Callable[..., None], argv: list[str] | None = N
     config = load_config(args.config)
     lock_service_folder(name, config)  # the descriptor stays open: the folder is this process's until it exits
     run(config, connect=args.connect or [config.listen], service_id=args.id, resume=args.resume)
+
+
+class WeightsClient:
+    """A variable client (Acme's `VariableClient`): holds the newest weights seen on the bus (a subscriber, and
+    one query for a late joiner); `take()` hands them over once, without blocking, never an older version than
+    the last taken, and at most once every `period_s` seconds (0: whenever newer weights came)."""
+
+    def __init__(self, shell: ServiceShell, expected_shapes: dict, period_s: float = 0.0):
+        self.shell = shell
+        self.expected = expected_shapes
+        self.period_s = float(period_s)
+        self._taken_at = -float("inf")
+        self._lock = threading.Lock()
+        self._latest: tuple[int, dict] | None = None
+        self.version = 0
+        self._sub = shell.session.declare_subscriber(shell.keys.weights, self._on_sample)
+        shell.session.get(shell.keys.weights, handler=zenoh.handlers.Callback(self._on_reply), timeout=5.0)
+
+    def _offer(self, payload: bytes) -> None:
+        try:
+            version, tensors = protocol.decode_weights(payload, self.expected)
+        except protocol.ProtocolError as exc:
+            self.shell.reject("weights", exc)
+            return
+        with self._lock:
+            if self._latest is None or version > self._latest[0]:
+                self._latest = (version, tensors)
+
+    def _on_sample(self, sample) -> None:
+        self._offer(sample.payload.to_bytes())
+
+    def _on_reply(self, reply) -> None:
+        if reply.ok is not None:
+            self._offer(reply.ok.payload.to_bytes())
+
+    def take(self, now: float | None = None) -> tuple[int, dict] | None:
+        now = time.monotonic() if now is None else now
+        if now - self._taken_at < self.period_s:
+            return None
+        with self._lock:
+            latest, self._latest = self._latest, None
+        if latest is None or latest[0] < self.version or (latest[0] == self.version and self.version > 0):
+            return None
+        self.version = latest[0]
+        self._taken_at = now
+        return latest

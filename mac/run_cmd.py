@@ -48,9 +48,25 @@ def _fmt(x, spec: str) -> str:
 
 def progress_line(t: dict, max_steps: int) -> str:
     steps = f"{t['env_steps']:,}" + (f"/{max_steps:,}" if max_steps else "")
+    held_out = ""
+    if t.get("heldout_success") is not None:
+        held_out = (f"  held-out {_fmt(t['heldout_success'], '.0%')} (best {_fmt(t.get('best_success'), '.0%')}, "
+                    f"{t.get('evaluations', 0)} evals)")
     return (f"steps {steps}  {t['steps_per_s']:.0f} steps/s  updates {t['updates']:,} "
             f"({t['updates_per_s']:.0f}/s)  return {_fmt(t['mean_return'], '.1f')}  "
-            f"success {_fmt(t['success_rate'], '.0%')}  restarts {t['restarts']}")
+            f"success {_fmt(t['success_rate'], '.0%')}{held_out}  restarts {t['restarts']}")
+
+
+def best_policy_hint(config: RunConfig) -> str | None:
+    """Where the run's best policy is and the `mac eval` command that tries it on the test block (None: no file)."""
+    from common.config import TEST_SEEDS
+
+    paths = config.paths
+    best = paths.best if paths.best.exists() else paths.policy if paths.policy.exists() else None
+    if best is None:
+        return None
+    what = "best held-out policy" if best == paths.best else "latest policy (no evaluation yet)"
+    return f"{what}: {best}; try it: mac eval --policy {best} --seed {TEST_SEEDS} --episodes 30"
 
 
 def resolve_config(config_file: Path | None, resume: bool, overrides: dict, preset: str | None = None) -> RunConfig:
@@ -118,6 +134,9 @@ def supervise(config: RunConfig, config_file: Path, resume: bool, show_progress:
             root.handlers = saved_handlers
         sup.stop()
     log.info("run %s %s: %s", config.run, sup.status, progress_line(sup.totals(), config.max_steps))
+    hint = best_policy_hint(config)
+    if hint:
+        log.info("%s", hint)
     return 3 if sup.failed else 0
 
 
@@ -143,9 +162,10 @@ def up(
                                                     "--secure tls/127.0.0.1:7447), e.g. tcp/127.0.0.1:7447.")] = None,
     config: Annotated[Path | None, typer.Option(help="TOML config file; CLI options override it.")] = None,
     preset: Annotated[str | None, typer.Option(help="Recipe under the config file: paper (Table 1, the paper's "
-                                                    "episode rules), mac (the recommended recipe) or mac-state "
-                                                    "(mac's rules and the teacher's TD3 on the privileged state, "
-                                                    "no camera).")] = None,
+                                                    "episode rules), mac (the task rules and TD3 "
+                                                    "from pixels), pixels (mac with an asymmetric actor-critic and "
+                                                    "proprioception: the recipe that learns, make up's) or "
+                                                    "mac-state (mac on the privileged state, no camera).")] = None,
     device: Annotated[str | None, typer.Option(help="Learner device: cpu or cuda.")] = None,
     resume: Annotated[bool, typer.Option(help="Continue the run: checkpoint, replay snapshot, counters.")] = False,
     fresh: Annotated[bool, typer.Option(help="Discard what an older run left in the run folder and start anew.")]

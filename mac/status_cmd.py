@@ -25,6 +25,7 @@ def summarize(board: StatsBoard, run: str) -> dict:
         "actors": [{"id": i, **f} for i, f in actors],
         "replay": latest.get(("replay", "0"), {}),
         "learner": latest.get(("learner", "0"), {}),
+        "evaluator": latest.get(("evaluator", "0"), {}),
         "supervisor": latest.get(("supervisor", "0"), {}),
         "alive": sorted(board.alive()),
     }
@@ -51,7 +52,7 @@ def _table(summary: dict):
                        f(a.get("mean_return")), f(a.get("success_rate"), ".0%"), f(a.get("gap_pass_rate"), ".0%"),
                        f(a.get("policy_version"), ","))
     r, lrn = summary["replay"], summary["learner"]
-    services = Table(title="replay and learner")
+    services = Table(title="replay, learner and evaluator")
     for col in ("service", "figures"):
         services.add_column(col)
     services.add_row("replay", f"size {f(r.get('size'), ',')}/{f(r.get('capacity'), ',')}  inserts/s "
@@ -63,6 +64,14 @@ def _table(summary: dict):
                      f"version {f(lrn.get('policy_version'), ',')}  lag {f(lrn.get('lag_min'), ',')}/"
                      f"{f(lrn.get('lag_mean'))}/{f(lrn.get('lag_max'), ',')}  critic loss "
                      f"{f(lrn.get('losses_critic'), '.3g')}  actor loss {f(lrn.get('losses_actor'), '.3g')}")
+    ev = summary.get("evaluator") or {}
+    if ev:
+        hits = {k[len("eval_hit_"):]: v for k, v in ev.items() if k.startswith("eval_hit_") and v}
+        services.add_row("evaluator", f"held-out success {f(ev.get('eval_success_rate'), '.0%')} at "
+                         f"{f(ev.get('eval_env_steps'), ',')} env steps (version {f(ev.get('eval_version'), ',')})  "
+                         f"best {f(ev.get('best_success_rate'), '.0%')} (version {f(ev.get('best_version'), ',')})  "
+                         f"gap passes {f(ev.get('eval_gap_pass_rate'), '.0%')}  collisions {hits or '-'}  "
+                         f"evaluations {f(ev.get('evaluations'), ',')}  cpu {f(ev.get('cpu_share'), '.0%')}")
     return Group(actors, services)
 
 

@@ -13,6 +13,9 @@ weights); the local runner a `LearnerPolicy` (the learner's online actor, read u
 never modified). Before the first weights (version 0), and for the first `warmup_steps` env steps, the
 core acts uniformly at random. Actions are the policy's output plus noise, clipped to [-1, 1]. A row's
 `policy_version` is the version that chose its first action.
+
+With `state_fn` (asymmetric actor-critic), every row also carries the env's privileged state at its obs and at
+its next obs: `state_fn(envs) -> (n, state_dim)` is read after every reset and step, beside `obs_fn`.
 """
 
 from __future__ import annotations
@@ -92,11 +95,14 @@ class LearnerPolicy:
 class ActorCore:
     def __init__(self, envs: Sequence, obs_fn: Callable[[list], np.ndarray], policy: Policy,
                  noise: Noise | None, rng: np.random.Generator, n_step: int = 1, gamma: float = 0.95,
-                 warmup_steps: int = 0, episode_base: int = 0, stats_window: int = 20):
+                 warmup_steps: int = 0, episode_base: int = 0, stats_window: int = 20,
+                 state_fn: Callable[[Sequence], np.ndarray] | None = None):
         if not envs:
             raise ValueError("ActorCore needs at least one env")
         self.envs = list(envs)
         self.obs_fn = obs_fn  # raw observations (list) -> policy inputs (n, obs_dim) float32
+        self.state_fn = state_fn  # envs -> their privileged states (n, state_dim) float32, or None
+        self.state: np.ndarray | None = None
         self.policy = policy
         self.noise, self.rng = noise, rng  # noise None: the policy's actions as they are
         self.warmup_steps = int(warmup_steps)
@@ -129,6 +135,8 @@ class ActorCore:
         self._ep_return[:] = 0.0
         raw = [env.reset(seed=None if seeds is None else int(seeds[i]))[0] for i, env in enumerate(self.envs)]
         self.obs = self.obs_fn(raw)
+        if self.state_fn is not None:
+            self.state = self.state_fn(self.envs)
         for i in range(n):
             self.episode_ids[i] = self._new_episode_id()
             if self.noise is not None:
@@ -151,11 +159,14 @@ class ActorCore:
         version = self.policy.version
         results = [env.step(actions[i]) for i, env in enumerate(self.envs)]
         next_obs = self.obs_fn([r[0] for r in results])
+        next_state = self.state_fn(self.envs) if self.state_fn is not None else None
         rows, versions, episode_ids = [], [], []
         for i, (_, r, term, trunc, info) in enumerate(results):
             self._ep_return[i] += r
             self._versions[i].append(version)
-            done = self.nstep.add(i, self.obs[i], actions[i], r, next_obs[i].copy(), term, trunc)  # reset reuses it
+            states = (self.state[i], next_state[i].copy()) if next_state is not None else (None, None)
+            # (copies: a reset below reuses the rows of next_obs and next_state)
+            done = self.nstep.add(i, self.obs[i], actions[i], r, next_obs[i].copy(), term, trunc, *states)
             for row in done:
                 rows.append(row)
                 versions.append(self._versions[i].popleft())
@@ -170,9 +181,13 @@ class ActorCore:
                 self.episode_ids[i] = self._new_episode_id()
                 fresh, _ = self.envs[i].reset()
                 next_obs[i] = self.obs_fn([fresh])[0]
+                if next_state is not None:
+                    next_state[i] = self.state_fn([self.envs[i]])[0]
         self.obs = next_obs
+        self.state = next_state
         self.env_steps += len(self.envs)
-        return rows_to_batch(rows, self.obs.shape[1], ACT_DIM, versions, episode_ids)
+        return rows_to_batch(rows, self.obs.shape[1], ACT_DIM, versions, episode_ids,
+                             0 if next_state is None else next_state.shape[1])
 
     def stats(self) -> dict:
         """Counters and the means over the last `stats_window` episodes (None before the first)."""

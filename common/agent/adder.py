@@ -29,6 +29,8 @@ class NStepRow(NamedTuple):
     terminated: bool
     truncated: bool
     n_steps: int
+    state: np.ndarray | None = None  # the privileged state at obs and at next_obs (asymmetric critics)
+    next_state: np.ndarray | None = None
 
 
 class NStepAssembler:
@@ -40,24 +42,26 @@ class NStepAssembler:
         self.n, self.gamma = int(n), float(gamma)
         self._windows: list[deque] = [deque() for _ in range(n_envs)]
 
-    def _row(self, window: deque, next_obs, terminated: bool, truncated: bool) -> NStepRow:
-        obs, action = window[0][0], window[0][1]
+    def _row(self, window: deque, next_obs, terminated: bool, truncated: bool, next_state) -> NStepRow:
+        obs, action, _, state = window[0]
         ret = 0.0
-        for k, (_, _, r) in enumerate(window):
+        for k, (_, _, r, _) in enumerate(window):
             ret += self.gamma**k * r
-        return NStepRow(obs, action, ret, next_obs, terminated, truncated, len(window))
+        return NStepRow(obs, action, ret, next_obs, terminated, truncated, len(window), state, next_state)
 
-    def add(self, env: int, obs, action, reward: float, next_obs, terminated: bool, truncated: bool) -> list[NStepRow]:
-        """Record one env step; returns the rows that are complete now (0, 1 or up to n)."""
+    def add(self, env: int, obs, action, reward: float, next_obs, terminated: bool, truncated: bool,
+            state=None, next_state=None) -> list[NStepRow]:
+        """Record one env step; returns the rows that are complete now (0, 1 or up to n). `state` and
+        `next_state` (optional): the privileged state at obs and next_obs, carried like them."""
         w = self._windows[env]
-        w.append((obs, action, float(reward)))
+        w.append((obs, action, float(reward), state))
         out: list[NStepRow] = []
         if terminated or truncated:
             while w:
-                out.append(self._row(w, next_obs, bool(terminated), bool(truncated and not terminated)))
+                out.append(self._row(w, next_obs, bool(terminated), bool(truncated and not terminated), next_state))
                 w.popleft()
         elif len(w) == self.n:
-            out.append(self._row(w, next_obs, False, False))
+            out.append(self._row(w, next_obs, False, False, next_state))
             w.popleft()
         return out
 
@@ -69,11 +73,17 @@ class NStepAssembler:
         self._windows[env].clear()
 
 
-def rows_to_batch(rows: list[NStepRow], obs_dim: int, act_dim: int, versions=None, episode_ids=None) -> TransitionBatch:
-    """NStepRows (with an optional policy version and episode id per row) as one TransitionBatch."""
+def rows_to_batch(rows: list[NStepRow], obs_dim: int, act_dim: int, versions=None, episode_ids=None,
+                  state_dim: int = 0) -> TransitionBatch:
+    """NStepRows (with an optional policy version and episode id per row) as one TransitionBatch; with
+    `state_dim` > 0 every row must carry its state and next state."""
     k = len(rows)
     if k == 0:
-        return TransitionBatch.zeros(0, obs_dim, act_dim)
+        return TransitionBatch.zeros(0, obs_dim, act_dim, state_dim)
+    states = {}
+    if state_dim:
+        states = {"state": np.stack([r.state for r in rows]).astype(np.float32, copy=False),
+                  "next_state": np.stack([r.next_state for r in rows]).astype(np.float32, copy=False)}
     return TransitionBatch(
         obs=np.stack([r.obs for r in rows]).astype(np.float32, copy=False),
         action=np.stack([r.action for r in rows]).astype(np.float32, copy=False),
@@ -84,4 +94,5 @@ def rows_to_batch(rows: list[NStepRow], obs_dim: int, act_dim: int, versions=Non
         policy_version=np.zeros(k, np.int64) if versions is None else np.asarray(versions, np.int64),
         episode_id=np.zeros(k, np.int64) if episode_ids is None else np.asarray(episode_ids, np.int64),
         n_steps=np.array([r.n_steps for r in rows], np.uint8),
+        **states,
     )

@@ -5,6 +5,11 @@ target), target policy smoothing (clipped Gaussian noise on the target action) a
 and target updates. Rows with `n_steps` = k bootstrap with gamma^k (n-step returns); rows without
 that field are one-step.
 
+Asymmetric actor-critic (Pinto et al. 2018, `state_dim` > 0): the critics and their targets take the env's
+privileged state (`batch.state`, `batch.next_state`) and the action; the actor and its target take the
+observation (`batch.obs`, `batch.next_obs`): Q(s, a) is learned from the state, the actor maximises
+Q(s, pi(o)) and its gradient reaches the actor through the observation only.
+
 Calling loop::
 
     ddpg = DDPG(obs_dim=spec.dim, act_dim=ACT_DIM, config=AgentConfig(), device="cpu", seed=0)
@@ -36,6 +41,7 @@ class Batch(Protocol):
     reward: np.ndarray
     next_obs: np.ndarray
     terminated: np.ndarray
+    # state, next_state: (n, state_dim) float32, read when the core is asymmetric (state_dim > 0)
 
 
 def _adam(params, lr: float, weight_decay: float, impl: str) -> torch.optim.Adam:
@@ -55,9 +61,12 @@ class DDPG:
         config: AgentConfig | None = None,
         device: str | torch.device = "cpu",
         seed: int | None = None,
+        state_dim: int = 0,
     ):
         self.config = config = config or AgentConfig()
         self.obs_dim, self.act_dim = obs_dim, act_dim
+        self.state_dim = int(state_dim)  # > 0: asymmetric, the critics read the privileged state
+        critic_in = self.state_dim or obs_dim
         self.device = torch.device(device)
         if self.device.type == "cuda" and not torch.cuda.is_available():
             raise ValueError(f"device {device!r} asked for, but torch sees no CUDA GPU; use device='cpu'")
@@ -65,9 +74,9 @@ class DDPG:
             if seed is not None:
                 torch.manual_seed(seed)
             self.actor = Actor(obs_dim, act_dim, config.hidden).to(self.device)
-            self.critic = Critic(obs_dim, act_dim, config.hidden, config.critic_layer_norm).to(self.device)
+            self.critic = Critic(critic_in, act_dim, config.hidden, config.critic_layer_norm).to(self.device)
             self.twin = config.algo == "td3"
-            self.critic2 = (Critic(obs_dim, act_dim, config.hidden, config.critic_layer_norm).to(self.device)
+            self.critic2 = (Critic(critic_in, act_dim, config.hidden, config.critic_layer_norm).to(self.device)
                             if self.twin else None)
             self._noise_gen = torch.Generator(device=self.device)
             self._noise_gen.manual_seed(0 if seed is None else int(seed) + 1)
@@ -105,6 +114,11 @@ class DDPG:
         reward = self._tensor(batch.reward, "reward", (n,))
         next_obs = self._tensor(batch.next_obs, "next_obs", (n, self.obs_dim))
         terminated = self._tensor(batch.terminated, "terminated", (n,))
+        if self.state_dim:
+            state = self._tensor(getattr(batch, "state", None), "state", (n, self.state_dim))
+            next_state = self._tensor(getattr(batch, "next_state", None), "next_state", (n, self.state_dim))
+        else:
+            state, next_state = obs, next_obs
         steps = getattr(batch, "n_steps", None)
         if steps is None:
             discount = self._gamma_pow[1].expand(n)
@@ -112,11 +126,12 @@ class DDPG:
             if not isinstance(steps, np.ndarray) or steps.shape != (n,):
                 raise ValueError(f"batch.n_steps: expected a numpy array of shape {(n,)}, got {np.shape(steps)}")
             discount = self._gamma_pow[torch.from_numpy(steps.astype(np.int64)).to(self.device)]
-        return obs, action, reward, next_obs, terminated, discount
+        return obs, action, reward, next_obs, terminated, discount, state, next_state
 
     def _target_q(self, reward: torch.Tensor, terminated: torch.Tensor, next_obs: torch.Tensor,
-                  discount: torch.Tensor):
-        # Bootstrap through truncation (time limit) but not through termination (crash, goal).
+                  discount: torch.Tensor, next_state: torch.Tensor):
+        # Bootstrap through truncation (time limit) but not through termination (crash, goal). The target
+        # actor reads the observation, the target critics the state (the same tensor when not asymmetric).
         with torch.no_grad():
             next_action = self.actor_target(next_obs)
             if self.twin:
@@ -124,32 +139,33 @@ class DDPG:
                 eps = torch.randn(next_action.shape, generator=self._noise_gen, device=self.device)
                 eps = (eps * c.policy_noise).clamp(-c.noise_clip, c.noise_clip)
                 next_action = (next_action + eps).clamp(-1.0, 1.0)
-                q_next = torch.minimum(self.critic_target(next_obs, next_action),
-                                       self.critic2_target(next_obs, next_action))
+                q_next = torch.minimum(self.critic_target(next_state, next_action),
+                                       self.critic2_target(next_state, next_action))
             else:
-                q_next = self.critic_target(next_obs, next_action)
+                q_next = self.critic_target(next_state, next_action)
             not_done = 1.0 - terminated.to(torch.float32).unsqueeze(1)
             return reward.unsqueeze(1) + discount.unsqueeze(1) * not_done * q_next
 
     def target_q(self, batch: Batch) -> np.ndarray:
         """The critic's regression target r + gamma^k * (1 - terminated) * Q'(s', a'), shape (n, 1).
 
-        DDPG: Q' = the target critic, a' = pi'(s'). TD3: Q' = the smaller target critic and a' =
-        pi'(s') plus clipped noise (drawn from the core's own generator).
+        DDPG: Q' = the target critic, a' = pi'(o'). TD3: Q' = the smaller target critic and a' =
+        pi'(o') plus clipped noise (drawn from the core's own generator). s' is the next privileged state
+        when asymmetric, else the next observation o'.
         """
-        _, _, reward, next_obs, terminated, discount = self._tensors(batch)
-        return self._target_q(reward, terminated, next_obs, discount).cpu().numpy()
+        _, _, reward, next_obs, terminated, discount, _, next_state = self._tensors(batch)
+        return self._target_q(reward, terminated, next_obs, discount, next_state).cpu().numpy()
 
     def update(self, batch: Batch) -> dict[str, float]:
         """One critic step; an actor step and a Polyak step (every `policy_delay` updates for TD3)."""
-        obs, action, reward, next_obs, terminated, discount = self._tensors(batch)
-        target = self._target_q(reward, terminated, next_obs, discount)
+        obs, action, reward, next_obs, terminated, discount, state, next_state = self._tensors(batch)
+        target = self._target_q(reward, terminated, next_obs, discount, next_state)
 
-        q = self.critic(obs, action)
+        q = self.critic(state, action)
         td = q - target
         critic_loss = td.square().mean()
         if self.twin:
-            critic_loss = critic_loss + (self.critic2(obs, action) - target).square().mean()
+            critic_loss = critic_loss + (self.critic2(state, action) - target).square().mean()
         if not torch.isfinite(critic_loss):  # a poisoned batch or a diverged critic: change nothing
             return self._skip(critic_loss)
         self.critic_opt.zero_grad(set_to_none=True)
@@ -157,7 +173,7 @@ class DDPG:
         self.critic_opt.step()
 
         if not self.twin or self.updates % self.config.policy_delay == 0:
-            actor_loss = -self.critic(obs, self.actor(obs)).mean()
+            actor_loss = -self.critic(state, self.actor(obs)).mean()
             if not torch.isfinite(actor_loss):
                 return self._skip(actor_loss)
             self.actor_opt.zero_grad(set_to_none=True)
@@ -196,6 +212,7 @@ class DDPG:
         return {
             "obs_dim": self.obs_dim,
             "act_dim": self.act_dim,
+            "state_dim": self.state_dim,
             "config": dataclasses.asdict(self.config),
             "updates": self.updates,
             "actor": self.actor.state_dict(),
@@ -210,10 +227,11 @@ class DDPG:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore from :meth:`state_dict`; dims and hidden sizes must match this instance."""
-        got = (state.get("obs_dim"), state.get("act_dim"), tuple(state.get("config", {}).get("hidden", ())))
-        want = (self.obs_dim, self.act_dim, self.config.hidden)
+        got = (state.get("obs_dim"), state.get("act_dim"), state.get("state_dim", 0),
+               tuple(state.get("config", {}).get("hidden", ())))
+        want = (self.obs_dim, self.act_dim, self.state_dim, self.config.hidden)
         if got != want:
-            raise ValueError(f"DDPG state: expected (obs_dim, act_dim, hidden) = {want}, got {got}")
+            raise ValueError(f"DDPG state: expected (obs_dim, act_dim, state_dim, hidden) = {want}, got {got}")
         names = ["actor", "critic", "actor_target", "critic_target", "actor_opt", "critic_opt"]
         if self.twin:
             names += ["critic2", "critic2_target"]

@@ -49,3 +49,9 @@ OBS_DIM = ObsSpec().dim  # the paper's policy input (depth, no proprioception): 
 def state_obs(raw: list) -> np.ndarray:
     """State-mode observations as the policy's input batch (no camera, no encoder)."""
     return np.stack(raw).astype(np.float32, copy=False)
+
+
+def privileged_states(envs) -> np.ndarray:
+    """The privileged state of every env now, (n, STATE_DIM) float32: the asymmetric critics' input (an actor core's
+    `state_fn`; depth-mode envs compute it without rendering)."""
+    return np.stack([env.unwrapped.privileged_state() for env in envs]).astype(np.float32, copy=False)

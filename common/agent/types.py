@@ -33,14 +33,27 @@ class TransitionBatch:
     policy_version: np.ndarray  # (n,) int64
     episode_id: np.ndarray  # (n,) int64
     n_steps: np.ndarray  # (n,) uint8, >= 1
+    # The env's privileged state at obs and at next_obs (asymmetric actor-critic: the critics read it, the
+    # actor never does); (n, state_dim) float32, state_dim 0 when the run does not carry it.
+    state: np.ndarray | None = None  # None: no privileged state (stored as (n, 0))
+    next_state: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        for f in ("state", "next_state"):
+            if getattr(self, f) is None:
+                object.__setattr__(self, f, np.zeros((len(self.reward), 0), np.float32))
+
+    @property
+    def state_dim(self) -> int:
+        return int(self.state.shape[1]) if self.state.ndim == 2 else 0
 
     def __len__(self) -> int:
         return int(self.obs.shape[0])
 
     @classmethod
-    def zeros(cls, n: int, obs_dim: int, act_dim: int = ACT_DIM) -> TransitionBatch:
+    def zeros(cls, n: int, obs_dim: int, act_dim: int = ACT_DIM, state_dim: int = 0) -> TransitionBatch:
         """n zero rows (one-step rows: ``n_steps`` is 1)."""
-        b = cls(**{f: np.zeros((n, *field_tail(f, obs_dim, act_dim)), d) for f, d in FIELD_DTYPES.items()})
+        b = cls(**{f: np.zeros((n, *field_tail(f, obs_dim, act_dim, state_dim)), d) for f, d in FIELD_DTYPES.items()})
         b.n_steps[:] = 1
         return b
 
@@ -67,13 +80,18 @@ FIELD_DTYPES: dict[str, np.dtype] = {
     "policy_version": np.dtype("<i8"),
     "episode_id": np.dtype("<i8"),
     "n_steps": np.dtype("|u1"),
+    "state": np.dtype("<f4"),
+    "next_state": np.dtype("<f4"),
 }
+MATRIX_FIELDS = ("obs", "next_obs", "action", "state", "next_state")  # two-dimensional fields; the rest are (n,)
 
 
-def field_tail(field: str, obs_dim: int, act_dim: int) -> tuple[int, ...]:
-    """Per-row shape of a TransitionBatch field: ``(obs_dim,)``, ``(act_dim,)`` or ``()``."""
+def field_tail(field: str, obs_dim: int, act_dim: int, state_dim: int = 0) -> tuple[int, ...]:
+    """Per-row shape of a TransitionBatch field: ``(obs_dim,)``, ``(act_dim,)``, ``(state_dim,)`` or ``()``."""
     if field in ("obs", "next_obs"):
         return (obs_dim,)
     if field == "action":
         return (act_dim,)
+    if field in ("state", "next_state"):
+        return (state_dim,)
     return ()

@@ -61,6 +61,12 @@ class Child:
         return self.proc.pid if self.proc is not None else None
 
 
+def default_layout(config: RunConfig) -> list[tuple[str, str]]:
+    """The services of a whole run: replay, learner, N actors and, with `[evaluator] enabled`, the evaluator."""
+    layout = [("replay", "0"), ("learner", "0")] + [("actor", str(i)) for i in range(config.actors)]
+    return layout + ([("evaluator", "0")] if config.evaluator.enabled else [])
+
+
 class Supervisor:
     """Starts, watches, restarts and stops a run's services."""
 
@@ -77,8 +83,8 @@ class Supervisor:
         self.stop_requested = threading.Event()
         self.status = "starting"
         self.board: StatsBoard | None = None
-        if layout is None:  # the whole program: replay, learner, N actors
-            layout = [("replay", "0"), ("learner", "0")] + [("actor", str(i)) for i in range(config.actors)]
+        if layout is None:  # the whole program: replay, learner, N actors (and the evaluator)
+            layout = default_layout(config)
         self.children = [Child(service, sid) for service, sid in layout]
         self.session = None
 
@@ -193,7 +199,7 @@ class Supervisor:
         self.status = "stopping"
         self.write_state()  # never raises: a full disk must not keep the children from being stopped
         timeout = self.config.supervisor.stop_timeout_s
-        for group in ("actor", "learner", "replay"):
+        for group in ("evaluator", "actor", "learner", "replay"):
             members = [c for c in self.children if c.service == group and c.proc is not None]
             for c in members:
                 if c.proc.poll() is None:
@@ -252,6 +258,7 @@ class Supervisor:
         stats = self.snapshot_stats()
         replay = stats.get(("replay", "0"), {})
         learner = stats.get(("learner", "0"), {})
+        evaluator = stats.get(("evaluator", "0"), {})
         actors = [v for (s, _), v in stats.items() if s == "actor"]
         returns = [number(a, "mean_return", None) for a in actors]
         returns = [r for r in returns if r is not None]
@@ -265,4 +272,7 @@ class Supervisor:
             "mean_return": sum(returns) / len(returns) if returns else None,
             "success_rate": sum(success) / len(success) if success else None,
             "restarts": sum(c.restarts for c in self.children),
+            "heldout_success": number(evaluator, "eval_success_rate", None),
+            "best_success": number(evaluator, "best_success_rate", None),
+            "evaluations": int(number(evaluator, "evaluations")),
         }

@@ -320,7 +320,16 @@ def _grants(run: str, actors: Iterable[str]) -> dict[str, list[tuple[str, str, s
             ("serve", k.weights, k.weights),
             ("subscribe", k.stats("actor", "*"), k.stats("actor", "*")),
             ("watch", k.alive_all, k.alive_all),  # StatsBoard watches every service's token
+            ("subscribe", k.evaluation, k.evaluation),  # the evaluator's results: best.pt
             *service("learner", "*"),
+        ],
+        "evaluator": [
+            ("subscribe", k.weights, k.weights),
+            ("query", k.weights, k.weights),
+            ("put", k.evaluation, k.evaluation),
+            ("subscribe", k.stats("replay", "*"), k.stats("replay", "*")),  # env steps of the run
+            ("watch", k.alive_all, k.alive_all),
+            *service("evaluator", "*"),
         ],
         "operator": [
             ("put", k.control, k.control),

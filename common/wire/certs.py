@@ -41,7 +41,7 @@ from common.wire.bus import TlsFiles
 
 log = logging.getLogger(__name__)
 
-SERVICE_IDENTITIES = ("router", "replay", "learner", "operator")
+SERVICE_IDENTITIES = ("router", "replay", "learner", "evaluator", "operator")
 ROUTER = "router"  # the one identity that listens: the only server certificate
 CA_NAME = "ca"
 ACL_FILE = "acl.json"  # the router's access control for one run, next to the certificates

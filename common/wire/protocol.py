@@ -26,12 +26,16 @@ from common.agent.types import (  # noqa: F401
     ACT_DIM,
     FIELD_DTYPES,
     FIELD_NAMES,
+    MATRIX_FIELDS,
     MAX_N_STEPS,
     TransitionBatch,
     field_tail,
 )
 
-SCHEMA_VERSION = 3  # 2: transitions carry n_steps (n-step returns); 3: stream numbers, durable watermarks
+# 2: transitions carry n_steps (n-step returns); 3: stream numbers, durable watermarks; 4: the privileged state
+# and next state beside every transition (asymmetric actor-critic; width 0 when a run does not carry them) and
+# the evaluator's results
+SCHEMA_VERSION = 4
 
 MAX_BATCH = 4096
 # Declared ranges of transition values: actions are in [-1, 1]; an n-step reward of the env's terms
@@ -65,6 +69,15 @@ def obs_bound(env: Any) -> float:
 
         return float(STATE_BOUND)
     return MAX_ABS_OBS
+
+
+def state_bound() -> float:
+    """The largest |privileged state entry| (the env clips every entry to ``STATE_BOUND``)."""
+    from common.sim.env import STATE_BOUND
+
+    return float(STATE_BOUND)
+
+
 MAX_NAME_LEN = 64
 MAX_WEIGHT_TENSORS = 64
 MAX_WEIGHT_ELEMENTS = 1 << 24  # total float32 elements in one weights message (64 MiB)
@@ -161,6 +174,11 @@ class Keys:
     def flow(self) -> str:
         """Replay -> actors back-pressure (``encode_flow``)."""
         return f"{self.prefix}/replay/flow"
+
+    @property
+    def evaluation(self) -> str:
+        """Evaluator -> learner: each held-out evaluation with the weights it flew (``encode_evaluation``)."""
+        return f"{self.prefix}/evaluator/result"
 
     def service_and_id(self, key: object) -> tuple[str, str]:
         """``(service, id)`` from a ``stats/<service>/<id>`` or ``alive/<service>/<id>`` key."""
@@ -304,16 +322,19 @@ def _batch_to_wire(batch: TransitionBatch) -> dict[str, Any]:
     n = len(batch)
     for f in FIELD_NAMES:
         arr = getattr(batch, f)
-        want_ndim = 2 if f in ("obs", "next_obs", "action") else 1
+        want_ndim = 2 if f in MATRIX_FIELDS else 1
         if not isinstance(arr, np.ndarray) or arr.ndim != want_ndim or arr.shape[0] != n:
             got = getattr(arr, "shape", type(arr).__name__)
             raise ValueError(f"TransitionBatch.{f}: expected {want_ndim}-d with {n} rows, got {got}")
     if batch.next_obs.shape != batch.obs.shape:
         raise ValueError(f"TransitionBatch: next_obs shape {batch.next_obs.shape} != obs {batch.obs.shape}")
+    if batch.next_state.shape != batch.state.shape:
+        raise ValueError(f"TransitionBatch: next_state shape {batch.next_state.shape} != state {batch.state.shape}")
     return {f: _array_to_wire(getattr(batch, f), FIELD_DTYPES[f], f) for f in FIELD_NAMES}
 
 
-def _batch_from_wire(obj: object, obs_dim: int, act_dim: int, max_batch: int, copy: bool) -> TransitionBatch:
+def _batch_from_wire(obj: object, obs_dim: int, act_dim: int, max_batch: int, copy: bool,
+                     state_dim: int = 0) -> TransitionBatch:
     if type(obj) is not dict or len(obj) != len(FIELD_NAMES):
         got = _short(sorted(map(str, obj))) if isinstance(obj, dict) else type(obj).__name__
         raise ProtocolError(f"fields: expected {list(FIELD_NAMES)}, got {got}")
@@ -323,7 +344,7 @@ def _batch_from_wire(obj: object, obs_dim: int, act_dim: int, max_batch: int, co
         if f not in obj:
             raise ProtocolError(f"fields: missing {f!r}, got {_short(sorted(map(str, obj)))}")
         dtype, shape, data = _array_header(obj[f], f, _ALLOWED_DTYPES[f])
-        tail = field_tail(f, obs_dim, act_dim)
+        tail = field_tail(f, obs_dim, act_dim, state_dim)
         if len(shape) != 1 + len(tail) or tuple(shape[1:]) != tail or not 1 <= shape[0] <= max_batch:
             want = ", ".join(["n", *map(str, tail)])
             raise ProtocolError(
@@ -334,7 +355,8 @@ def _batch_from_wire(obj: object, obs_dim: int, act_dim: int, max_batch: int, co
         elif shape[0] != n:
             raise ProtocolError(f"{f}: expected {n} rows like the other fields, got {shape[0]}")
         arrays[f] = _array_body(f, dtype, shape, data, copy)
-    for f, bound in (("reward", MAX_ABS_REWARD), ("obs", MAX_ABS_OBS), ("next_obs", MAX_ABS_OBS), ("action", 1.0)):
+    for f, bound in (("reward", MAX_ABS_REWARD), ("obs", MAX_ABS_OBS), ("next_obs", MAX_ABS_OBS), ("action", 1.0),
+                     ("state", MAX_ABS_OBS), ("next_state", MAX_ABS_OBS)):
         a = arrays[f]
         if a.size and float(np.abs(a).max()) > bound:
             raise ProtocolError(f"{f}: values must lie in [-{bound:g}, {bound:g}], got {float(np.abs(a).max()):.3g}")
@@ -374,13 +396,14 @@ def encode_transitions(actor_id: str, batch: TransitionBatch, stream: Stream | N
 
 
 def decode_transition_message(
-    payload: bytes, obs_dim: int, act_dim: int, max_batch: int = MAX_BATCH, copy: bool = False
+    payload: bytes, obs_dim: int, act_dim: int, max_batch: int = MAX_BATCH, copy: bool = False, state_dim: int = 0
 ) -> TransitionsMessage:
-    """Actor id, batch and stream position; raises ProtocolError on anything malformed."""
+    """Actor id, batch and stream position; raises ProtocolError on anything malformed. ``state_dim``: the width
+    of the privileged state the run carries (0: none)."""
     msg = _unpack(payload, "transitions")
     actor = _get_name(msg, "actor")
     stream = msg.get("stream")
-    batch = _batch_from_wire(msg.get("fields"), obs_dim, act_dim, max_batch, copy)
+    batch = _batch_from_wire(msg.get("fields"), obs_dim, act_dim, max_batch, copy, state_dim)
     if stream is not None:
         problem = stream_problem(stream, len(batch))
         if problem:
@@ -402,10 +425,10 @@ def stream_problem(stream: object, n: int) -> str:
 
 
 def decode_transitions(
-    payload: bytes, obs_dim: int, act_dim: int, max_batch: int = MAX_BATCH, copy: bool = False
+    payload: bytes, obs_dim: int, act_dim: int, max_batch: int = MAX_BATCH, copy: bool = False, state_dim: int = 0
 ) -> tuple[str, TransitionBatch]:
     """``(actor_id, batch)``; raises ProtocolError on anything malformed."""
-    m = decode_transition_message(payload, obs_dim, act_dim, max_batch, copy)
+    m = decode_transition_message(payload, obs_dim, act_dim, max_batch, copy, state_dim)
     return m.actor, m.batch
 
 
@@ -440,7 +463,7 @@ def encode_sample_reply(request_id: int, batch: TransitionBatch | None, reason: 
 
 
 def decode_sample_reply(
-    payload: bytes, obs_dim: int, act_dim: int, max_batch: int = MAX_BATCH, copy: bool = True
+    payload: bytes, obs_dim: int, act_dim: int, max_batch: int = MAX_BATCH, copy: bool = True, state_dim: int = 0
 ) -> SampleReply:
     """Decoded arrays are writable copies by default (the learner hands them to torch)."""
     msg = _unpack(payload, "sample_reply")
@@ -455,7 +478,7 @@ def decode_sample_reply(
         if not reason:
             raise ProtocolError("sample_reply without a batch must say why (empty reason)")
         return SampleReply(request_id, None, reason)
-    return SampleReply(request_id, _batch_from_wire(fields_obj, obs_dim, act_dim, max_batch, copy), reason)
+    return SampleReply(request_id, _batch_from_wire(fields_obj, obs_dim, act_dim, max_batch, copy, state_dim), reason)
 
 
 # ----------------------------------------------------------------------------------------- weights
@@ -507,6 +530,62 @@ def decode_weights(
             raise ProtocolError(f"tensors: expected at most {MAX_WEIGHT_ELEMENTS} elements in total")
         out[name] = _array_body(name, dtype, shape, data, copy=True)
     return version, out
+
+
+# -------------------------------------------------------------------------------------- evaluation
+
+# The figures an evaluation message carries: rates in [0, 1], counts, and the env steps / wall time it was taken at.
+EVAL_RATES = ("success_rate", "gap_pass_rate", "collision_rate", "timeout_rate", "out_of_bounds_rate")
+MAX_EVAL_EPISODES = 100_000
+
+
+class Evaluation(NamedTuple):
+    version: int  # the weights version flown
+    episodes: int
+    seed: int  # first scene seed of the block
+    env_steps: int  # env steps of the run when the weights were taken
+    figures: dict[str, float]  # EVAL_RATES and mean_return
+    tensors: dict[str, np.ndarray]  # the actor's weights that were flown
+
+
+def encode_evaluation(version: int, episodes: int, seed: int, env_steps: int, figures: Mapping[str, float],
+                      tensors: Mapping[str, np.ndarray]) -> bytes:
+    """A held-out evaluation of weights `version` over `episodes` scenes from `seed`, with those weights."""
+    for name, x, hi in (("version", version, _INT_MAX), ("episodes", episodes, MAX_EVAL_EPISODES),
+                        ("seed", seed, _INT_MAX), ("env_steps", env_steps, MAX_STREAM_ROW)):
+        if type(x) is not int or not (1 if name == "episodes" else 0) <= x <= hi:
+            raise ValueError(f"{name}: expected an int in range, got {x!r}")
+    figs = {}
+    for k in (*EVAL_RATES, "mean_return"):
+        x = float(figures[k])
+        if not math.isfinite(x) or (k in EVAL_RATES and not 0.0 <= x <= 1.0) or abs(x) > MAX_ABS_REWARD * 1e3:
+            raise ValueError(f"{k}: expected a finite figure (a rate in [0, 1]), got {x!r}")
+        figs[k] = x
+    weights = msgpack.unpackb(encode_weights(version, tensors), raw=False)["tensors"]
+    return _pack("evaluation", {"version": version, "episodes": episodes, "seed": seed, "env_steps": env_steps,
+                                "figures": figs, "tensors": weights})
+
+
+def decode_evaluation(payload: bytes, expected: Mapping[str, tuple[int, ...]]) -> Evaluation:
+    """Checked like every message: ints in range, rates in [0, 1], the weights' names and shapes as `expected`."""
+    msg = _unpack(payload, "evaluation")
+    version = _get_int(msg, "version", 0, _INT_MAX)
+    episodes = _get_int(msg, "episodes", 1, MAX_EVAL_EPISODES)
+    seed = _get_int(msg, "seed", 0, _INT_MAX)
+    env_steps = _get_int(msg, "env_steps", 0, MAX_STREAM_ROW)
+    raw = msg.get("figures")
+    if type(raw) is not dict:
+        raise ProtocolError(f"figures: expected a map, got {_short(raw)}")
+    figures = {}
+    for k in (*EVAL_RATES, "mean_return"):
+        x = raw.get(k)
+        if type(x) not in (int, float) or not math.isfinite(x) or abs(x) > MAX_ABS_REWARD * 1e3 or (
+                k in EVAL_RATES and not 0.0 <= x <= 1.0):
+            raise ProtocolError(f"figures.{k}: expected a finite number (a rate in [0, 1]), got {_short(x)}")
+        figures[k] = float(x)
+    inner = _pack("weights", {"version": version, "tensors": msg.get("tensors")})
+    _, tensors = decode_weights(inner, expected)
+    return Evaluation(version, episodes, seed, env_steps, figures, tensors)
 
 
 # ------------------------------------------------------------------------------------ stats/control

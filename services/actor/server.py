@@ -24,52 +24,14 @@ import torch
 import zenoh
 
 from common.agent.actor import ActorCore, NetPolicy, Noise
-from common.agent.spec import state_obs
+from common.agent.spec import privileged_states, state_obs
 from common.config import RunConfig
 from common.nets.vae import DepthEncoder
-from common.service import RateMeter, ServiceShell
+from common.service import RateMeter, ServiceShell, WeightsClient
 from common.wire import protocol
 from common.wire.protocol import ACT_DIM, FIELD_NAMES, TransitionBatch
 
 log = logging.getLogger(__name__)
-
-
-class WeightsClient:
-    """Holds the newest weights seen on the bus; `take()` hands them over once, without blocking."""
-
-    def __init__(self, shell: ServiceShell, expected_shapes: dict):
-        self.shell = shell
-        self.expected = expected_shapes
-        self._lock = threading.Lock()
-        self._latest: tuple[int, dict] | None = None
-        self.version = 0
-        self._sub = shell.session.declare_subscriber(shell.keys.weights, self._on_sample)
-        shell.session.get(shell.keys.weights, handler=zenoh.handlers.Callback(self._on_reply), timeout=5.0)
-
-    def _offer(self, payload: bytes) -> None:
-        try:
-            version, tensors = protocol.decode_weights(payload, self.expected)
-        except protocol.ProtocolError as exc:
-            self.shell.reject("weights", exc)
-            return
-        with self._lock:
-            if self._latest is None or version > self._latest[0]:
-                self._latest = (version, tensors)
-
-    def _on_sample(self, sample) -> None:
-        self._offer(sample.payload.to_bytes())
-
-    def _on_reply(self, reply) -> None:
-        if reply.ok is not None:
-            self._offer(reply.ok.payload.to_bytes())
-
-    def take(self) -> tuple[int, dict] | None:
-        with self._lock:
-            latest, self._latest = self._latest, None
-        if latest is None or latest[0] < self.version or (latest[0] == self.version and self.version > 0):
-            return None
-        self.version = latest[0]
-        return latest
 
 
 class TransitionWriter:
@@ -80,11 +42,12 @@ class TransitionWriter:
     them again (`resend`). `full_backlog()` tells the loop to stop stepping meanwhile.
     """
 
-    def __init__(self, shell: ServiceShell, actor_id: str, rows: int, resend_rows: int, obs_dim: int):
+    def __init__(self, shell: ServiceShell, actor_id: str, rows: int, resend_rows: int, obs_dim: int,
+                 state_dim: int = 0):
         self.actor_id = actor_id
         self.rows = rows
         self.resend_rows = resend_rows
-        self.buf = TransitionBatch.zeros(rows, obs_dim, ACT_DIM)
+        self.buf = TransitionBatch.zeros(rows, obs_dim, ACT_DIM, state_dim)
         self.n = 0
         self.published = 0
         self.resent = 0
@@ -177,8 +140,9 @@ class ActorServer:
         episode_base = (actor_index << 40) | ((int(time.time()) & 0xFFFF) << 24)
         self.core = ActorCore(envs, obs_fn, self.policy, Noise(ag.noise, ag.noise_sigma, ag.ou_theta, len(envs), rng),
                               rng, n_step=ag.n_step, gamma=ag.gamma, warmup_steps=ag.warmup_steps,
-                              episode_base=episode_base)
-        self.writer = TransitionWriter(shell, shell.id, ac.publish_batch, ac.resend_buffer, self.obs_dim)
+                              episode_base=episode_base, state_fn=privileged_states if config.state_dim else None)
+        self.writer = TransitionWriter(shell, shell.id, ac.publish_batch, ac.resend_buffer, self.obs_dim,
+                                       config.state_dim)
         self.publish_interval_s = ac.publish_interval_s
         self.insert_ok = True
         self._flow_lock = threading.Lock()

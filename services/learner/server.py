@@ -98,9 +98,10 @@ class PrefetchSampler:
     """Keeps `depth` sample queries in flight; decoded replies land in a queue for the update loop."""
 
     def __init__(self, shell: ServiceShell, batch_size: int, depth: int, batches_per_query: int = 1,
-                 timeout_s: float = 2.0, obs_dim: int = OBS_DIM):
+                 timeout_s: float = 2.0, obs_dim: int = OBS_DIM, state_dim: int = 0):
         self.shell = shell
         self.obs_dim = obs_dim
+        self.state_dim = state_dim
         self.batch_size = batch_size
         self.depth = depth
         # One query may carry k uniform batches (k * batch_size rows drawn with replacement, split
@@ -119,7 +120,8 @@ class PrefetchSampler:
             self.shell.reject("sample reply", RuntimeError(reply.err.payload.to_bytes()[:200]))
             return
         try:
-            msg = protocol.decode_sample_reply(reply.ok.payload.to_bytes(), self.obs_dim, ACT_DIM)
+            msg = protocol.decode_sample_reply(reply.ok.payload.to_bytes(), self.obs_dim, ACT_DIM,
+                                               state_dim=self.state_dim)
         except protocol.ProtocolError as exc:
             self.shell.reject("sample reply", exc)
             return
@@ -167,7 +169,7 @@ class LearnerServer:
     def __init__(self, shell: ServiceShell, ddpg: DDPG, sampler: PrefetchSampler, publish_every: int,
                  checkpoint_file: Path, checkpoint_interval_s: float, log_every: int, tb_dir: Path | None,
                  resume: bool, policy_file: Path | None = None, weights_queries_per_s: float = 0.0,
-                 weights_query_burst: float = 10.0):
+                 weights_query_burst: float = 10.0, best_file: Path | None = None):
         self.shell = shell
         # `weights` queries: each answer is the full weights message (up to 64 MiB), so they are rate limited
         # per querier (token bucket; a querier is its source id when it sends one, Zenoh names it no other way,
@@ -211,6 +213,19 @@ class LearnerServer:
         self._pub = s.declare_publisher(keys.weights, congestion_control=zenoh.CongestionControl.DROP)
         self._weights_q = s.declare_queryable(keys.weights, self._on_weights_query)
         self._actor_stats = StatsBoard(s, shell.config.run, services="actor", on_reject=shell.reject)
+        # best.pt: the weights of the best held-out evaluation (the evaluator sends each one with its weights)
+        self.best_file = best_file
+        self.best_success: float | None = None
+        self.best_version: int | None = None
+        self.best_writes = 0
+        self._best_lock = threading.Lock()
+        self._shapes = {k: tuple(v.shape) for k, v in ddpg.actor.state_dict().items()}
+        if best_file is not None:
+            if resume:
+                self._read_best()
+            else:
+                best_file.unlink(missing_ok=True)
+            self._eval_sub = s.declare_subscriber(keys.evaluation, self._on_evaluation)
         self._tb = None
         self._tb_dir = tb_dir
         self._tb_retry_at = 0.0
@@ -275,6 +290,47 @@ class LearnerServer:
         self.persist.write(self.policy_file, lambda tmp: save_policy(tmp, actor, env.obs_mode, settings, meta),
                            "policy file")
 
+    def _read_best(self) -> None:
+        from common.nets.policy_file import PolicyFileError, load_policy
+
+        if not self.best_file.exists():
+            return
+        try:
+            meta = load_policy(self.best_file).meta
+            self.best_success, self.best_version = float(meta["eval"]["success_rate"]), int(meta["version"])
+        except (PolicyFileError, KeyError, TypeError, ValueError) as exc:
+            log.warning("learner: %s is unreadable (%s); the next evaluation replaces it", self.best_file, exc)
+
+    def _on_evaluation(self, sample) -> None:
+        try:
+            ev = protocol.decode_evaluation(sample.payload.to_bytes(), self._shapes)
+        except protocol.ProtocolError as exc:
+            self.shell.reject("evaluation", exc)
+            return
+        with self._best_lock:  # Zenoh may call in from several threads
+            if self.best_success is not None and ev.figures["success_rate"] <= self.best_success:
+                return  # only a strictly better evaluation replaces best.pt
+            if self._write_best(ev):
+                self.best_success, self.best_version = ev.figures["success_rate"], ev.version
+                self.best_writes += 1
+                log.info("learner: best.pt now version %d (held-out success %.2f over %d scenes from seed %d)",
+                         ev.version, ev.figures["success_rate"], ev.episodes, ev.seed)
+
+    def _write_best(self, ev: protocol.Evaluation) -> bool:
+        """The evaluated actor as a policy file, replaced atomically (a reader sees the old or the new file)."""
+        from common.nets.policy import Actor, load_actor_weights
+        from common.nets.policy_file import policy_meta, policy_settings, save_policy
+
+        d, cfg = self.ddpg, self.shell.config
+        actor = Actor(d.obs_dim, d.act_dim, tuple(d.config.hidden))
+        load_actor_weights(actor, ev.tensors)
+        meta = policy_meta("distributed", cfg.seed, ev.env_steps, run=cfg.run, version=ev.version,
+                           vae_path=cfg.actor.vae_path,
+                           eval={"episodes": ev.episodes, "seed": ev.seed, **ev.figures})
+        settings = policy_settings(cfg.env)
+        return self.persist.write(self.best_file, lambda tmp: save_policy(tmp, actor, cfg.env.obs_mode, settings,
+                                                                          meta), "best policy")
+
     def publish(self) -> None:
         version = self.ddpg.updates + self.version_offset
         if self._latest_weights and version == self.version:
@@ -333,6 +389,9 @@ class LearnerServer:
             "skipped_updates": self.ddpg.skipped,
             "checkpoint_age_s": time.time() - self.last_checkpoint,
             "weights_queries_refused": self.weights_queries_refused,
+            "best_success_rate": self.best_success,
+            "best_version": self.best_version,
+            "best_writes": self.best_writes,
         }
         out.update({k.replace("/", "_"): v for k, v in self.metrics.items()})
         return out
@@ -431,9 +490,10 @@ def run(config: RunConfig, connect: list[str], service_id: str = "0", resume: bo
     # Denormal floats (tiny Adam moments late in training) slow CPU math by ~10 %: flush them to 0.
     torch.set_flush_denormal(True)
     with ServiceShell("learner", service_id, config, connect) as shell:
-        ddpg = DDPG(config.obs_dim, ACT_DIM, config.agent, device=lc.device, seed=config.seed)
+        ddpg = DDPG(config.obs_dim, ACT_DIM, config.agent, device=lc.device, seed=config.seed,
+                    state_dim=config.state_dim)
         sampler = PrefetchSampler(shell, config.agent.batch_size, lc.prefetch, lc.batches_per_query,
-                                  obs_dim=config.obs_dim)
+                                  obs_dim=config.obs_dim, state_dim=config.state_dim)
         try:
             server = LearnerServer(
                 shell, ddpg, sampler, publish_every=lc.publish_every, checkpoint_file=config.paths.checkpoint,
@@ -441,6 +501,7 @@ def run(config: RunConfig, connect: list[str], service_id: str = "0", resume: bo
                 tb_dir=config.paths.tb("learner"), resume=resume, policy_file=config.paths.policy,
                 weights_queries_per_s=lc.weights_queries_per_s,
                 weights_query_burst=2.0 * lc.weights_queries_per_s + 2.0 * max(1, config.actors),
+                best_file=config.paths.best,
             )
         except ConfigMismatchError as exc:  # a restart would meet the same file: say so once and stop
             log.error("%s", exc)

@@ -82,13 +82,14 @@ def load_snapshot(path: Path, limiter_settings: dict,
     with np.load(path, allow_pickle=False) as z:
         state = {k: z[k] for k in z.files if not k.startswith("meta_")}
         meta = {k[5:]: z[k].item() for k in z.files if k.startswith("meta_")}
+    meta.setdefault("state_dim", 0)  # written before the privileged state
     wrong = {k: (meta.get(k), v) for k, v in (expect or {}).items() if meta.get(k) != v}
     if wrong:
         told = ", ".join(f"{k} {got} (config: {want})" for k, (got, want) in wrong.items())
         raise ConfigMismatchError(
             f"the replay snapshot {path} was written with {told}; refusing to start. Restore the run's config, or "
             f"move {path.name} (and {path.name}{PREV_SUFFIX}) away / start without --resume to begin afresh")
-    state.update({k: meta[k] for k in ("capacity", "obs_dim", "act_dim", "pos", "size", "total_inserted")})
+    state.update({k: meta[k] for k in ("capacity", "obs_dim", "act_dim", "state_dim", "pos", "size", "total_inserted")})
     buffer = ReplayBuffer.from_state(state)
     lim_state = {k[8:]: v for k, v in meta.items() if k.startswith("limiter_")}
     limiter = RateLimiter.from_state(lim_state, **limiter_settings)
@@ -109,7 +110,8 @@ class ReplayServer:
                  seed: int, resume: bool, log_enabled: bool = True, commit_interval_s: float = 1.0,
                  obs_dim: int = OBS_DIM, actor_expiry_s: float = 3600.0, max_actors: int = 1024,
                  max_rows_per_s_per_actor: float = 0.0, max_share_per_actor: float = 1.0,
-                 reward_bound: float | None = None, max_n_step: int | None = None, obs_bound: float | None = None):
+                 reward_bound: float | None = None, max_n_step: int | None = None, obs_bound: float | None = None,
+                 state_dim: int = 0, state_bound: float | None = None):
         self.shell = shell
         self.actor_expiry_s = actor_expiry_s
         self.max_actors = max_actors
@@ -118,6 +120,7 @@ class ReplayServer:
         self.reward_bound = reward_bound
         self.max_n_step = max_n_step
         self.obs_bound = obs_bound
+        self.state_bound = state_bound  # the env clips its privileged state to this (STATE_BOUND)
         self.rejected_bounds = self.rejected_rate = self.rejected_quota = 0
         self.actors_expired = 0
         self.flow_pages = 1
@@ -129,6 +132,7 @@ class ReplayServer:
         self._n_active = 1
         self._n_active_at = -1e9
         self.obs_dim = obs_dim
+        self.state_dim = state_dim  # > 0: rows carry the privileged state (asymmetric actor-critic)
         self.max_sample_batch = max_sample_batch
         self.snapshot_file = snapshot_file
         self.snapshot_interval_s = snapshot_interval_s
@@ -139,7 +143,7 @@ class ReplayServer:
         self.tracker = StreamTracker()
         settings = dict(samples_per_insert=samples_per_insert, min_size_to_sample=min_size_to_sample,
                         error_buffer=error_buffer)
-        self.buffer = ReplayBuffer(capacity, obs_dim, ACT_DIM)
+        self.buffer = ReplayBuffer(capacity, obs_dim, ACT_DIM, state_dim)
         self.limiter = RateLimiter(**settings)
         self.recovered_from_log = 0
         self.bad_log_frames = 0
@@ -149,7 +153,7 @@ class ReplayServer:
         log_from = 0
         if resume:
             t0 = time.perf_counter()
-            expect = {"capacity": capacity, "obs_dim": obs_dim}
+            expect = {"capacity": capacity, "obs_dim": obs_dim, "state_dim": state_dim}
             loaded = load_generations(snapshot_file, lambda p: load_snapshot(p, settings, expect), "replay snapshot")
             if loaded is not None:
                 (self.buffer, self.limiter, meta), used = loaded
@@ -196,7 +200,8 @@ class ReplayServer:
     def _recover_log(self, folder: Path, first: int) -> None:
         for payload in read_segments(folder, first):
             try:
-                m = protocol.decode_transition_message(payload, self.obs_dim, ACT_DIM, copy=False)
+                m = protocol.decode_transition_message(payload, self.obs_dim, ACT_DIM, copy=False,
+                                                     state_dim=self.state_dim)
             except protocol.ProtocolError as exc:
                 self.bad_log_frames += 1
                 log.warning("replay log: a frame does not decode (%s); skipped", exc)
@@ -239,7 +244,8 @@ class ReplayServer:
         payload = sample.payload.to_bytes()
         try:
             actor = self.shell.keys.actor_of(str(sample.key_expr))
-            m = protocol.decode_transition_message(payload, self.obs_dim, ACT_DIM, copy=False)
+            m = protocol.decode_transition_message(payload, self.obs_dim, ACT_DIM, copy=False,
+                                                     state_dim=self.state_dim)
             if m.actor != actor:
                 raise protocol.ProtocolError(f"actor id in message {m.actor!r} differs from key's {actor!r}")
         except protocol.ProtocolError as exc:
@@ -270,6 +276,10 @@ class ReplayServer:
             big = max(float(np.abs(batch.obs).max()), float(np.abs(batch.next_obs).max()))
             if big > self.obs_bound:
                 return self._refuse("bounds", actor, f"|obs| {big:.3g} beyond the env's bound {self.obs_bound:g}")
+        if self.state_bound is not None and batch.state.size:
+            big = max(float(np.abs(batch.state).max()), float(np.abs(batch.next_state).max()))
+            if big > self.state_bound:
+                return self._refuse("bounds", actor, f"|state| {big:.3g} beyond the env's bound {self.state_bound:g}")
         now = time.monotonic()
         if actor not in self._heard and len(self._heard) >= self.max_actors:
             return self._refuse("quota", actor, f"{len(self._heard)} actor ids tracked already (max_actors)")
@@ -556,6 +566,7 @@ def _make_server(shell: ServiceShell, config: RunConfig, resume: bool) -> Replay
         max_rows_per_s_per_actor=rc.max_rows_per_s_per_actor, max_share_per_actor=rc.max_share_per_actor,
         reward_bound=protocol.reward_bound(config.env, ag.n_step) if rc.check_reward_bound else None,
         max_n_step=ag.n_step, obs_bound=_tighter_obs_bound(config) if rc.check_reward_bound else None,
+        state_dim=config.state_dim, state_bound=protocol.state_bound() if rc.check_reward_bound else None,
     )
 
 

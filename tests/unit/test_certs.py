@@ -13,7 +13,7 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from common.wire import bus, certs
 
 pytestmark = pytest.mark.timeout(60)
-NAMES = ["router", "replay", "learner", "operator", "actor-0", "actor-1", "actor-2"]
+NAMES = ["router", "replay", "learner", "evaluator", "operator", "actor-0", "actor-1", "actor-2"]
 
 
 @pytest.fixture(scope="module")
@@ -198,11 +198,11 @@ def test_certs_command_writes_keeps_and_prints_the_table(tmp_path):
     out = tmp_path / "c"
     first = runner.invoke(app, ["--out", str(out), "--actors", "2", "--run", "r1"])
     assert first.exit_code == 0, first.output
-    assert "6 identities and the CA; wrote 14 file(s), kept 0" in first.output  # ca.key: in c-ca/, not in c/
+    assert "7 identities and the CA; wrote 16 file(s), kept 0" in first.output  # ca.key: in c-ca/, not in c/
     assert (tmp_path / "c-ca" / "ca.key").is_file()
     again = runner.invoke(app, ["--out", str(out), "-n", "2", "--run", "r1", "--table"])
     assert again.exit_code == 0, again.output
-    assert "kept 7 certificate(s)" in again.output
+    assert "kept 8 certificate(s)" in again.output
     assert any(line.split()[:3] == ["mac/r1/control", "operator", "ingress"] for line in again.output.splitlines())
     assert runner.invoke(app, ["--out", str(out), "--table"]).exit_code != 0  # --table needs --run
     assert "--actors" in runner.invoke(app, ["--help"]).output

@@ -131,7 +131,7 @@ def test_state_dict_round_trip_reproduces_the_next_update():
 
 def test_load_state_dict_rejects_other_dims():
     small = DDPG(10, 2, AgentConfig(hidden=(8, 8)), seed=0)
-    with pytest.raises(ValueError, match="obs_dim, act_dim, hidden"):
+    with pytest.raises(ValueError, match="obs_dim, act_dim, state_dim, hidden"):
         DDPG(OBS, ACT, seed=0).load_state_dict(small.state_dict())
 
 
