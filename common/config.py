@@ -496,17 +496,15 @@ def required_error_buffer(samples_per_insert: float, insert_batch: int, sample_b
 MIN_MESSAGE_SIZE = 4 * (1 << 24) + (1 << 20)
 
 
-def training_seeds(c: RunConfig) -> tuple[int, int]:
-    """[lo, hi) of the scene seeds a run trains on: the actors' (seed * 10 000 + actor * 100 + env) and the local
-    runner's (seed * 100 000 + env); every later episode draws from its env's own stream, not from a seed number."""
-    lo = min(c.seed * 10_000, c.seed * 100_000)
-    hi = max(c.seed * 10_000 + 100 * max(1, c.actors) + c.actor.envs_per_actor,
-             c.seed * 100_000 + max(c.teacher.n_envs, c.distill.n_envs))
-    return lo, hi
+def training_seeds(c: RunConfig) -> list[tuple[int, int]]:
+    """[lo, hi) ranges of the scene seeds a run trains on: the actors' (seed * 10 000 + actor * 100 + env) and the
+    local runner's (seed * 100 000 + env); every later episode draws from its env's own stream, not a seed number."""
+    return [(c.seed * 10_000, c.seed * 10_000 + 100 * max(1, c.actors) + c.actor.envs_per_actor),
+            (c.seed * 100_000, c.seed * 100_000 + max(c.teacher.n_envs, c.distill.n_envs))]
 
 
-def _overlaps(a: tuple[int, int], b: tuple[int, int]) -> bool:
-    return a[0] < b[1] and b[0] < a[1]
+def _overlaps(ranges: list[tuple[int, int]], b: tuple[int, int]) -> bool:
+    return any(a[0] < b[1] and b[0] < a[1] for a in ranges)
 
 
 def _validate(c: RunConfig) -> None:

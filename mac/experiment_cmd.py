@@ -9,7 +9,7 @@ from typing import Annotated
 
 import typer
 
-from common.config import ConfigError, DistillConfig, EvalConfig, load_config
+from common.config import TEST_SEEDS, ConfigError, DistillConfig, EvalConfig, load_config
 from common.sim.registration import MAX_EPISODE_STEPS, MORPHOLOGIES
 
 log = logging.getLogger("mac.experiment")
@@ -18,16 +18,24 @@ DISTILL, EVAL = DistillConfig(), EvalConfig()  # the defaults of [distill] and [
 
 def experiment(
     name: Annotated[str, typer.Argument(help="Experiment name: results go to --out (default results/NAME).")],
-    preset: Annotated[str, typer.Option(help="mac (the recommended recipe) or paper (Table 1 and its rules).")] = "mac",
+    preset: Annotated[str | None, typer.Option(help="Local runner: mac (the recommended recipe) or paper (Table 1 and "
+                                                    "its rules); distributed: pixels (default) or any preset.")
+                      ] = None,
+    runner: Annotated[str, typer.Option(help="local: teacher -> DAgger student in one process per run; distributed: "
+                                             "the service itself (mac up) trains each run.")] = "local",
+    actors: Annotated[int, typer.Option(help="Distributed runner: actor processes per run.", min=1)] = 2,
     seeds: Annotated[int, typer.Option(help="Seeds per body.", min=1)] = 3,
     bodies: Annotated[str, typer.Option(help=f"Comma-separated: {', '.join(MORPHOLOGIES)}.")] = ",".join(MORPHOLOGIES),
     teacher_steps: Annotated[int | None, typer.Option("--steps", "--teacher-steps",
-                                                      help="Teacher env steps per run (default: the preset's).",
+                                                      help="Teacher env steps per run (default: the preset's); "
+                                                           "distributed: env steps per run (default 300 000).",
                                                       min=1)] = None,
     distill_rounds: Annotated[int, typer.Option(help="DAgger rounds per run.", min=1)] = DISTILL.rounds,
     distill_steps: Annotated[int, typer.Option(help="Env steps per DAgger round.", min=8)] = DISTILL.steps_per_round,
     eval_episodes: Annotated[int, typer.Option(help="Held-out scenes per evaluation.", min=1)] = EVAL.episodes,
-    eval_seed: Annotated[int, typer.Option(help="First held-out scene's seed (never used in training).")] = EVAL.seed,
+    eval_seed: Annotated[int | None, typer.Option(
+        help=f"First held-out scene's seed (never used in training); default: {EVAL.seed} (the tuning block) for the "
+             f"local runner, {TEST_SEEDS} (the test block) for the distributed one.")] = None,
     eval_max_steps: Annotated[int, typer.Option(help="Time limit of a held-out episode.",
                                                 min=1)] = MAX_EPISODE_STEPS,
     config: Annotated[Path | None, typer.Option(help=r"TOML config over the preset (\[env], \[agent], ...).")] = None,
@@ -46,6 +54,11 @@ def experiment(
     from common.local.experiment.plan import ExperimentPlan
     from common.local.experiment.run import run_experiment
 
+    if runner not in ("local", "distributed"):
+        raise typer.BadParameter(f"runner: local or distributed, got {runner!r}", param_hint="--runner")
+    preset = preset or ("pixels" if runner == "distributed" else "mac")
+    if eval_seed is None:
+        eval_seed = TEST_SEEDS if runner == "distributed" else EVAL.seed
     body_list = tuple(b.strip() for b in bodies.split(",") if b.strip())
     bad = [b for b in body_list if b not in MORPHOLOGIES]
     if bad or not body_list:
@@ -54,9 +67,22 @@ def experiment(
         cfg = load_config(config, {}, preset=preset)
     except ConfigError as exc:
         raise typer.BadParameter(str(exc)) from exc
+    if runner == "distributed":
+        teacher_steps = teacher_steps or 300_000
     plan = ExperimentPlan(name, preset, body_list, seeds, teacher_steps or cfg.teacher.steps, distill_rounds,
                           distill_steps, eval_episodes, eval_seed, eval_max_steps, proprio)
     folder = out or Path("results") / name
+    if runner == "distributed":
+        from mac.experiment_distributed import run_distributed
+
+        with Progress(SpinnerColumn(), TextColumn("[bold]experiment[/] {task.description}"),
+                      TimeElapsedColumn()) as bar:
+            task = bar.add_task("starting", total=None)
+            summary = run_distributed(config, plan, folder, plan.teacher_steps, actors,
+                                      lambda msg: bar.update(task, description=msg))
+        typer.echo(json.dumps({"out": str(folder), "runner": "distributed",
+                               "heldout": {b: a["success_rate"] for b, a in summary["heldout"].items()}}))
+        return
     with Progress(SpinnerColumn(), TextColumn("[bold]experiment[/] {task.description}"), TimeElapsedColumn()) as bar:
         task = bar.add_task("starting", total=None)
         summary = run_experiment(cfg, plan, folder, lambda msg: bar.update(task, description=msg), jobs=jobs)

@@ -41,6 +41,16 @@ def held_out_env_kwargs(config: RunConfig) -> dict:
     return {"start_curriculum": 0.0, "max_episode_steps": steps}
 
 
+def fly_block(act, config: RunConfig) -> dict:
+    """The evaluator's figures for a policy `act(raw observations) -> actions`: `[evaluator] episodes` scenes from
+    `[evaluator] seed` (the same scenes every time, so the same weights give the same figures)."""
+    ec = config.evaluator
+    env_kwargs = held_out_env_kwargs(config)
+    s = evaluate(act, lambda: config.env.make(**env_kwargs), ec.episodes, ec.seed, n_envs=1).summary()
+    return {"episodes": s["episodes"], "seed": ec.seed, **{k: s[k] for k in (*protocol.EVAL_RATES, "mean_return")},
+            "collisions_by_kind": s["collisions_by_kind"]}
+
+
 def read_evals(path: Path) -> list[dict]:
     """The evaluations recorded so far (a torn last line, from a kill in the middle of a write, is skipped)."""
     out = []
@@ -69,7 +79,6 @@ class EvaluatorServer:
             self.obs_fn = self.encoder.policy_obs
         else:
             self.obs_fn = lambda raw: np.stack(raw).astype(np.float32)
-        self.env_kwargs = held_out_env_kwargs(config)
         self.evals_file = config.paths.evals
         self.evals_file.parent.mkdir(parents=True, exist_ok=True)
         if not resume:
@@ -104,13 +113,10 @@ class EvaluatorServer:
     def evaluate_now(self, version: int, env_steps: int) -> dict:
         """Fly the block with the loaded weights; the figures as one record."""
         t0, c0 = time.time(), time.process_time()
-        result = evaluate(self.act, lambda: self.config.env.make(**self.env_kwargs), self.episodes, self.seed, n_envs=1)
-        s = result.summary()
+        figures = fly_block(self.act, self.config)
         self.eval_cpu_s += time.process_time() - c0
         return {"version": version, "env_steps": env_steps, "time": time.time(), "wall_s": time.time() - self.started,
-                "eval_s": time.time() - t0, "episodes": s["episodes"], "seed": self.seed,
-                **{k: s[k] for k in (*protocol.EVAL_RATES, "mean_return")},
-                "collisions_by_kind": s["collisions_by_kind"]}
+                "eval_s": time.time() - t0, **figures}
 
     def record(self, rec: dict, tensors: dict) -> None:
         self.evaluations += 1

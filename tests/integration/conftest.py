@@ -27,6 +27,7 @@ def write_config(tmp_path: Path, endpoint: str, run: str = "it", **sections) -> 
         "actor": {"publish_interval_s": 0.2, "publish_batch": 32},
         "env": {"max_episode_steps": 200},
         "supervisor": {"restart_backoff_s": 0.5, "stop_timeout_s": 30.0},
+        "evaluator": {"enabled": False},  # tests of the evaluator turn it on
     }
     for name, values in sections.items():
         base.setdefault(name, {}).update(values)
@@ -115,10 +116,11 @@ class NotSeenYet(LookupError):
     """No stats from that service have arrived yet."""
 
 
-def wait_until(predicate, timeout: float = 30.0, what: str = "condition") -> None:
+def wait_until(predicate, timeout: float = 30.0, what: str = "condition"):
+    """The predicate's first truthy value within `timeout` seconds (AssertionError past it)."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        if predicate():
-            return
+        if value := predicate():
+            return value
         time.sleep(0.1)
     raise AssertionError(f"timed out after {timeout} s waiting for {what}")

@@ -130,7 +130,8 @@ def test_secure_config_is_tls_only_with_mtls(pki):
     acl = bus.acl_config(RUN, ACTORS)
     cfg = bus.zenoh_config(mode="router", listen=[ep], tls=ids["router"].tls, access_control=acl)
     assert json.loads(cfg.get_json("access_control/default_permission")) == "deny"
-    assert {s["id"] for s in acl["subjects"]} == {"router", "replay", "learner", "evaluator", "operator", "actor-0", "actor-1"}
+    assert {s["id"] for s in acl["subjects"]} == {"router", "replay", "learner", "evaluator", "operator", "actor-0",
+                                                  "actor-1"}
 
 
 # ------------------------------------------------------------------------------------- who connects
