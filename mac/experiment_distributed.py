@@ -39,21 +39,23 @@ def run_name(plan: ExperimentPlan, body: str, seed: int) -> str:
     return f"{plan.name}-{body}-s{seed}"
 
 
-def sessions(supervisor_log: Path) -> list[tuple[float, float]]:
-    """(start, end) epoch seconds of each `mac up` session of a run, from its supervisor log (a session starts at
-    "started replay/0" and ends at its last line)."""
+def sessions(*logs: Path) -> list[tuple[float, float]]:
+    """(start, end) epoch seconds of each `mac up` session of a run, from the logs its supervisor wrote (detached:
+    supervisor.log; in the foreground: its stderr, kept as <run>.experiment.log): a session starts at "started
+    replay/0" and ends at its last line."""
     out: list[list[float]] = []
-    if not supervisor_log.exists():
-        return []
-    for line in supervisor_log.read_text(errors="replace").splitlines():
-        m = _STAMP.match(line)
-        if not m:
+    for path in logs:
+        if not path.exists():
             continue
-        t = datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S").timestamp() + int(m.group(2)) / 1000
-        if "started replay/0" in line or not out:
-            out.append([t, t])
-        out[-1][1] = t
-    return [(a, b) for a, b in out]
+        for line in path.read_text(errors="replace").splitlines():
+            m = _STAMP.match(line)
+            if not m:
+                continue
+            t = datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S").timestamp() + int(m.group(2)) / 1000
+            if "started replay/0" in line or not out:
+                out.append([t, t])
+            out[-1][1] = max(out[-1][1], t)
+    return sorted((a, b) for a, b in out)
 
 
 def train_wall_s(spans: list[tuple[float, float]], at: float | None = None) -> float:
@@ -105,7 +107,7 @@ def finish_run(plan: ExperimentPlan, body: str, seed: int, folder: Path, out: Pa
     policy = paths.best if paths.best.exists() else paths.policy
     evals = [json.loads(line) for line in paths.evals.read_text().splitlines() if line.strip()] \
         if paths.evals.exists() else []
-    spans = sessions(paths.supervisor_log)
+    spans = sessions(paths.supervisor_log, folder.parent / f"{folder.name}.experiment.log")
     for e in evals:
         e["train_wall_s"] = train_wall_s(spans, e["time"])
     dest = _mkdir(run_folder(out, body, seed))
@@ -117,7 +119,7 @@ def finish_run(plan: ExperimentPlan, body: str, seed: int, folder: Path, out: Pa
         "body": body, "seed": seed, "runner": "distributed", "run": cfg.run, "preset": plan.preset,
         "policy": "best.pt" if policy == paths.best else "policy.pt",
         "env_steps": cfg.max_steps or replay_steps, "wall_s": train_wall_s(spans),
-        "heldout": heldout,
+        "heldout": heldout, "test_seed": plan.eval_seed, "test_episodes": plan.eval_episodes,
         "evaluator": {"seed": cfg.evaluator.seed, "episodes": cfg.evaluator.episodes},
         "evals": [{k: e[k] for k in ("version", "env_steps", "train_wall_s", "success_rate", "gap_pass_rate",
                                      "collision_rate")} for e in evals],
@@ -128,11 +130,13 @@ def finish_run(plan: ExperimentPlan, body: str, seed: int, folder: Path, out: Pa
     return done
 
 
-def run_distributed(cfg_file: Path | None, plan: ExperimentPlan, out: Path, steps: int, actors: int, progress,
-                    run_dir: Path = Path("runs")) -> dict:
-    """Every body x seed not done yet, one `mac up` at a time; then the outputs from every finished run."""
+def run_distributed(cfg_file: Path | None, plan: ExperimentPlan, out: Path, steps: int, actors: int,
+                    progress) -> dict:
+    """Every body x seed not done yet, one `mac up` at a time (run folders under the config's run_dir); then the
+    outputs from every finished run."""
     out.mkdir(parents=True, exist_ok=True)
     cfg = load_config(cfg_file, {}, preset=plan.preset)
+    run_dir = Path(cfg.run_dir)
     save_config(cfg, out)
     (out / "plan.json").write_text(json.dumps({**dataclasses.asdict(plan), "runner": "distributed",
                                                "steps": steps, "actors": actors}, indent=1))
