@@ -13,6 +13,7 @@ from gymnasium import spaces
 from common.sim.camera import DEFAULT_DEPTH_SHAPE, ChaseCamera, DepthCamera
 from common.sim.controller import Mixer, VelocityController
 from common.sim.drone import ARM_NAMES, ROTOR_SPIN, DroneParams, drone_mjcf, interference_factor
+from common.sim.energy import hover_power, rotor_power
 from common.sim.registration import MORPHOLOGIES, OBS_MODES  # noqa: F401 (re-exported)
 from common.sim.scene import Scene, SceneBodies, SceneParams, generate_scene, scene_mjcf
 
@@ -28,14 +29,27 @@ STATE_FIELDS = (
     "hall_y", "hall_z",  # position in the hallway: y / half width, z / height
     "prev_vx", "prev_vy", "prev_vz", "prev_yaw_rate", "prev_squeeze",  # the previous action
 )
-STATE_DIM = len(STATE_FIELDS)
+STATE_DIM = len(STATE_FIELDS)  # the base state; `state_dim(state_gap=True)` adds GAP_FIELDS
+# Opt-in (`state_gap=True`): the gap's size, appended after STATE_FIELDS (earlier indices unchanged).
+GAP_FIELDS = ("gap_w", "gap_h")  # gap width and height / 1 m
 STATE_BOUND = 10.0  # every state entry is clipped to [-STATE_BOUND, STATE_BOUND]
 # Proprioception a real drone has without vision (odometry / IMU and its own last command), an
 # optional extra of the depth observation (`proprio=True`); a departure from the paper's input.
 PROPRIO_FIELDS = ("vx", "vy", "vz", "roll", "pitch", "prev_vx", "prev_vy", "prev_vz", "prev_yaw_rate", "prev_squeeze")
 PROPRIO_INDEX = tuple(STATE_FIELDS.index(f) for f in PROPRIO_FIELDS)
+SQUEEZED_XI = 0.5  # `time_squeezed_s` counts the time with normalised xi above this
 HIT_KINDS = ("wall", "gap_edge", "obstacle", "floor", "ceiling", "side_wall")
 _GAP_EDGE_M = 0.08  # a wall contact within this distance of the gap's opening is a gap-edge hit
+
+
+def state_dim(state_gap: bool = False) -> int:
+    """Size of the privileged state: STATE_DIM, plus len(GAP_FIELDS) with `state_gap`."""
+    return STATE_DIM + (len(GAP_FIELDS) if state_gap else 0)
+
+
+def state_fields(state_gap: bool = False) -> tuple[str, ...]:
+    """Names of the privileged state's entries, in order."""
+    return STATE_FIELDS + (GAP_FIELDS if state_gap else ())
 
 
 class SqueezeDroneEnv(gym.Env):
@@ -68,6 +82,9 @@ class SqueezeDroneEnv(gym.Env):
     `obs_mode="state"`: `Box(-10, 10, (STATE_DIM,), float32)`, the privileged state
     (`STATE_FIELDS`: the gap and the person relative to the drone, velocity, attitude, xi, the
     previous action); nothing is rendered, so a step costs well under a millisecond.
+    `state_gap=True` appends `GAP_FIELDS` (the gap's width and height / 1 m) to the state, so a policy
+    sees how narrow the gap is (`state_dim(True)` entries; off by default, so committed state
+    policies keep their input).
     `privileged_state()` gives the same vector in either mode (for an asymmetric critic or a teacher).
     `proprio=True` adds `proprio` to the depth observation: `PROPRIO_FIELDS` (body-yaw velocity,
     roll, pitch, the previous action), what odometry and the drone's own command tell without vision.
@@ -86,6 +103,13 @@ class SqueezeDroneEnv(gym.Env):
       costs something, so *when* to squeeze becomes a decision.
     - `reward_heading`: `-heading_penalty` x |yaw| every step (0 in the paper): keep facing down
       the hallway (the depth camera looks forward).
+    - `reward_energy`: `-w` x (P - P_X) / P_X every step (0 by default and in the paper), P the
+      step's mean rotor power (`power_w`), P_X the hover power in X (`hover_power_w`): `energy_weight`
+      is reward per env step per unit of relative excess power, so hovering in X costs nothing,
+      hovering in H about 0.24 w a step and, below hover power (descending), the term is a small gain.
+      (P - P_X) / P_X lies in [-1, `energy.max_relative_excess`] (3.77 with the default drone). `w`
+      ramps linearly from 0 to `energy_weight` over the first `energy_ramp_steps` env steps of this
+      env instance (counted from its creation, across episodes; 0: no ramp).
     `lateral_weight` k >= 1 (1 in the paper's rules) shapes the approach as a funnel: before the
     wall the distance to the gap centre is sqrt(dx^2 + k^2 (dy^2 + dz^2)), so lining up with the
     gap pays k times more than closing in, and the two branches still agree at the gap centre.
@@ -111,13 +135,21 @@ class SqueezeDroneEnv(gym.Env):
     width from the arm geometry; `width_m()` measures it from the collision geoms),
     `distance_to_person`, `distance_to_wall` (wall plane minus x of the centre of mass), and the
     `reward_*` terms.
+    Energy (`common.sim.energy`: momentum theory, P = sum T_i^1.5 / (sqrt(2 rho A) FM), T_i the thrust
+    each rotor produces before the interference loss, so squeezed flight with overlapping props costs
+    more): `power_w` the mean electrical power over this env step, `step_s` the step's duration (one
+    policy period, shorter on a step that ends in a collision), `energy_j` the energy since reset
+    (integrated over physics steps, so it equals the sum of `power_w` x `step_s`), `time_squeezed_s`
+    the time since reset with normalised xi above `SQUEEZED_XI` (also per physics step), and
+    `hover_power_w` (the X hover power, the energy term's reference).
 
     ## Arguments
     `morphology` ("squeezable" | "fixed": welded at X | "fixed-h": welded at H), `obs_mode`
     ("depth" | "state"), `proprio`, `depth_shape` (H, W; (480, 848) reproduces the paper), `max_depth`,
     `policy_hz`, `control_hz`, `timestep`, `max_speed_xy`, `max_speed_z`, `max_yaw_rate`,
     `progress_weight`, `success_bonus`, `collision_penalty`, `gap_bonus`, `time_penalty`,
-    `squeeze_cost`, `heading_penalty`, `lateral_weight`, `success_radius`, `start_curriculum`,
+    `squeeze_cost`, `heading_penalty`, `energy_weight`, `energy_ramp_steps`, `lateral_weight`,
+    `success_radius`, `start_curriculum`, `state_gap`,
     `gap_width` / `gap_height` (a size or a (min, max) range; None keeps `scene`'s),
     `interference_loss` (None keeps `drone`'s), `drone` (DroneParams), `scene` (SceneParams),
     `render_mode` ("rgb_array" for a chase camera).
@@ -146,8 +178,11 @@ class SqueezeDroneEnv(gym.Env):
         squeeze_cost: float = 0.0,
         lateral_weight: float = 1.0,
         heading_penalty: float = 0.0,
+        energy_weight: float = 0.0,
+        energy_ramp_steps: int = 0,
         success_radius: float = 0.8,
         start_curriculum: float = 0.0,
+        state_gap: bool = False,
         gap_width: float | tuple[float, float] | None = None,
         gap_height: float | tuple[float, float] | None = None,
         interference_loss: float | None = None,
@@ -167,6 +202,7 @@ class SqueezeDroneEnv(gym.Env):
         self.fixed = morphology != "squeezable"
         self.obs_mode = obs_mode
         self.proprio = bool(proprio)
+        self.state_gap = bool(state_gap)
         self.drone = drone or DroneParams()
         if interference_loss is not None:
             self.drone = replace(self.drone, interference_loss=float(interference_loss))
@@ -193,6 +229,12 @@ class SqueezeDroneEnv(gym.Env):
             raise ValueError(f"lateral_weight must be >= 1, got {lateral_weight!r}")
         self.lateral_weight = float(lateral_weight)
         self.heading_penalty = float(heading_penalty)
+        if energy_ramp_steps < 0:
+            raise ValueError(f"energy_ramp_steps must be >= 0, got {energy_ramp_steps!r}")
+        self.energy_weight = float(energy_weight)
+        self.energy_ramp_steps = int(energy_ramp_steps)
+        self.hover_power_w = hover_power(self.drone, 0.0)
+        self.total_steps = 0  # env steps since creation (the energy weight's ramp)
         self.success_radius = float(success_radius)
         self.start_curriculum = float(start_curriculum)
         self.render_mode = render_mode
@@ -215,10 +257,13 @@ class SqueezeDroneEnv(gym.Env):
                 **extra,
             )
         else:
-            self.observation_space = spaces.Box(-STATE_BOUND, STATE_BOUND, (STATE_DIM,), np.float32)
+            self.observation_space = spaces.Box(-STATE_BOUND, STATE_BOUND, (state_dim(self.state_gap),), np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, (5,), np.float32)
         self.scene: Scene | None = None
         self._prev_action = np.zeros(5, np.float32)
+        self._eff = 1.0  # interference factor of the last control step
+        self.energy_j = 0.0
+        self.time_squeezed_s = 0.0
 
     # ----------------------------------------------------------------- model
     def _mjcf(self) -> str:
@@ -325,7 +370,7 @@ class SqueezeDroneEnv(gym.Env):
         return self._camera.render(self.data)
 
     def privileged_state(self) -> np.ndarray:
-        """The `STATE_FIELDS` vector (float32) of the current state; see the class docstring."""
+        """The `state_fields(state_gap)` vector (float32) of the current state; see the class docstring."""
         d, sp = self.data, self.scene_params
         pos = d.qpos[0:3]
         rot = d.xmat[self._body].reshape(3, 3)
@@ -342,12 +387,25 @@ class SqueezeDroneEnv(gym.Env):
         vx, vy = to_yaw(vel)
         roll = math.atan2(rot[2, 1], rot[2, 2])
         pitch = math.asin(max(-1.0, min(1.0, -rot[2, 0])))
-        out = np.empty(STATE_DIM, np.float32)
+        out = np.empty(state_dim(self.state_gap), np.float32)
         out[:16] = (gx / 5, gy / 5, (gap[2] - pos[2]) / 5, px / 5, py / 5, vx / 2, vy / 2, vel[2] / 2,
                     roll, pitch, yaw, d.qvel[5], self.xi_normalised, float(pos[0] > sp.wall_x),
                     pos[1] / sp.half_width, pos[2] / sp.height)
-        out[16:] = self._prev_action
+        out[16:STATE_DIM] = self._prev_action
+        if self.state_gap:
+            out[STATE_DIM:] = self.scene.gap_size  # metres / 1 m
         return np.clip(out, -STATE_BOUND, STATE_BOUND, out=out)
+
+    @property
+    def energy_weight_now(self) -> float:
+        """The energy term's weight at this point of the ramp (`energy_weight` once it is over)."""
+        if self.energy_ramp_steps <= 0:
+            return self.energy_weight
+        return self.energy_weight * min(1.0, self.total_steps / self.energy_ramp_steps)
+
+    def rotor_power_w(self) -> float:
+        """Electrical power (W) of the rotors now: their thrust (the motors' state) before the interference loss."""
+        return rotor_power(self.drone, self.data.act[: len(self._thrust)] / self._eff)
 
     @property
     def xi_normalised(self) -> float:
@@ -418,11 +476,14 @@ class SqueezeDroneEnv(gym.Env):
             pos, yaw, xi0 = self._start_pose(start)
             self._place(pos, yaw, xi0)
         self.controller.reset()
+        self._eff = 1.0
+        self.energy_j = 0.0
+        self.time_squeezed_s = 0.0
         self._xi_cmd = xi0
         self._prev_action = np.zeros(5, np.float32)
         self._gap_passed = self._drone_rear_x() > self.scene_params.wall_x + self.scene_params.wall_half_thickness
         self._prev_dist = self.route_distance(self.data.qpos[0:3].copy())
-        return self._obs(), self._info(False, None, False, False, (0.0,) * 7)
+        return self._obs(), self._info(False, None, False, False, (0.0,) * 8, 0.0, 0.0)
 
     def _start_pose(self, start: str) -> tuple[np.ndarray, float, float]:
         """(position, yaw, xi) of a start state of kind `start` (see "Starting state")."""
@@ -478,6 +539,7 @@ class SqueezeDroneEnv(gym.Env):
         control_dt = self.timestep * self.control_every
         collision = False
         hit = None
+        step_energy, n_phys = 0.0, 0
         for k in range(self.n_substeps):
             if not self.fixed:
                 self._xi_cmd += float(np.clip(xi_target - self._xi_cmd, -max_dxi, max_dxi))
@@ -485,10 +547,14 @@ class SqueezeDroneEnv(gym.Env):
             if k % self.control_every == 0:
                 rot = d.xmat[self._body].reshape(3, 3)
                 rotor_xy = self.rotor_xy()  # measured once: allocation and interference both use it
-                eff = interference_factor(self.drone, rotor_xy)
+                eff = self._eff = interference_factor(self.drone, rotor_xy)
                 thrust = self.controller.compute(command, d.qvel[0:3], rot, d.qvel[3:6], rotor_xy, control_dt, eff)
                 d.ctrl[self._thrust] = thrust * eff
             mujoco.mj_step(m, d)
+            step_energy += self.rotor_power_w() * self.timestep
+            n_phys += 1
+            if self.xi_normalised > SQUEEZED_XI:
+                self.time_squeezed_s += self.timestep
             if d.ncon and self._touches_drone():
                 collision = True
                 hit = self._hit()
@@ -500,6 +566,10 @@ class SqueezeDroneEnv(gym.Env):
         if (not self._gap_passed and not collision and pos[0] > sp.wall_x
                 and self._drone_rear_x() > sp.wall_x + sp.wall_half_thickness):
             self._gap_passed = just_passed = True
+        self.total_steps += 1
+        self.energy_j += step_energy
+        step_s = n_phys * self.timestep
+        power = step_energy / step_s
         dist = self.route_distance(pos)
         progress = self.progress_weight * (self._prev_dist - dist)
         self._prev_dist = dist
@@ -515,10 +585,11 @@ class SqueezeDroneEnv(gym.Env):
             -self.time_penalty,
             -self.squeeze_cost * self.xi_normalised,
             -self.heading_penalty * abs(self.yaw),
+            -self.energy_weight_now * (power - self.hover_power_w) / self.hover_power_w,
         )
         reward = float(sum(terms))
         terminated = bool(collision or success or out)
-        return self._obs(), reward, terminated, False, self._info(collision, hit, success, out, terms)
+        return self._obs(), reward, terminated, False, self._info(collision, hit, success, out, terms, power, step_s)
 
     def _touches_drone(self) -> bool:
         geoms = self.data.contact.geom[: self.data.ncon]
@@ -556,7 +627,8 @@ class SqueezeDroneEnv(gym.Env):
             obs["proprio"] = self.privileged_state()[list(PROPRIO_INDEX)]
         return obs
 
-    def _info(self, collision: bool, hit: str | None, success: bool, out: bool, terms) -> dict:
+    def _info(self, collision: bool, hit: str | None, success: bool, out: bool, terms, power: float,
+              step_s: float) -> dict:
         pos = self.data.qpos[0:3]
         outcome = "success" if success else "collision" if collision else "out_of_bounds" if out else None
         return {
@@ -578,6 +650,12 @@ class SqueezeDroneEnv(gym.Env):
             "reward_time": float(terms[4]),
             "reward_squeeze": float(terms[5]),
             "reward_heading": float(terms[6]),
+            "reward_energy": float(terms[7]),
+            "power_w": float(power),
+            "step_s": float(step_s),
+            "energy_j": float(self.energy_j),
+            "time_squeezed_s": float(self.time_squeezed_s),
+            "hover_power_w": float(self.hover_power_w),
         }
 
     def render(self):
