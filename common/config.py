@@ -114,22 +114,28 @@ class EnvConfig:
     time_penalty: float = 0.0
     squeeze_cost: float = 0.0
     heading_penalty: float = 0.0
+    energy_weight: float = 0.0  # reward per env step per unit of rotor power above X hover, relative to it
+    energy_ramp_steps: int = 0  # the energy weight ramps from 0 over this many env steps of each env (0: none)
     lateral_weight: float = 1.0  # > 1: funnel-shaped approach to the gap (see SqueezeDroneEnv)
     start_curriculum: float = 0.0  # fraction of training episodes that start before or past the wall
     obs_mode: str = "depth"  # what actors observe: "depth" (VAE latent + xi, the paper) or "state" (privileged)
     proprio: bool = False  # depth mode: add velocity, attitude and the previous action to the policy input
+    state_gap: bool = False  # state mode: append the gap's width and height to the privileged state
 
     def env_kwargs(self, obs_mode: str | None = None) -> dict:
         """Keyword arguments of `gymnasium.make(ENV_ID, ...)` for this section."""
         obs_mode = obs_mode or self.obs_mode
         extra = {"proprio": True} if self.proprio and obs_mode == "depth" else {}
+        if self.state_gap and obs_mode == "state":
+            extra["state_gap"] = True
         return dict(
             **extra, morphology=self.morphology, obs_mode=obs_mode, depth_shape=tuple(self.depth_shape),
             gap_width=tuple(self.gap_width), max_episode_steps=self.max_episode_steps,
             progress_weight=self.progress_weight, success_bonus=self.success_bonus,
             collision_penalty=self.collision_penalty, gap_bonus=self.gap_bonus, time_penalty=self.time_penalty,
             squeeze_cost=self.squeeze_cost, heading_penalty=self.heading_penalty, lateral_weight=self.lateral_weight,
-            start_curriculum=self.start_curriculum,
+            start_curriculum=self.start_curriculum, energy_weight=self.energy_weight,
+            energy_ramp_steps=self.energy_ramp_steps,
         )
 
     def make(self, **overrides):

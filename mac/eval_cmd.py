@@ -34,14 +34,19 @@ def eval_cmd(
     video: Annotated[Path | None, typer.Option(help="Write a chase-camera mp4/gif of the first episode.")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")] = False,
 ) -> None:
-    """Evaluate a policy: success, gap passage, collisions by kind, timeouts, return, xi at the wall."""
+    """Evaluate a policy: success, gap passage, collisions by kind, timeouts, return, xi at the wall, energy.
+
+    --json adds energy_j_mean (rotor energy per episode, J), energy_per_success_j (all episodes' energy over the
+    successes; null without one), time_squeezed_s (mean time with xi > 0.5 per episode), mean_xi_at_wall (xi when
+    the centre of mass crosses the wall plane, over the episodes that reach it) and xi_onset_distance_m (distance
+    to the wall plane where xi first exceeds 0.5, over the episodes where it does)."""
     from common.agent.evaluate import evaluate
     from common.nets.policy_file import PolicyFileError, load_policy
 
     summary_extra: dict = {}
     if policy == "scripted":
         morph = morphology or "squeezable"
-        obs_mode, proprio = "state", False
+        obs_mode, proprio, state_gap = "state", False, False
         summary_extra["policy"] = "scripted (privileged pilot)"
     else:
         try:
@@ -50,20 +55,22 @@ def eval_cmd(
             raise typer.BadParameter(str(exc), param_hint="--policy") from exc
         morph = morphology or pol.env.get("morphology", "squeezable")
         obs_mode, proprio = pol.obs_mode, bool(pol.env.get("proprio", False))
-        kwargs = {"morphology": morph, "obs_mode": obs_mode, "proprio": proprio}
+        state_gap = bool(pol.env.get("state_gap", False))
+        kwargs = {"morphology": morph, "obs_mode": obs_mode, "proprio": proprio, "state_gap": state_gap}
         try:
             pol.check_env(kwargs)
         except PolicyFileError as exc:
             raise typer.BadParameter(str(exc), param_hint="--morphology") from exc
         summary_extra["policy"] = str(policy)
-    make = _env_factory(morph, obs_mode, gap_width, max_steps, proprio=proprio)
+    make = _env_factory(morph, obs_mode, gap_width, max_steps, proprio=proprio, state_gap=state_gap)
     if policy == "scripted":
         result = _evaluate_scripted(make, episodes, seed, morph)
     else:
         result = evaluate(pol.act, make, episodes, seed, n_envs=envs)
     summary = {**result.summary(), "morphology": morph, "seed": seed, **summary_extra}
     if video is not None:
-        _video(video, morph, obs_mode, gap_width, max_steps, seed, pol if policy != "scripted" else None, proprio)
+        _video(video, morph, obs_mode, gap_width, max_steps, seed, pol if policy != "scripted" else None, proprio,
+               state_gap)
         summary["video"] = str(video)
     if as_json:
         typer.echo(json.dumps(summary))
@@ -78,16 +85,20 @@ def eval_cmd(
     typer.echo(f"  mean return    {summary['mean_return']:.1f}")
     xi = summary["mean_xi_at_wall"]
     typer.echo(f"  xi at the wall {'-' if xi is None else f'{xi:.2f}'}")
+    onset = summary["xi_onset_distance_m"]
+    typer.echo(f"  squeeze onset  {'-' if onset is None else f'{onset:.2f} m before the wall'}")
+    typer.echo(f"  energy         {summary['energy_j_mean']:.0f} J per episode, "
+               f"squeezed {summary['time_squeezed_s']:.2f} s")
 
 
 def _env_factory(morphology: str, obs_mode: str, gap_width: float, max_steps: int, render: bool = False,
-                 proprio: bool = False):
+                 proprio: bool = False, state_gap: bool = False):
     import gymnasium as gym
 
     def make():
         return gym.make(ENV_ID, morphology=morphology, obs_mode=obs_mode, gap_width=gap_width,
                         max_episode_steps=max_steps, render_mode="rgb_array" if render else None,
-                        proprio=proprio and obs_mode == "depth")
+                        proprio=proprio and obs_mode == "depth", state_gap=state_gap and obs_mode == "state")
     return make
 
 
@@ -108,11 +119,13 @@ def _evaluate_scripted(make, episodes: int, seed: int, morphology: str):
     return evaluate(act, make_tracked, episodes, seed, n_envs=1)
 
 
-def _video(path: Path, morphology, obs_mode, gap_width, max_steps, seed, pol, proprio: bool) -> None:
+def _video(path: Path, morphology, obs_mode, gap_width, max_steps, seed, pol, proprio: bool,
+           state_gap: bool = False) -> None:
     from common.agent.evaluate import fly, write_video
     from common.sim.scripted import ScriptedPilot
 
-    env = _env_factory(morphology, obs_mode, gap_width, max_steps, render=True, proprio=proprio)()
+    env = _env_factory(morphology, obs_mode, gap_width, max_steps, render=True, proprio=proprio,
+                       state_gap=state_gap)()
     pilot = ScriptedPilot(env.unwrapped, squeeze=morphology == "squeezable") if pol is None else None
 
     def act(obs):  # the scripted pilot reads the env's own state

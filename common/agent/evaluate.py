@@ -1,7 +1,7 @@
 """Held-out evaluation of a deterministic policy on the normal start, batched over envs. Pure: no I/O.
 
     result = evaluate(act, make_env, episodes=30, seed=12345, n_envs=8)
-    result.summary()  # {"episodes", "success_rate", "success_ci95", "gap_pass_rate", ...}
+    result.summary()  # {"episodes", "success_rate", "success_ci95", "gap_pass_rate", ..., "energy_j_mean", ...}
 
 `act(obs_list) -> (n, 5) actions` sees the raw observations of the envs still flying;
 `make_env()` builds one env (with its TimeLimit). Episode i always uses scene seed `seed + i`,
@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.sim.env import HIT_KINDS
+from common.sim.env import HIT_KINDS, SQUEEZED_XI
 
 
 @dataclass
@@ -29,6 +29,9 @@ class Episode:
     hit: str | None
     xi_at_wall: float | None  # normalised xi when the centre of mass crossed the wall plane
     trace: list[tuple[float, float]] = field(default_factory=list)  # (distance to wall, xi) per step
+    energy_j: float = 0.0  # rotor energy over the episode (the env's `energy_j`)
+    time_squeezed_s: float = 0.0  # time with normalised xi above SQUEEZED_XI (the env's `time_squeezed_s`)
+    xi_onset_distance_m: float | None = None  # distance to the wall plane at the first step with xi > SQUEEZED_XI
 
 
 @dataclass
@@ -41,6 +44,8 @@ class EvalResult:
         succ = sum(e.outcome == "success" for e in eps)
         lo, hi = wilson_interval(succ, n)
         xi_wall = [e.xi_at_wall for e in eps if e.xi_at_wall is not None]
+        onset = [e.xi_onset_distance_m for e in eps if e.xi_onset_distance_m is not None]
+        energy = sum(e.energy_j for e in eps)
         return {
             "episodes": n,
             "success_rate": succ / n if n else 0.0,
@@ -53,6 +58,11 @@ class EvalResult:
             "mean_return": float(np.mean([e.ret for e in eps])) if n else 0.0,
             "mean_steps": float(np.mean([e.steps for e in eps])) if n else 0.0,
             "mean_xi_at_wall": float(np.mean(xi_wall)) if xi_wall else None,
+            # energy: mean per episode, and all episodes' energy over the successes (what one success costs)
+            "energy_j_mean": energy / n if n else 0.0,
+            "energy_per_success_j": energy / succ if succ else None,
+            "time_squeezed_s": float(np.mean([e.time_squeezed_s for e in eps])) if n else 0.0,
+            "xi_onset_distance_m": float(np.mean(onset)) if onset else None,
         }
 
 
@@ -86,7 +96,7 @@ def evaluate(act: Callable[[list], np.ndarray], make_env: Callable[[], object], 
         s = seed + next_ep
         next_ep += 1
         obs[i], _ = envs[i].reset(seed=s, options={"start": "normal"})
-        slots[i] = {"seed": s, "ret": 0.0, "steps": 0, "xi_at_wall": None, "trace": []}
+        slots[i] = {"seed": s, "ret": 0.0, "steps": 0, "xi_at_wall": None, "onset": None, "trace": []}
 
     for i in range(len(envs)):
         start(i)
@@ -102,11 +112,14 @@ def evaluate(act: Callable[[list], np.ndarray], make_env: Callable[[], object], 
                 s["trace"].append((info["distance_to_wall"], info["xi"]))
             if s["xi_at_wall"] is None and info["distance_to_wall"] <= 0.0:
                 s["xi_at_wall"] = info["xi"]
+            if s["onset"] is None and info["xi"] > SQUEEZED_XI:
+                s["onset"] = info["distance_to_wall"]
             obs[i] = o
             if term or trunc:
                 outcome = info["outcome"] or "timeout"
                 done.append(Episode(s["seed"], s["ret"], s["steps"], outcome, info["gap_passed"], info["hit"],
-                                    s["xi_at_wall"], s["trace"]))
+                                    s["xi_at_wall"], s["trace"], info["energy_j"], info["time_squeezed_s"],
+                                    s["onset"]))
                 start(i)
     for env in envs:
         env.close()

@@ -2,7 +2,8 @@
 
     spec = ObsSpec.of(config.env)          # obs mode, proprioception, depth shape
     spec.dim                                # 65 for the paper's input: VAE latent (64) + xi
-    ObsSpec(obs_mode="state").dim           # the env's privileged state vector
+    ObsSpec(obs_mode="state").dim           # the env's privileged state vector (STATE_DIM)
+    ObsSpec(obs_mode="state", state_gap=True).dim  # ... with the gap's width and height (state_dim(True))
 
 Depth mode: [VAE latent, xi] (+ `PROPRIO_FIELDS` with proprioception); state mode: the env's state.
 """
@@ -15,7 +16,7 @@ import numpy as np
 
 from common.nets.vae import LATENT_DIM
 from common.sim.camera import DEFAULT_DEPTH_SHAPE
-from common.sim.env import PROPRIO_FIELDS, STATE_DIM
+from common.sim.env import PROPRIO_FIELDS, state_dim
 from common.sim.registration import OBS_MODES
 
 
@@ -23,6 +24,7 @@ from common.sim.registration import OBS_MODES
 class ObsSpec:
     obs_mode: str = "depth"
     proprio: bool = False  # depth mode only: velocity, attitude and the previous action
+    state_gap: bool = False  # state mode only: the gap's width and height after the base state
     depth_shape: tuple[int, int] = DEFAULT_DEPTH_SHAPE
     latent_dim: int = LATENT_DIM
 
@@ -32,14 +34,16 @@ class ObsSpec:
 
     @classmethod
     def of(cls, env, latent_dim: int = LATENT_DIM) -> ObsSpec:
-        """The spec of an `EnvConfig` (or anything with obs_mode, proprio and depth_shape)."""
-        return cls(env.obs_mode, bool(env.proprio) and env.obs_mode == "depth", tuple(env.depth_shape), latent_dim)
+        """The spec of an `EnvConfig` (or anything with obs_mode, proprio, depth_shape and optionally state_gap)."""
+        state = env.obs_mode == "state"
+        return cls(env.obs_mode, bool(env.proprio) and not state, tuple(env.depth_shape), latent_dim,
+                   bool(getattr(env, "state_gap", False)) and state)
 
     @property
     def dim(self) -> int:
         """Size of the policy input vector."""
         if self.obs_mode == "state":
-            return STATE_DIM
+            return state_dim(self.state_gap)
         return self.latent_dim + 1 + (len(PROPRIO_FIELDS) if self.proprio else 0)
 
 

@@ -21,11 +21,10 @@ import numpy as np
 import torch
 
 from common.agent.evaluate import evaluate
-from common.agent.spec import state_obs
+from common.agent.spec import ObsSpec, state_obs
 from common.config import AgentConfig, EnvConfig, EvalConfig, RunConfig, TeacherConfig
 from common.local.runner import LocalRunner
 from common.nets.policy_file import policy_meta, policy_settings, save_policy
-from common.sim.env import STATE_DIM
 
 log = logging.getLogger(__name__)
 
@@ -35,7 +34,8 @@ class TeacherTrainer:
                  seed: int = 0, out: Path | None = None):
         self.env_config, self.config, self.eval_config, self.seed, self.out = env, config, eval, seed, out
         envs = [env.make(obs_mode="state") for _ in range(config.n_envs)]
-        self.runner = LocalRunner(envs, state_obs, STATE_DIM, agent, seed=seed)
+        obs_dim = ObsSpec(obs_mode="state", state_gap=env.state_gap).dim
+        self.runner = LocalRunner(envs, state_obs, obs_dim, agent, seed=seed)
         self.evals: list[dict] = []
         self.curve: list[dict] = []  # training-episode statistics every `curve_every` env steps
         self.curve_every = 2_000

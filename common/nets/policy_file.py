@@ -23,7 +23,7 @@ FORMAT = "mac-policy"
 FORMAT_VERSION = 1
 # env settings a policy depends on: evaluating it on an env that differs in these is refused
 ENV_KEYS = ("morphology", "obs_mode", "proprio", "depth_shape", "policy_hz", "max_speed_xy", "max_speed_z",
-            "max_yaw_rate")
+            "max_yaw_rate", "state_gap")
 
 
 class PolicyFileError(ValueError):
@@ -62,11 +62,14 @@ def _norm(v):
 
 def policy_settings(env, obs_mode: str | None = None) -> dict:
     """The env settings a policy file records, from an `EnvConfig` (one way for every runner): morphology
-    and obs mode, plus the depth shape and proprioception of a depth policy."""
+    and obs mode, plus the depth shape and proprioception of a depth policy, and `state_gap` of a state policy
+    that sees the gap's size (only when on: files written before it existed read as off)."""
     obs_mode = obs_mode or env.obs_mode
     out = {"morphology": env.morphology, "obs_mode": obs_mode}
     if obs_mode == "depth":
         out.update(depth_shape=list(env.depth_shape), proprio=bool(env.proprio))
+    elif getattr(env, "state_gap", False):
+        out["state_gap"] = True
     return out
 
 

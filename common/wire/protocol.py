@@ -49,11 +49,18 @@ def reward_bound(env: Any, n_step: int) -> float:
     that knows it (the replay refuses rows beyond it, `rejected_bounds`). Per step, every term at its largest
     at once: progress ``progress_weight x lateral_weight x MAX_STEP_PROGRESS_M``, ``success_bonus``,
     ``collision_penalty``, ``gap_bonus``, ``time_penalty``, ``squeeze_cost`` (xi normalised <= 1),
-    ``heading_penalty x pi`` (|yaw| <= pi); an n-step reward sums at most ``n_step`` of them (gamma <= 1).
-    With the paper's weights and 1-step returns: 160, against the protocol-wide MAX_ABS_REWARD of 1e4."""
+    ``heading_penalty x pi`` (|yaw| <= pi), ``energy_weight x max(1, energy.max_relative_excess)`` (the rotor
+    power's excess over X hover, relative to it, lies in [-1, 3.77] for the default drone: every rotor at most
+    at ``max_thrust`` / (1 - ``interference_loss``)); an n-step reward sums at most ``n_step`` of them
+    (gamma <= 1). With the paper's weights and 1-step returns: 160, against the protocol-wide MAX_ABS_REWARD
+    of 1e4."""
+    from common.sim.drone import DroneParams
+    from common.sim.energy import max_relative_excess
+
+    energy = abs(getattr(env, "energy_weight", 0.0)) * max(1.0, max_relative_excess(DroneParams()))
     per_step = (abs(env.progress_weight) * max(1.0, env.lateral_weight) * MAX_STEP_PROGRESS_M
                 + abs(env.success_bonus) + abs(env.collision_penalty) + abs(env.gap_bonus) + abs(env.time_penalty)
-                + abs(env.squeeze_cost) + abs(env.heading_penalty) * math.pi)
+                + abs(env.squeeze_cost) + abs(env.heading_penalty) * math.pi + energy)
     return min(MAX_ABS_REWARD, per_step * max(1, int(n_step)))
 
 
