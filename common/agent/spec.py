@@ -36,8 +36,8 @@ class ObsSpec:
     def of(cls, env, latent_dim: int = LATENT_DIM) -> ObsSpec:
         """The spec of an `EnvConfig` (or anything with obs_mode, proprio, depth_shape and optionally state_gap)."""
         state = env.obs_mode == "state"
-        return cls(env.obs_mode, bool(env.proprio) and not state, tuple(env.depth_shape), latent_dim,
-                   bool(getattr(env, "state_gap", False)) and state)
+        return cls(obs_mode=env.obs_mode, proprio=bool(env.proprio) and not state, depth_shape=tuple(env.depth_shape),
+                   latent_dim=latent_dim, state_gap=bool(getattr(env, "state_gap", False)) and state)
 
     @property
     def dim(self) -> int:
