@@ -59,7 +59,8 @@ class DaggerPolicy:
         return np.array([self._flown_by[i] for i in range(len(ids))])
 
     def act(self, obs: np.ndarray) -> np.ndarray:
-        label = self.teacher.act([e.unwrapped.privileged_state() for e in self.envs])
+        gap = bool(self.teacher.env.get("state_gap", False))  # the teacher's input, whatever the envs' obs mode
+        label = self.teacher.act([e.unwrapped.privileged_state(state_gap=gap) for e in self.envs])
         self.inputs.append(obs.copy())
         self.labels.append(label)
         with torch.inference_mode():

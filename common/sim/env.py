@@ -369,8 +369,10 @@ class SqueezeDroneEnv(gym.Env):
             self._camera = DepthCamera(self.model, self.depth_shape, self.max_depth)
         return self._camera.render(self.data)
 
-    def privileged_state(self) -> np.ndarray:
-        """The `state_fields(state_gap)` vector (float32) of the current state; see the class docstring."""
+    def privileged_state(self, state_gap: bool | None = None) -> np.ndarray:
+        """The `state_fields(state_gap)` vector (float32) of the current state; see the class docstring.
+        `state_gap` None: the env's own setting (a state policy's input in any obs mode, e.g. a teacher's)."""
+        gap_fields = self.state_gap if state_gap is None else bool(state_gap)
         d, sp = self.data, self.scene_params
         pos = d.qpos[0:3]
         rot = d.xmat[self._body].reshape(3, 3)
@@ -387,12 +389,12 @@ class SqueezeDroneEnv(gym.Env):
         vx, vy = to_yaw(vel)
         roll = math.atan2(rot[2, 1], rot[2, 2])
         pitch = math.asin(max(-1.0, min(1.0, -rot[2, 0])))
-        out = np.empty(state_dim(self.state_gap), np.float32)
+        out = np.empty(state_dim(gap_fields), np.float32)
         out[:16] = (gx / 5, gy / 5, (gap[2] - pos[2]) / 5, px / 5, py / 5, vx / 2, vy / 2, vel[2] / 2,
                     roll, pitch, yaw, d.qvel[5], self.xi_normalised, float(pos[0] > sp.wall_x),
                     pos[1] / sp.half_width, pos[2] / sp.height)
         out[16:STATE_DIM] = self._prev_action
-        if self.state_gap:
+        if gap_fields:
             out[STATE_DIM:] = self.scene.gap_size  # metres / 1 m
         return np.clip(out, -STATE_BOUND, STATE_BOUND, out=out)
 

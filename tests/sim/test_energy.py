@@ -115,7 +115,7 @@ def test_energy_term_ramps_over_the_envs_own_steps_and_terms_sum():
 
 
 def test_gap_size_in_the_privileged_state_is_opt_in_and_bounded():
-    plain = SqueezeDroneEnv(obs_mode="state", gap_width=(0.28, 0.70))
+    plain = SqueezeDroneEnv(obs_mode="state", gap_width=(0.28, 0.70), gap_height=(0.4, 0.6))
     obs, _ = plain.reset(seed=5)
     assert obs.shape == (STATE_DIM,) == plain.observation_space.shape and state_dim() == STATE_DIM
     env = SqueezeDroneEnv(obs_mode="state", gap_width=(0.28, 0.70), gap_height=(0.4, 0.6), state_gap=True)
@@ -126,6 +126,7 @@ def test_gap_size_in_the_privileged_state_is_opt_in_and_bounded():
     assert obs[STATE_DIM:] == pytest.approx(env.scene.gap_size, abs=1e-6)
     assert np.array_equal(obs[:STATE_DIM], plain.privileged_state())  # same scene, same base state
     assert np.array_equal(obs[list(PROPRIO_INDEX)], plain.privileged_state()[list(PROPRIO_INDEX)])
+    assert np.array_equal(plain.privileged_state(state_gap=True), obs)  # a gap-aware teacher's input, on request
     for _ in range(5):
         obs, *_ = env.step(HOVER_X)
         assert env.observation_space.contains(obs) and np.abs(obs).max() <= STATE_BOUND
