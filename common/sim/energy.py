@@ -20,9 +20,14 @@ With the defaults the 1.1 kg drone hovers in X on about 164 W (2.70 N per rotor,
 raises the rotor thrust by 1 / eff to hold its wrench (Fabris, Kleber, Falanga, Scaramuzza,
 "Geometry-aware Compensation Scheme for Morphing Drones", ICRA 2021). The power therefore follows the
 raised thrust, and hovering in H costs eff^-1.5 times the X hover power (about 1.24 with the default
-15 % loss), the price of squeezing that the foldable drone's authors also report for folded
-configurations with overlapping props (Falanga, Kleber, Mintchev, Floreano, Scaramuzza, "The Foldable
-Drone: A Morphing Quadrotor That Can Squeeze and Fly", IEEE RA-L 2019).
+15 % loss). Folded configurations whose props overlap each other or the airframe lose thrust, hence
+cost power, on the real foldable drone too (Falanga, Kleber, Mintchev, Floreano, Scaramuzza, "The
+Foldable Drone: A Morphing Quadrotor That Can Squeeze and Fly", IEEE RA-L 2019); the 15 % here is
+this simulator's `interference_loss`, not a figure from either paper.
+
+The env (`SqueezeDroneEnv`) evaluates `rotor_power` after every physics step on the motors' state
+(the thrust after the first-order motor lag) divided by the last control step's interference
+factor, and integrates it over physics steps.
 """
 
 from __future__ import annotations
