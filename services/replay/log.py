@@ -1,11 +1,15 @@
 """The replay's append-only log: accepted transition messages, group-committed, replayed on restart.
 
 Segments ``log-<n>.bin`` hold frames ``b"MACL" + <u32 length> + payload`` (the payload is the
-transitions message as it arrived; its arrays carry their own CRC-32). An append is one ``writev``
-(the kernel copies the payload once, without the GIL); :meth:`ReplayLog.sync` fsyncs about once a
-second (a group commit). A snapshot rotates
-to a new segment and records it: recovery loads the snapshot, then reads the segments from there on.
-A torn last frame (a kill in the middle of a write) ends its segment's replay.
+transitions message as it arrived; its arrays carry their own CRC-32). An append only queues the
+frame in memory; a writer thread of the log writes the queued frames with one ``writev`` (the kernel
+copies them once, without the GIL) each time they pass ``buffer_bytes``, and at each group commit
+(:meth:`ReplayLog.flush` then :meth:`ReplayLog.sync`, about once a second), which returns only once
+every frame appended before the flush is written and fsync'ed. So ingest never waits on the disk
+(unless the writer falls ``max_queued_bytes`` behind), and what the replay calls durable is on disk:
+a kill -9 loses only frames no commit has reported. A snapshot rotates to a new segment and records
+it: recovery loads the snapshot, then reads the segments from there on. A torn last frame (a kill in
+the middle of a write) ends its segment's replay.
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ import os
 import re
 import struct
 import threading
+from collections import deque
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -26,6 +31,8 @@ MAGIC = b"MACL"
 _HEADER = struct.Struct("<4sI")
 _SEGMENT_RE = re.compile(r"log-(\d{8})\.bin")
 MAX_FRAME = 256 << 20
+BUFFER_BYTES = 2 << 20  # queued frames are written once they pass this (and at every commit)
+_IOV_MAX = os.sysconf("SC_IOV_MAX") if hasattr(os, "sysconf") else 1024
 
 
 def segment_path(folder: Path, n: int) -> Path:
@@ -73,10 +80,30 @@ def _open_segment(path: Path) -> int:
     return fd
 
 
-class ReplayLog:
-    """Appends (any thread, under the caller's lock) and group commits (one thread)."""
+def _write_all(fd: int, chunks: list[bytes | memoryview], size: int) -> None:
+    """Write `chunks` (``size`` bytes in all) at the end of `fd`, ``IOV_MAX`` buffers a ``writev``."""
+    done = 0
+    for i in range(0, len(chunks), _IOV_MAX):
+        part = chunks[i : i + _IOV_MAX]
+        want = sum(len(c) for c in part)
+        n = os.writev(fd, part)
+        done += n
+        if n != want:  # a short write (a full disk): the frame there is torn
+            raise OSError(f"short write to the replay log ({done} of {size} bytes)")
 
-    def __init__(self, folder: Path, fresh: bool):
+
+class ReplayLog:
+    """Appends and commits from any thread (the replay calls them under its lock); one writer thread.
+
+    The calling loop is ``append(p)...; token = flush(); sync(token)``: `flush` (cheap, under the caller's
+    lock, where it also reads the marks the commit covers) hands the queued frames to the writer; `sync`
+    (outside that lock) waits until they are written, then fsyncs. A write error is kept: the next
+    append, flush or sync raises it, until :meth:`rotate` starts a new segment."""
+
+    def __init__(self, folder: Path, fresh: bool, buffer_bytes: int = BUFFER_BYTES,
+                 max_queued_bytes: int | None = None):
+        if buffer_bytes < 1:
+            raise ValueError(f"buffer_bytes: expected >= 1, got {buffer_bytes}")
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
         if fresh:
@@ -85,44 +112,117 @@ class ReplayLog:
         existing = segments(self.folder)
         self.segment = (existing[-1] + 1) if existing else 1
         self._fh: int | None = _open_segment(segment_path(self.folder, self.segment))
-        self._io_lock = threading.Lock()  # orders flush/rotate against appends from Zenoh threads
+        self.buffer_bytes = buffer_bytes
+        self.max_queued_bytes = max_queued_bytes if max_queued_bytes is not None else 4 * buffer_bytes
+        self._cv = threading.Condition()  # guards everything below and orders appends, commits, rotations
+        self._pending: list[bytes | memoryview] = []  # frames (header, payload, ...) not yet handed over
+        self._pending_bytes = 0
+        self._queue: deque[tuple[int, list[bytes | memoryview], int]] = deque()  # (fd, chunks, bytes) to write
+        self._queued_bytes = 0  # handed over, not yet written
+        self._handed = self._written = 0  # batches handed to the writer / written (or failed) by it
+        self._error: OSError | None = None
+        self._reported = False  # the caller has seen `_error` (an append, flush or sync raised it)
+        self._closed = False
         self.bytes_written = 0
+        self.writes = 0
         self.commits = 0
+        self._writer = threading.Thread(target=self._write_loop, name="replay-log-writer", daemon=True)
+        self._writer.start()
+
+    def _check(self) -> None:
+        if self._error is not None:
+            self._reported = True
+            raise self._error
+        if self._fh is None:
+            raise OSError(f"replay log segment {self.segment} could not be opened")
+
+    def _hand_over(self) -> None:
+        """Queue the pending frames for the writer (under the condition)."""
+        if self._pending:
+            self._queue.append((self._fh, self._pending, self._pending_bytes))
+            self._queued_bytes += self._pending_bytes
+            self._pending, self._pending_bytes = [], 0
+            self._handed += 1
+            self._cv.notify_all()
+
+    def _drain(self) -> None:
+        """Wait (under the condition) until the writer has done every batch handed over."""
+        handed = self._handed
+        while self._written < handed:
+            self._cv.wait()
+
+    def _write_loop(self) -> None:
+        while True:
+            with self._cv:
+                while not self._queue and not self._closed:
+                    self._cv.wait()
+                if not self._queue:
+                    return
+                fd, chunks, size = self._queue[0]
+                failed = self._error is not None
+            error = None
+            if not failed:  # after a failure nothing more goes into this segment: it ends torn
+                try:
+                    _write_all(fd, chunks, size)
+                except OSError as exc:
+                    error = exc
+            with self._cv:
+                self._queue.popleft()
+                self._queued_bytes -= size
+                self._written += 1
+                if error is not None and self._error is None:
+                    self._error = error
+                elif not failed:
+                    self.bytes_written += size
+                    self.writes += 1
+                self._cv.notify_all()
 
     def append(self, payload: bytes | memoryview) -> None:
-        with self._io_lock:
-            if self._fh is None:
-                raise OSError(f"replay log segment {self.segment} could not be opened")
-            header = _HEADER.pack(MAGIC, len(payload))
-            n = os.writev(self._fh, [header, payload])
-            if n != len(header) + len(payload):  # a short write (a full disk): the frame is torn
-                raise OSError(f"short write to the replay log ({n} of {len(header) + len(payload)} bytes)")
-            self.bytes_written += n
+        """Queue one frame (the caller keeps `payload` unchanged); raises a write error seen before."""
+        header = _HEADER.pack(MAGIC, len(payload))
+        with self._cv:
+            self._check()
+            self._pending += (header, payload)
+            self._pending_bytes += len(header) + len(payload)
+            if self._pending_bytes >= self.buffer_bytes:
+                self._hand_over()
+                while self._queued_bytes > self.max_queued_bytes and self._error is None:
+                    self._cv.wait()  # the disk is behind: hold ingest back rather than queue without bound
 
-    def flush(self) -> int:
-        """The fd to fsync for everything appended so far (appends are already in the OS's hands)."""
-        with self._io_lock:
-            if self._fh is None:
-                raise OSError(f"replay log segment {self.segment} could not be opened")
-            return self._fh
+    def flush(self) -> tuple[int, int]:
+        """Hand every frame appended so far to the writer; returns the token for :meth:`sync`."""
+        with self._cv:
+            self._check()
+            self._hand_over()
+            return self._handed, self._fh
 
-    def sync(self, fd: int) -> None:
-        """fsync what :meth:`flush` handed over (outside the replay's lock: appends go on meanwhile)."""
+    def sync(self, token: tuple[int, int]) -> None:
+        """Wait until what :meth:`flush` handed over is written, then fsync it (outside the replay's lock:
+        appends go on meanwhile). Raises the write error if a write failed: nothing may be called durable."""
+        handed, fd = token
+        with self._cv:
+            while self._written < handed:
+                self._cv.wait()
+            self._check()
         os.fsync(fd)
         self.commits += 1
 
     def rotate(self) -> int:
-        """Close the current segment (flushed and fsync'ed) and start the next; returns its number.
+        """Write and fsync the current segment, close it and start the next; returns its number.
 
         The next segment is started even when closing this one failed (a full disk): the caller's
-        snapshot holds everything up to here. Raises the first OSError after switching."""
-        with self._io_lock:
-            error = None
+        snapshot holds everything up to here. Raises the first OSError after switching, a failed write
+        of the old segment among them unless an append, flush or sync raised it already."""
+        with self._cv:
+            self._hand_over()
+            self._drain()
+            error = self._error if not self._reported else None  # the old segment's: new one starts clean
+            self._error, self._reported = None, False
             if self._fh is not None:
                 try:
                     os.fsync(self._fh)
                 except OSError as exc:
-                    error = exc
+                    error = error or exc
                 os.close(self._fh)
             self.segment += 1
             try:
@@ -144,10 +244,22 @@ class ReplayLog:
         return gone
 
     def close(self) -> None:
-        with self._io_lock:
+        """Write what is queued, fsync, close; the writer thread ends. Raises a write error seen."""
+        with self._cv:
+            if self._closed:
+                return
+            self._hand_over()
+            self._drain()
+            self._closed = True
+            self._cv.notify_all()
+            error = self._error
             if self._fh is not None:
                 try:
-                    os.fsync(self._fh)
+                    if error is None:
+                        os.fsync(self._fh)
                 finally:
                     os.close(self._fh)
                     self._fh = None
+        self._writer.join()
+        if error is not None:
+            raise error

@@ -98,8 +98,9 @@ def load_snapshot(path: Path, limiter_settings: dict,
 class ReplayServer:
     """Wires ReplayBuffer + RateLimiter + the log to the bus. Zenoh callbacks run on its threads.
 
-    Durability: every stored message is appended to the log; about once a second the log is
-    fsync'ed (group commit) and the per-actor durable watermarks advance and go out on `replay/flow`.
+    Durability: every stored message is appended to the log (queued in memory, written in groups by the
+    log's writer thread); about once a second the log is written out and fsync'ed (group commit) and the
+    per-actor durable watermarks advance to what it holds and go out on `replay/flow`.
     Actors keep what is not durable yet and resend it to a restarted replay. Snapshots (in a thread
     of their own) rotate the log, so recovery is: the newest loadable snapshot, then the log after it.
     """
@@ -407,10 +408,10 @@ class ReplayServer:
             with self.lock:  # looked at under the lock: an append failing meanwhile cannot slip past
                 if self.log_broken or self._healing:  # only the pending snapshot can make rows durable now
                     return
-                fd = self.log.flush()
+                token = self.log.flush()
                 # rows whose append succeeded (not merely received: a failed append leaves them out)
                 marks = self.tracker.logged_marks()
-            self.log.sync(fd)
+            self.log.sync(token)  # returns once every frame appended before the flush is written and fsync'ed
         except OSError as exc:
             with self.lock:
                 self._log_failed(exc)
@@ -442,6 +443,7 @@ class ReplayServer:
                 "persist_errors": self.persist.errors,
                 "log": self.log is not None,
                 "log_bytes": self.log.bytes_written if self.log else 0,
+                "log_writes": self.log.writes if self.log else 0,
                 "epoch": self.epoch,
                 "encode_errors": self.encode_errors,
                 "rejected_bounds": self.rejected_bounds,

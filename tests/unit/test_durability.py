@@ -135,3 +135,111 @@ def test_stream_and_flow_marks_travel_and_bad_ones_are_refused():
         P.decode_transition_message(P.encode_transitions("0", b, P.Stream(5, 2, 3)), OBS_DIM, P.ACT_DIM)
     f = P.decode_flow_state(P.encode_flow(True, 10, 77, {"0": P.ActorMark(5, 12, 9)}))
     assert f.epoch == 77 and f.actors == {"0": P.ActorMark(5, 12, 9)}
+
+
+def _record(monkeypatch, events: list) -> None:
+    real_writev, real_fsync = os.writev, os.fsync
+
+    def writev(fd, bufs):
+        n = real_writev(fd, bufs)
+        events.append(("writev", len(bufs), n))
+        return n
+
+    def fsync(fd):
+        events.append(("fsync",))
+        return real_fsync(fd)
+
+    monkeypatch.setattr(os, "writev", writev)
+    monkeypatch.setattr(os, "fsync", fsync)
+
+
+def test_appends_are_written_in_groups_and_a_commit_returns_once_they_are_written_and_fsynced(tmp_path, monkeypatch):
+    events: list = []
+    _record(monkeypatch, events)
+    log = ReplayLog(tmp_path, fresh=True, buffer_bytes=1000)
+    frames = [bytes([i]) * 100 for i in range(23)]  # 108 bytes a frame: a group of 10 passes 1000
+    for f in frames[:3]:
+        log.append(f)
+    assert segment_path(tmp_path, log.segment).stat().st_size == 0  # queued in memory, not written yet
+    for f in frames[3:]:
+        log.append(f)
+    events.clear()
+    log.sync(log.flush())
+    assert log.writes == 3 and log.bytes_written == 23 * 108  # frames 0-9, 10-19 (size), 20-22 (commit)
+    assert events[-1] == ("fsync",) and ("writev", 6, 3 * 108) in events[:-1]  # the commit's group, then fsync
+    assert list(read_segments(tmp_path, 0)) == frames
+    log.close()
+
+
+def test_a_failed_write_is_raised_at_the_commit_and_the_next_segment_starts_clean(tmp_path, monkeypatch):
+    log = ReplayLog(tmp_path, fresh=True)
+    log.append(b"a" * 50)
+    log.sync(log.flush())
+    real = os.writev
+    monkeypatch.setattr(os, "writev", lambda fd, bufs: real(fd, [bytes(b) for b in bufs][:1]))  # a short write
+    log.append(b"b" * 50)
+    token = log.flush()
+    with pytest.raises(OSError, match="short write"):
+        log.sync(token)  # nothing may be called durable
+    with pytest.raises(OSError, match="short write"):
+        log.append(b"c" * 50)
+    monkeypatch.setattr(os, "writev", real)
+    assert log.rotate() == 2  # the caller knows of the failure already: no second raise
+    log.append(b"d" * 50)
+    log.sync(log.flush())
+    log.close()
+    assert list(read_segments(tmp_path, 0)) == [b"a" * 50, b"d" * 50]  # b ended segment 1 torn
+
+
+def test_a_write_failure_no_caller_has_seen_is_raised_by_the_rotation(tmp_path, monkeypatch):
+    log = ReplayLog(tmp_path, fresh=True, buffer_bytes=10)
+
+    def full(fd, bufs):
+        raise OSError(28, os.strerror(28))
+
+    monkeypatch.setattr(os, "writev", full)
+    log.append(b"x" * 50)  # passes buffer_bytes: handed to the writer, which fails
+    monkeypatch.undo()
+    with pytest.raises(OSError, match="No space"):
+        log.rotate()  # else the next commit would call rows durable that are on no disk
+    log.append(b"y" * 50)
+    log.sync(log.flush())
+    log.close()
+    assert list(read_segments(tmp_path, 0)) == [b"y" * 50]
+
+
+_WRITER = """
+import struct, sys
+from services.replay.log import ReplayLog
+log = ReplayLog(sys.argv[1], fresh=True, buffer_bytes=64 << 10)
+i = 0
+while True:
+    log.append(struct.pack("<I", i) + bytes(1000 + (i * 7919) % 20000))
+    i += 1
+    if i % 40 == 0:
+        log.sync(log.flush())
+        print(i, flush=True)
+"""
+
+
+def test_a_kill_9_loses_nothing_reported_durable_and_recovery_reads_whole_frames_in_order(tmp_path):
+    import signal
+    import struct
+    import subprocess
+    import sys
+
+    from tests.integration.conftest import ROOT
+
+    proc = subprocess.Popen([sys.executable, "-c", _WRITER, str(tmp_path)], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    try:
+        durable = 0
+        while durable < 2000:  # a few commits and many size-triggered writes, then a kill at any point
+            line = proc.stdout.readline()
+            assert line, f"the writer ended early (rc {proc.poll()})"
+            durable = int(line)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    got = [struct.unpack_from("<I", p)[0] for p in read_segments(tmp_path, 0)]
+    assert got == list(range(len(got))), "frames out of order or missing"
+    assert len(got) >= durable, f"{durable} frames were reported durable, {len(got)} recovered"

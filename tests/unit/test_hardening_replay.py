@@ -66,7 +66,8 @@ def test_rows_a_failed_append_kept_out_of_the_log_are_never_called_durable(tmp_p
         server.lock = lock = _HookLock()
         m, payload = _message("a", 10, 0)
         with lock:
-            assert server._store(m, payload) == 10  # rows 0..9 reach the log
+            assert server._store(m, payload) == 10
+            server.log.sync(server.log.flush())  # rows 0..9 reach the log (written, fsync'ed)
 
         def fail(_payload):
             raise OSError(28, "No space left on device")
