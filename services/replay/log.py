@@ -81,15 +81,19 @@ def _open_segment(path: Path) -> int:
 
 
 def _write_all(fd: int, chunks: list[bytes | memoryview], size: int) -> None:
-    """Write `chunks` (``size`` bytes in all) at the end of `fd`, ``IOV_MAX`` buffers a ``writev``."""
-    done = 0
-    for i in range(0, len(chunks), _IOV_MAX):
-        part = chunks[i : i + _IOV_MAX]
-        want = sum(len(c) for c in part)
-        n = os.writev(fd, part)
+    """Write `chunks` (``size`` bytes in all, none empty) at the end of `fd`, ``IOV_MAX`` buffers a ``writev``,
+    going on after a partial write; a full disk raises (ENOSPC) and leaves the last frame torn."""
+    pos = done = 0
+    while pos < len(chunks):
+        n = os.writev(fd, chunks[pos : pos + _IOV_MAX])
+        if n <= 0:
+            raise OSError(f"replay log: writev wrote nothing ({done} of {size} bytes written)")
         done += n
-        if n != want:  # a short write (a full disk): the frame there is torn
-            raise OSError(f"short write to the replay log ({done} of {size} bytes)")
+        while pos < len(chunks) and n >= len(chunks[pos]):
+            n -= len(chunks[pos])
+            pos += 1
+        if n:  # the tail of a buffer written in part
+            chunks[pos] = memoryview(chunks[pos])[n:]
 
 
 class ReplayLog:
@@ -182,7 +186,7 @@ class ReplayLog:
         header = _HEADER.pack(MAGIC, len(payload))
         with self._cv:
             self._check()
-            self._pending += (header, payload)
+            self._pending += (header, payload) if len(payload) else (header,)
             self._pending_bytes += len(header) + len(payload)
             if self._pending_bytes >= self.buffer_bytes:
                 self._hand_over()

@@ -175,13 +175,20 @@ def test_a_failed_write_is_raised_at_the_commit_and_the_next_segment_starts_clea
     log = ReplayLog(tmp_path, fresh=True)
     log.append(b"a" * 50)
     log.sync(log.flush())
-    real = os.writev
-    monkeypatch.setattr(os, "writev", lambda fd, bufs: real(fd, [bytes(b) for b in bufs][:1]))  # a short write
+    real, calls = os.writev, []
+
+    def filling(fd, bufs):  # a disk filling up: a partial write, then ENOSPC
+        calls.append(len(bufs))
+        if len(calls) > 1:
+            raise OSError(28, os.strerror(28))
+        return real(fd, [bytes(bufs[0])[:5]])
+
+    monkeypatch.setattr(os, "writev", filling)
     log.append(b"b" * 50)
     token = log.flush()
-    with pytest.raises(OSError, match="short write"):
+    with pytest.raises(OSError, match="No space"):
         log.sync(token)  # nothing may be called durable
-    with pytest.raises(OSError, match="short write"):
+    with pytest.raises(OSError, match="No space"):
         log.append(b"c" * 50)
     monkeypatch.setattr(os, "writev", real)
     assert log.rotate() == 2  # the caller knows of the failure already: no second raise
@@ -189,6 +196,18 @@ def test_a_failed_write_is_raised_at_the_commit_and_the_next_segment_starts_clea
     log.sync(log.flush())
     log.close()
     assert list(read_segments(tmp_path, 0)) == [b"a" * 50, b"d" * 50]  # b ended segment 1 torn
+
+
+def test_a_partial_write_goes_on_from_where_it_stopped(tmp_path, monkeypatch):
+    real = os.writev
+    monkeypatch.setattr(os, "writev", lambda fd, bufs: real(fd, [bytes(bufs[0])[:3]]))  # 3 bytes a call
+    log = ReplayLog(tmp_path, fresh=True)
+    frames = [b"", b"xy" * 20, b"z"]
+    for f in frames:
+        log.append(f)
+    log.sync(log.flush())
+    log.close()
+    assert list(read_segments(tmp_path, 0)) == frames and log.bytes_written == 3 * 8 + 41
 
 
 def test_a_write_failure_no_caller_has_seen_is_raised_by_the_rotation(tmp_path, monkeypatch):
