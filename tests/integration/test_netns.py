@@ -16,6 +16,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -82,6 +83,9 @@ class LockedRun:
         shutil.copy(self.config, run / "config.toml")  # where mac status finds the operator's certificates
         self.env = {**os.environ, "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"}
         self.procs: dict[str, subprocess.Popen] = {}
+        self._status: subprocess.Popen | None = None
+        self._lines = threading.Condition()
+        self._line: tuple[float, dict] | None = None  # (when read, the summary)
 
     def start(self, name: str, where: str, *cmd: str) -> None:
         out = open(self.tmp / f"{name}.log", "ab")
@@ -99,15 +103,27 @@ class LockedRun:
             self.start(f"actor{sid}", "a", "-m", "services.actor", "--config", str(self.config), "--connect",
                        self.to_a, "--id", sid)
 
-    def status(self, wait: float = 2.0) -> dict:
-        """`mac status --json` from the learner host (the operator's certificate): the newest figures each
-        service sent within `wait` seconds (it returns sooner once every live service was heard)."""
-        out = subprocess.run(["ip", "netns", "exec", self.ns["l"], sys.executable, "-m", "mac.cli", "status", "--run",
-                              "nh", "--run-dir", str(self.tmp / "runs"), "--connect", self.to_l, "--json", "--once",
-                              "--wait", f"{wait:.2f}"],
-                             cwd=ROOT, env=self.env, capture_output=True, text=True, timeout=60)
-        assert out.returncode == 0, out.stderr[-2000:]
-        return json.loads(out.stdout.strip().splitlines()[-1])
+    def status(self) -> dict:
+        """The newest line of a `mac status --json` left running on the learner host (the operator's
+        certificate), read after this call: starting one per look costs seconds on a busy machine."""
+        if self._status is None:
+            self._status = subprocess.Popen(
+                ["ip", "netns", "exec", self.ns["l"], sys.executable, "-m", "mac.cli", "status", "--run", "nh",
+                 "--run-dir", str(self.tmp / "runs"), "--connect", self.to_l, "--json"],
+                cwd=ROOT, env=self.env, stdout=subprocess.PIPE, stderr=open(self.tmp / "status.log", "ab"), text=True)
+            threading.Thread(target=self._read_status, args=(self._status,), daemon=True).start()
+        asked = time.monotonic()
+        with self._lines:
+            ok = self._lines.wait_for(lambda: self._line is not None and self._line[0] > asked, 60)
+        assert ok, f"no status line for 60 s: {(self.tmp / 'status.log').read_text()[-2000:]}"
+        return self._line[1]
+
+    def _read_status(self, proc: subprocess.Popen) -> None:
+        for line in proc.stdout:
+            if line.startswith("{"):
+                with self._lines:
+                    self._line = (time.monotonic(), json.loads(line))
+                    self._lines.notify_all()
 
     def actors_link(self, state: str) -> None:
         """Take the actor host's only link down (it drops off the network) or bring it back up."""
@@ -128,6 +144,8 @@ class LockedRun:
         return published, resent, received
 
     def close(self) -> None:
+        if self._status is not None:
+            self.procs["status"] = self._status
         for p in self.procs.values():
             if p.poll() is None:
                 p.send_signal(signal.SIGTERM)
@@ -184,17 +202,18 @@ def test_two_actors_on_a_third_host_rejoin_by_themselves_after_a_10s_cut_and_eve
 
     r.actors_link("down")
     down_at = time.monotonic()
-    time.sleep(1.5)  # what was in flight when the link went lands (or not) meanwhile
-    t0 = time.monotonic()
-    early = r.status(wait=1.0)
-    overhead = time.monotonic() - t0 - 1.0  # starting mac status, opening its session: not listening yet
-    late = r.status(wait=max(1.0, down_at + CUT_S - 0.5 - time.monotonic() - overhead))  # listens to ~the end
+    time.sleep(1.0)  # what was in flight when the link went lands (or not) meanwhile
+    early = r.status()
+    time.sleep(max(0.0, down_at + CUT_S - 1.5 - time.monotonic()))
+    late = r.status()
     time.sleep(max(0.0, down_at + CUT_S - time.monotonic()))
     r.actors_link("up")
     cut_s = time.monotonic() - down_at
     up_at = time.monotonic()
+    assert late["replay"]["time"] > early["replay"]["time"] + 3.0, "the replay's stats stopped: not the cut meant"
     assert late["replay"]["total_inserted"] == early["replay"]["total_inserted"], "rows arrived over a cut link"
-    assert not late["actors"], "actor stats crossed a cut link"
+    stamps = {a["id"]: a["time"] for a in early["actors"]}
+    assert {a["id"]: a["time"] for a in late["actors"]} == stamps, "actor stats crossed a cut link"
 
     updates = late["learner"]["updates"]
     seen = {a["id"]: a["published"] for a in before["actors"]}
