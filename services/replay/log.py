@@ -170,6 +170,9 @@ class ReplayLog:
                     _write_all(fd, chunks, size)
                 except OSError as exc:
                     error = exc
+                except Exception as exc:  # a bug here must not leave a commit waiting for ever
+                    log.exception("replay log writer failed")
+                    error = OSError(f"replay log write failed: {exc!r}")
             with self._cv:
                 self._queue.popleft()
                 self._queued_bytes -= size

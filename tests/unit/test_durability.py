@@ -262,3 +262,15 @@ def test_a_kill_9_loses_nothing_reported_durable_and_recovery_reads_whole_frames
     got = [struct.unpack_from("<I", p)[0] for p in read_segments(tmp_path, 0)]
     assert got == list(range(len(got))), "frames out of order or missing"
     assert len(got) >= durable, f"{durable} frames were reported durable, {len(got)} recovered"
+
+
+def test_a_bug_in_the_writer_fails_the_commit_instead_of_hanging_it(tmp_path, monkeypatch):
+    log = ReplayLog(tmp_path, fresh=True)
+
+    def broken(fd, bufs):
+        raise TypeError("not a buffer")
+
+    monkeypatch.setattr(os, "writev", broken)
+    log.append(b"x" * 10)
+    with pytest.raises(OSError, match="not a buffer"):
+        log.sync(log.flush())
