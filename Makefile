@@ -20,8 +20,9 @@ $(VENV)/.installed-test: $(VENV)/bin/activate pyproject.toml
 	$(PY) -m common.gym_plugin
 	touch $@
 
+# The recipe that learns from pixels through the service (asymmetric actor-critic), on a 2-core machine.
 up: $(VENV)/.installed-test
-	$(VENV)/bin/mac up --actors 4
+	$(VENV)/bin/mac up --preset pixels --actors 2 --max-steps 100000
 
 test: $(VENV)/.installed-test
 	$(VENV)/bin/ruff check .

@@ -309,3 +309,42 @@ def test_observations_beyond_the_envs_bound_are_refused_in_state_mode(tmp_path, 
         assert server.stats()["rejected_bounds"] == 1
     finally:
         shell.close()
+
+
+def test_privileged_states_beyond_the_envs_clip_are_refused_and_stored_ones_survive_a_snapshot(tmp_path, endpoint,
+                                                                                              router):
+    from common.agent.types import TransitionBatch
+
+    server, shell, cfg = _server(tmp_path, endpoint, agent={"asymmetric": True, "capacity": 20000,
+                                                            "min_size_to_sample": 128})
+    try:
+        assert server.state_dim == cfg.state_dim > 0 and server.buffer.state_dim == cfg.state_dim
+        rng = np.random.default_rng(0)
+
+        def rows(seed: int, big: bool = False) -> TransitionBatch:
+            b = make_batch(8, seed, obs_dim=cfg.obs_dim)
+            st = rng.uniform(-1, 1, (8, cfg.state_dim)).astype(np.float32)
+            if big:
+                st[5, 0] = 12.0  # in the protocol's 1e4, beyond the env's clip at STATE_BOUND (10)
+            return TransitionBatch(**{**vars(b), "state": st, "next_state": st[::-1].copy()})
+
+        for i, b in enumerate((rows(1, big=True), rows(2))):
+            payload = P.encode_transitions("s", b, P.Stream(1, 0, 0))
+            m = P.decode_transition_message(payload, cfg.obs_dim, P.ACT_DIM, state_dim=cfg.state_dim)
+            with server.lock:
+                assert server._admit("s", m) == (i == 1)
+                if i == 1:
+                    server._store(m, payload)
+        assert server.stats()["rejected_bounds"] == 1 and server.buffer.size == 8
+        kept = server.buffer.state()["next_state"].copy()
+    finally:
+        shell.close()
+    from services.replay.server import load_snapshot, save_snapshot, snapshot_state
+
+    arrays, meta = snapshot_state(server.buffer, server.limiter, {})
+    save_snapshot(tmp_path / "snap.npz", arrays, meta)
+    settings = dict(samples_per_insert=32.0, min_size_to_sample=128, error_buffer=64_000.0)
+    buf, _, _ = load_snapshot(tmp_path / "snap.npz", settings, {"state_dim": cfg.state_dim})
+    np.testing.assert_array_equal(buf.state()["next_state"], kept)
+    with pytest.raises(Exception, match="state_dim"):  # a run without the state refuses this snapshot
+        load_snapshot(tmp_path / "snap.npz", settings, {"state_dim": 0})
