@@ -4,6 +4,8 @@ strictly better evaluation, the same figures for the same weights, never a train
 from __future__ import annotations
 
 import json
+import os
+import signal
 import time
 
 import numpy as np
@@ -12,6 +14,7 @@ import torch
 
 from common.config import ConfigError, load_config, training_seeds
 from common.nets.policy_file import load_policy
+from common.runtime.runs import read_state
 from common.wire import bus, protocol
 from tests.integration.conftest import wait_until, write_config
 from tests.integration.test_mac_up import mac, status_json
@@ -55,6 +58,15 @@ def test_a_tiny_run_shows_held_out_success_in_status_and_keeps_the_best_evaluati
         assert first.meta["runner"] == "distributed" and first.meta["eval"]["episodes"] == 2
         records = [json.loads(line) for line in (run / "evaluator" / "evals.jsonl").read_text().splitlines()]
         assert len(records) >= 2 and [r["version"] for r in records] == sorted(r["version"] for r in records)
+
+        # kill -9 the evaluator: the supervisor restarts it, and it goes on from its record (count and best kept)
+        victim = read_state(run)["services"]["evaluator/0"]["pid"]
+        os.kill(victim, signal.SIGKILL)
+        wait_until(lambda: read_state(run)["services"]["evaluator/0"]["restarts"] == 1, 60, "the evaluator's restart")
+        n_before = len((run / "evaluator" / "evals.jsonl").read_text().splitlines())
+        s = wait_until(lambda: _evaluated("ev", run_dir, n_before + 1), 90, "an evaluation after the restart")
+        assert s["evaluator"]["evaluations"] >= n_before + 1 and s["evaluator"]["pid"] != victim
+        assert s["evaluator"]["best_success_rate"] >= max(r["success_rate"] for r in records)
 
         # A strictly better evaluation replaces best.pt with exactly the weights it flew ...
         shapes = {k: v.shape for k, v in first.actor.state_dict().items()}
