@@ -58,6 +58,19 @@ def sessions(*logs: Path) -> list[tuple[float, float]]:
     return sorted((a, b) for a, b in out)
 
 
+_STEPS = re.compile(r" steps ([\d,]+)(?:/[\d,]+)?  ")
+
+
+def last_env_steps(*logs: Path) -> int:
+    """The env steps of the last progress line `mac up` wrote (what the replay stored), 0 when none."""
+    steps = 0
+    for path in logs:
+        if path.exists():
+            for m in _STEPS.finditer(path.read_text(errors="replace")):
+                steps = int(m.group(1).replace(",", ""))
+    return steps
+
+
 def train_wall_s(spans: list[tuple[float, float]], at: float | None = None) -> float:
     """Training wall time summed over sessions, up to epoch time `at` (None: all)."""
     total = 0.0
@@ -107,18 +120,18 @@ def finish_run(plan: ExperimentPlan, body: str, seed: int, folder: Path, out: Pa
     policy = paths.best if paths.best.exists() else paths.policy
     evals = [json.loads(line) for line in paths.evals.read_text().splitlines() if line.strip()] \
         if paths.evals.exists() else []
-    spans = sessions(paths.supervisor_log, folder.parent / f"{folder.name}.experiment.log")
+    logs = (paths.supervisor_log, folder.parent / f"{folder.name}.experiment.log")
+    spans = sessions(*logs)
     for e in evals:
         e["train_wall_s"] = train_wall_s(spans, e["time"])
     dest = _mkdir(run_folder(out, body, seed))
     shutil.copyfile(policy, dest / "policy.pt")
     shutil.copyfile(folder / "config.toml", dest / "config.toml")
     heldout = evaluate_policy(cfg, dest / "policy.pt", body, plan)
-    replay_steps = max([e["env_steps"] for e in evals], default=0)
     done = {
         "body": body, "seed": seed, "runner": "distributed", "run": cfg.run, "preset": plan.preset,
         "policy": "best.pt" if policy == paths.best else "policy.pt",
-        "env_steps": cfg.max_steps or replay_steps, "wall_s": train_wall_s(spans),
+        "env_steps": last_env_steps(*logs), "wall_s": train_wall_s(spans),
         "heldout": heldout, "test_seed": plan.eval_seed, "test_episodes": plan.eval_episodes,
         "evaluator": {"seed": cfg.evaluator.seed, "episodes": cfg.evaluator.episodes},
         "evals": [{k: e[k] for k in ("version", "env_steps", "train_wall_s", "success_rate", "gap_pass_rate",
@@ -141,17 +154,20 @@ def run_distributed(cfg_file: Path | None, plan: ExperimentPlan, out: Path, step
     (out / "plan.json").write_text(json.dumps({**dataclasses.asdict(plan), "runner": "distributed",
                                                "steps": steps, "actors": actors}, indent=1))
     t0 = time.monotonic()
-    runs = []
     for body, seed in plan.run_names():
-        done_file = run_folder(out, body, seed) / "done.json"
-        if done_file.exists():
-            runs.append(json.loads(done_file.read_text()))
+        if (run_folder(out, body, seed) / "done.json").exists():
             continue
         folder = train_run(cfg_file, plan, body, seed, steps, actors, run_dir, progress)
         progress(f"{body} s{seed}: test block")
-        runs.append(finish_run(plan, body, seed, folder, out))
-        write_outputs(cfg, plan, out, runs, time.monotonic() - t0)
-    return write_outputs(cfg, plan, out, runs, time.monotonic() - t0)
+        finish_run(plan, body, seed, folder, out)
+        write_outputs(cfg, plan, out, finished_runs(out), time.monotonic() - t0)
+    return write_outputs(cfg, plan, out, finished_runs(out), time.monotonic() - t0)
+
+
+def finished_runs(out: Path) -> list[dict]:
+    """Every finished run in the results folder (also those an earlier call with other bodies or seeds made)."""
+    runs = [json.loads(p.read_text()) for p in (out / "runs").glob("*/done.json")]
+    return sorted(runs, key=lambda r: (MORPHOLOGIES.index(r["body"]), r["seed"]))
 
 
 def write_outputs(cfg: RunConfig, plan: ExperimentPlan, out: Path, runs: list[dict], wall_s: float) -> dict:

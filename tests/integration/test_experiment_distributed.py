@@ -23,7 +23,7 @@ def test_a_tiny_distributed_experiment_writes_every_output_and_keeps_finished_ru
     assert first.returncode == 0, first.stderr[-3000:]
     assert json.loads(first.stdout.strip().splitlines()[-1])["runner"] == "distributed"
     done = json.loads((out / "runs" / "squeezable-s0" / "done.json").read_text())
-    assert done["runner"] == "distributed" and done["run"] == "tiny-squeezable-s0" and done["env_steps"] == 700
+    assert done["runner"] == "distributed" and done["run"] == "tiny-squeezable-s0" and 700 <= done["env_steps"] < 1000
     assert done["heldout"]["episodes"] == 2 and done["test_seed"] == 2_000_000  # the test block
     assert done["wall_s"] > 0 and done["evals"] and all(e["train_wall_s"] >= 0 for e in done["evals"])
     pol = load_policy(out / "squeezable.pt")
@@ -32,7 +32,7 @@ def test_a_tiny_distributed_experiment_writes_every_output_and_keeps_finished_ru
     assert summary["runner"] == "distributed" and summary["heldout"]["squeezable"]["seeds"] == 1
     for f in ("report.md", "heldout_curve.png", "squeezable.toml", "config.toml", "plan.json"):
         assert (out / f).exists(), f
-    assert "| squeezable | 0 | 700 |" in (out / "report.md").read_text()
+    assert f"| squeezable | 0 | {done['env_steps']:,} |" in (out / "report.md").read_text()
     assert (tmp_path / "runs" / "tiny-squeezable-s0" / "learner" / "checkpoint.pt").exists()  # not in results/
     # a second call keeps the finished run (no new training) and writes the outputs again
     log = tmp_path / "runs" / "tiny-squeezable-s0.experiment.log"  # mac up's output, one session per call
