@@ -258,6 +258,7 @@ class LearnerConfig:
     # `weights` queries answered per second per querier (burst: 2 s worth + 2 per configured actor); more are
     # refused with a short error (weights_queries_refused); actors get the weights on the next publish anyway
     weights_queries_per_s: float = 2.0
+    weights_dtype: str = "float32"  # on the wire: "float16" halves every broadcast (actors compute in float32)
 
 
 @dataclass(frozen=True)
@@ -588,6 +589,7 @@ def _validate(c: RunConfig) -> None:
          f"learner.checkpoint_interval_s = {lr.checkpoint_interval_s} is out of range; allowed: 0 (off) or >= 1"),
         rng("learner.log_every", lr.log_every, 1),
         rng("learner.weights_queries_per_s", lr.weights_queries_per_s, 0.01),
+        choice("learner.weights_dtype", lr.weights_dtype, ("float32", "float16")),
         (lr.device in ("cpu", "cuda") or lr.device.startswith("cuda:"),
          f"learner.device = {lr.device!r} is not allowed; cpu, cuda or cuda:N"),
         rng("teacher.n_envs", t.n_envs, 1, 256),

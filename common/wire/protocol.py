@@ -491,10 +491,16 @@ def decode_sample_reply(
 # ----------------------------------------------------------------------------------------- weights
 
 _F32 = {"<f4": np.dtype("<f4")}
+# Weights may travel as float16 (half the bytes of a broadcast); they are always handed over as float32.
+WEIGHT_DTYPES = {"float32": np.dtype("<f4"), "float16": np.dtype("<f2")}
+_WEIGHT_WIRE = {d.str: d for d in WEIGHT_DTYPES.values()}
 
 
-def encode_weights(version: int, tensors: Mapping[str, np.ndarray]) -> bytes:
-    """Actor weights (float32) tagged with a monotonically increasing version."""
+def encode_weights(version: int, tensors: Mapping[str, np.ndarray], dtype: str = "float32") -> bytes:
+    """Actor weights tagged with a monotonically increasing version, as float32 or (``dtype="float16"``) float16.
+    A value beyond float16's range (|x| > 65 504) is a ValueError: send that message as float32."""
+    if dtype not in WEIGHT_DTYPES:
+        raise ValueError(f"dtype: expected one of {sorted(WEIGHT_DTYPES)}, got {dtype!r}")
     if type(version) is not int or not 0 <= version <= _INT_MAX:
         raise ValueError(f"version: expected an int in [0, 2**63), got {version!r}")
     if not 1 <= len(tensors) <= MAX_WEIGHT_TENSORS:
@@ -503,14 +509,17 @@ def encode_weights(version: int, tensors: Mapping[str, np.ndarray]) -> bytes:
     for name, arr in tensors.items():
         if not isinstance(name, str) or not 0 < len(name) <= MAX_STR_LEN:
             raise ValueError(f"tensor name: expected a non-empty str, got {name!r:.80}")
-        wire[name] = _array_to_wire(arr, _F32["<f4"], name)
+        if dtype == "float16" and np.abs(np.asarray(arr)).max(initial=0.0) > np.finfo(np.float16).max:
+            raise ValueError(f"{name}: a value beyond float16's range; send these weights as float32")
+        wire[name] = _array_to_wire(arr, WEIGHT_DTYPES[dtype], name)
     return _pack("weights", {"version": version, "tensors": wire})
 
 
 def decode_weights(
     payload: bytes, expected: Mapping[str, tuple[int, ...]] | None = None
 ) -> tuple[int, dict[str, np.ndarray]]:
-    """``(version, {name: float32 array})``, checked against ``expected`` names/shapes when given."""
+    """``(version, {name: float32 array})`` (float16 on the wire is widened), checked against ``expected``
+    names/shapes when given."""
     msg = _unpack(payload, "weights")
     version = _get_int(msg, "version", 0, _INT_MAX)
     wire = msg.get("tensors")
@@ -525,7 +534,7 @@ def decode_weights(
     for name, obj in wire.items():
         if type(name) is not str or not 0 < len(name) <= MAX_STR_LEN:
             raise ProtocolError(f"tensor name: expected a non-empty str, got {name!r:.80}")
-        dtype, shape, data = _array_header(obj, name, _F32)
+        dtype, shape, data = _array_header(obj, name, _WEIGHT_WIRE)
         if expected is not None and tuple(shape) != tuple(expected[name]):
             raise ProtocolError(f"{name}: shape expected {list(expected[name])}, got {_short(shape)}")
         if len(shape) > 4 or any(d > MAX_WEIGHT_ELEMENTS for d in shape):
@@ -535,7 +544,7 @@ def decode_weights(
         budget -= math.prod(shape)
         if budget < 0:
             raise ProtocolError(f"tensors: expected at most {MAX_WEIGHT_ELEMENTS} elements in total")
-        out[name] = _array_body(name, dtype, shape, data, copy=True)
+        out[name] = _array_body(name, dtype, shape, data, copy=True).astype(np.float32, copy=False)
     return version, out
 
 

@@ -169,8 +169,9 @@ class LearnerServer:
     def __init__(self, shell: ServiceShell, ddpg: DDPG, sampler: PrefetchSampler, publish_every: int,
                  checkpoint_file: Path, checkpoint_interval_s: float, log_every: int, tb_dir: Path | None,
                  resume: bool, policy_file: Path | None = None, weights_queries_per_s: float = 0.0,
-                 weights_query_burst: float = 10.0, best_file: Path | None = None):
+                 weights_query_burst: float = 10.0, best_file: Path | None = None, weights_dtype: str = "float32"):
         self.shell = shell
+        self.weights_dtype = weights_dtype
         # `weights` queries: each answer is the full weights message (up to 64 MiB), so they are rate limited
         # per querier (token bucket; a querier is its source id when it sends one, Zenoh names it no other way,
         # so queries without one share a bucket). A refusal is a short error reply; the actor gets the weights
@@ -342,7 +343,11 @@ class LearnerServer:
             return
         if not self._version_file.record(self.version):  # on disk before it is on the bus
             self.persist.errors += 1
-        self._latest_weights = protocol.encode_weights(self.version, weights)
+        try:
+            self._latest_weights = protocol.encode_weights(self.version, weights, self.weights_dtype)
+        except ValueError as exc:  # float16 cannot hold these weights: this broadcast goes as float32
+            log.warning("learner: %s", exc)
+            self._latest_weights = protocol.encode_weights(self.version, weights)
         self._pub.put(self._latest_weights)
 
     def _querier(self, query) -> str:
@@ -501,7 +506,7 @@ def run(config: RunConfig, connect: list[str], service_id: str = "0", resume: bo
                 tb_dir=config.paths.tb("learner"), resume=resume, policy_file=config.paths.policy,
                 weights_queries_per_s=lc.weights_queries_per_s,
                 weights_query_burst=2.0 * lc.weights_queries_per_s + 2.0 * max(1, config.actors),
-                best_file=config.paths.best,
+                best_file=config.paths.best, weights_dtype=lc.weights_dtype,
             )
         except ConfigMismatchError as exc:  # a restart would meet the same file: say so once and stop
             log.error("%s", exc)

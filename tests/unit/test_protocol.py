@@ -357,3 +357,17 @@ def test_values_outside_the_declared_ranges_are_rejected(field, value):
     payload = P.encode_transitions("a0", TransitionBatch(**{**vars(b), field: arr}))  # well formed, CRC right
     with pytest.raises(ProtocolError, match=f"{field}: values must lie in"):
         P.decode_transitions(payload, OBS, ACT)
+
+
+def test_float16_weights_are_half_the_bytes_and_come_back_as_float32_within_float16_precision():
+    rng = np.random.default_rng(0)
+    w = {"net.0.weight": rng.standard_normal((256, 75), dtype=np.float32), "net.0.bias": np.zeros(256, np.float32)}
+    full, half = P.encode_weights(3, w), P.encode_weights(3, w, dtype="float16")
+    assert len(half) < 0.55 * len(full)
+    version, got = P.decode_weights(half, {k: v.shape for k, v in w.items()})
+    assert version == 3 and all(v.dtype == np.float32 for v in got.values())
+    np.testing.assert_allclose(got["net.0.weight"], w["net.0.weight"], rtol=1e-3, atol=1e-4)
+    with pytest.raises(ValueError, match="float16's range"):  # the learner sends such weights as float32
+        P.encode_weights(4, {"w": np.full(3, 7e4, np.float32)}, dtype="float16")
+    with pytest.raises(ValueError, match="dtype"):
+        P.encode_weights(4, w, dtype="int8")
