@@ -76,6 +76,21 @@ services:
       - ${MAC_CERTS:-./certs}:/certs-in:ro
       - runs:/runs
 
+  evaluator:
+    <<: *mac-service
+    # Held-out success of the newest weights every [evaluator] every_s seconds; the learner keeps best.pt.
+    command: ["python", "-m", "services.evaluator", "--config", "/etc/mac/mac.toml", "--id", "0", "--resume"]
+    environment:
+      MAC_IDENTITY: evaluator
+      MUJOCO_GL: egl
+      OMP_NUM_THREADS: "1"
+    depends_on: [router, learner]
+    stop_grace_period: 30s
+    volumes:
+      - ./config:/etc/mac:ro
+      - ${MAC_CERTS:-./certs}:/certs-in:ro
+      - runs:/runs
+
   actor:
     # No container_name and no published port: `--scale actor=N` starts N of these. Each claims a free actor
     # certificate (a lock in the shared `claims` volume) and takes that certificate's id as its own.

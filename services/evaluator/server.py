@@ -34,6 +34,11 @@ from common.wire.protocol import ACT_DIM
 
 log = logging.getLogger(__name__)
 
+class Stopped(Exception):
+    """Raised from the policy when the service is told to stop in the middle of an evaluation (it ends in
+    seconds, not after the block's last episode; the unfinished evaluation is not recorded)."""
+
+
 def held_out_env_kwargs(config: RunConfig) -> dict:
     """What the evaluator's envs differ in from the run's [env]: the normal start, no curriculum, the time limit
     ([evaluator], else [eval], else the registered 1 000 steps, as `mac eval`'s default)."""
@@ -108,6 +113,8 @@ class EvaluatorServer:
         return int(number(self._replay.get("replay"), "total_inserted"))
 
     def act(self, raw: list) -> np.ndarray:
+        if self.shell.stop.is_set():
+            raise Stopped
         return self.policy.act(self.obs_fn(raw))
 
     def evaluate_now(self, version: int, env_steps: int) -> dict:
@@ -179,8 +186,12 @@ class EvaluatorServer:
                 continue
             version, tensors = update
             self.policy.load(version, tensors)
-            rec = self.evaluate_now(version, self.env_steps())
-            self.record(rec, tensors)  # (also when a stop came meanwhile: the figures are whole)
+            try:
+                rec = self.evaluate_now(version, self.env_steps())
+            except Stopped:
+                log.info("evaluator: stopped in the middle of an evaluation of version %d (not recorded)", version)
+                break
+            self.record(rec, tensors)
             next_at = time.monotonic() + self.every_s
         self.shell.maybe_publish_stats(self.stats, force=True)
         if self._tb is not None:

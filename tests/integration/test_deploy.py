@@ -26,7 +26,7 @@ from common.wire import bus
 from tests.integration.conftest import ROOT, StatsWatch, wait_until, write_config
 
 DEPLOY = ROOT / "deploy"
-SERVICES = {"router", "replay", "learner", "actor"}
+SERVICES = {"router", "replay", "learner", "evaluator", "actor"}
 ROUTER_ENDPOINT = "tls/router:7447"  # what every service in the compose network connects to
 
 
@@ -150,7 +150,7 @@ def test_compose_file_validates_and_wires_a_locked_star(files):
         # Published, but on this host's loopback unless MAC_PUBLISH_ADDR opens it.
         assert published == [("127.0.0.1", 7447)], router.get("ports")
 
-        for name in ("replay", "learner"):
+        for name in ("replay", "learner", "evaluator"):
             svc = services[name]
             command = svc["command"]
             assert command[:3] == ["python", "-m", f"services.{name}"], command
