@@ -215,6 +215,9 @@ class EvaluatorConfig:
     max_episode_steps: int = 0  # 0: [eval]'s, else [env]'s
     nice: int = 10  # the process's niceness: evaluation yields the cores to training
     torch_threads: int = 1
+    # at most this share of one core over time: after an evaluation that cost c CPU seconds the next one waits
+    # at least c / max_cpu_share seconds (a block of 1 000-step timeouts costs a minute here)
+    max_cpu_share: float = 0.15
 
 
 @dataclass(frozen=True)
@@ -422,7 +425,10 @@ PRESETS: dict[str, dict[str, Any]] = {
 PRESETS["mac-state"] = {**PRESETS["mac"], "env.obs_mode": "state", "actor.envs_per_actor": 4}
 # The recipe from pixels (`make up`'s): the `mac` rules and TD3, an asymmetric actor-critic (the critics read the
 # privileged state, the actor depth latents, xi and proprioception).
-PRESETS["pixels"] = {**PRESETS["mac"], "env.proprio": True, "agent.asymmetric": True}
+# The evaluator flies the training episodes' 400-step limit (a success takes about 100 steps; the final figures,
+# `mac eval`, keep the paper's 1 000).
+PRESETS["pixels"] = {**PRESETS["mac"], "env.proprio": True, "agent.asymmetric": True,
+                     "evaluator.max_episode_steps": 400}
 
 
 def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None,
@@ -606,6 +612,7 @@ def _validate(c: RunConfig) -> None:
         rng("evaluator.max_episode_steps", c.evaluator.max_episode_steps, 0),
         rng("evaluator.nice", c.evaluator.nice, 0, 19),
         rng("evaluator.torch_threads", c.evaluator.torch_threads, 1),
+        rng("evaluator.max_cpu_share", c.evaluator.max_cpu_share, 0.01, 1.0),
         rng("actor.weights_period_s", a.weights_period_s, 0.0),
         (not _overlaps(training_seeds(c), (c.evaluator.seed, c.evaluator.seed + c.evaluator.episodes)),
          f"evaluator.seed = {c.evaluator.seed}: its {c.evaluator.episodes} scenes overlap the run's training seeds "

@@ -6,7 +6,8 @@
 
 The block of scene seeds is fixed (`[evaluator] seed`, checked against the run's training seeds by the config),
 so every evaluation flies the same scenes and two evaluations of the same weights give the same figures. It runs
-at a lower CPU priority (`nice`) with one torch thread: it takes the cores only when training leaves them idle.
+at a lower CPU priority (`nice`) with one torch thread, and waits between evaluations long enough to stay within
+`max_cpu_share` of one core (a block of timeouts costs more than one of quick passes).
 A restart (`--resume`) reads evals.jsonl back: the best figure and the evaluation count survive it.
 """
 
@@ -98,6 +99,7 @@ class EvaluatorServer:
         self.started = time.time()
         self.cpu0 = time.process_time()
         self.eval_cpu_s = 0.0
+        self._last_cpu_s = 0.0
         self._tb = self._open_tb(config.paths.tb("evaluator"))
 
     def _open_tb(self, folder: Path):
@@ -121,7 +123,8 @@ class EvaluatorServer:
         """Fly the block with the loaded weights; the figures as one record."""
         t0, c0 = time.time(), time.process_time()
         figures = fly_block(self.act, self.config)
-        self.eval_cpu_s += time.process_time() - c0
+        self._last_cpu_s = time.process_time() - c0
+        self.eval_cpu_s += self._last_cpu_s
         return {"version": version, "env_steps": env_steps, "time": time.time(), "wall_s": time.time() - self.started,
                 "eval_s": time.time() - t0, **figures}
 
@@ -192,7 +195,9 @@ class EvaluatorServer:
                 log.info("evaluator: stopped in the middle of an evaluation of version %d (not recorded)", version)
                 break
             self.record(rec, tensors)
-            next_at = time.monotonic() + self.every_s
+            # every_s after this one ended, and long enough that evaluation stays within max_cpu_share of a core
+            pause = max(self.every_s, self._last_cpu_s / self.config.evaluator.max_cpu_share - rec["eval_s"])
+            next_at = time.monotonic() + pause
         self.shell.maybe_publish_stats(self.stats, force=True)
         if self._tb is not None:
             self._tb.close()
