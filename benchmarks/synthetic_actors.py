@@ -197,7 +197,10 @@ def drive(actors: list[SyntheticActor], rows: TransitionBatch, seconds: float, s
     period = len(rows) / steps_per_s
     t0 = time.monotonic()
     end = t0 + seconds
-    heap = [(t0 + period * i / max(1, len(pubs)), i) for i in range(len(pubs))]
+    firsts = [t0 + period * i / max(1, len(pubs)) for i in range(len(pubs))]
+    # what actors stepping at steps_per_s without a pause would have published before `end`
+    offered = sum(int((end - f) // period) + 1 for f in firsts if f < end)
+    heap = [(f, i) for i, f in enumerate(firsts)]
     heapq.heapify(heap)
     puts: list[tuple[float, float, int, float]] = []  # (wall time, put seconds, rows, lateness seconds)
     deferred = {"flow": 0, "backlog": 0}
@@ -225,7 +228,8 @@ def drive(actors: list[SyntheticActor], rows: TransitionBatch, seconds: float, s
         nxt = due + period
         heapq.heappush(heap, (nxt if nxt > now - period else now, i))
     cpu1 = os.times()
-    return {"puts": puts, "deferred_flow": deferred["flow"], "deferred_backlog": deferred["backlog"],
+    return {"puts": puts, "offered_messages": offered, "deferred_flow": deferred["flow"],
+            "deferred_backlog": deferred["backlog"],
             "cpu_s": (cpu1.user - cpu0.user) + (cpu1.system - cpu0.system), "wall_s": time.monotonic() - t0}
 
 
