@@ -7,12 +7,15 @@ progress, prints the table and writes bench.json and bench.png.
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
 from common.config import load_config
+
+log = logging.getLogger("mac.bench")
 
 
 def _print_table(r: dict) -> None:
@@ -52,10 +55,6 @@ def _print_table(r: dict) -> None:
     Console().print(t)
 
 
-def _f(x) -> str:
-    return "-" if x is None else f"{x:.1f}"
-
-
 def plot(r: dict, path: Path) -> None:
     import matplotlib
 
@@ -91,18 +90,134 @@ def plot(r: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def _print_capacity(r: dict) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=f"mac bench --capacity ({r['budget']}, {r['date']}, {r['steps_per_s_per_actor']:g} steps/s "
+                    f"per actor, durable log on)")
+    for col in ("actors", "rows/s offered", "accepted", "share", "put p99 ms", "replay CPU", "router CPU",
+                "learner wait ms", "weights arrived"):
+        t.add_column(col, justify="right")
+    for s in r["transitions_steps"] + r["weights_steps"]:
+        share = s["weights"]["arrived_share"]
+        who = f"{s['actors']}" if s["actors"] else f"{s['subscribers']} (weights only)"
+        t.add_row(who, f"{s['offered_rows_per_s']:,.0f}", f"{s['accepted_rows_per_s']:,.0f}",
+                  _f(s["accepted_share"], 2),
+                  _f(None if s["put_latency_p99_s"] is None else 1e3 * s["put_latency_p99_s"]),
+                  _f(s["replay_cpu"], 2), _f(s["router_cpu"], 2), _f(s["learner_wait_ms_per_update"], 2),
+                  _f(share, 2))
+    Console().print(t)
+    lower = {False: " (not reached: a lower bound)", True: ""}
+    typer.echo(f"capacity, transitions: {r['capacity_actors_transitions']} actors"
+               f"{lower[r['capacity_transitions_reached']]}; weights: {r['capacity_actors_weights']} subscribers"
+               f"{lower[r['capacity_weights_reached']]}")
+    for n, p in r["projection"].items():
+        u = ", ".join(f"{k} {v:.2f}" for k, v in p["utilisation"].items())
+        typer.echo(f"projected at {n} actors: utilisation {u}; bottleneck {p['bottleneck']}")
+    typer.echo(f"bottleneck at 1024 actors: {r['bottleneck_at_1024']}")
+
+
+def _f(x, digits: int = 1) -> str:
+    return "-" if x is None else f"{x:.{digits}f}"
+
+
+def plot_capacity(r: dict, path: Path) -> None:
+    """Rows/s per step, CPU per step with the fitted lines, weights arrivals, projected utilisation."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 4, figsize=(18, 4))
+    ts, ws = r["transitions_steps"], r["weights_steps"]
+    n = [s["actors"] for s in ts]
+    axes[0].plot(n, [s["offered_rows_per_s"] for s in ts], "o--", label="offered")
+    axes[0].plot(n, [s["accepted_rows_per_s"] for s in ts], "s-", label="accepted by the replay")
+    axes[0].set_xscale("log", base=2)
+    axes[0].set_xlabel("actors")
+    axes[0].set_title(f"transitions, rows/s (capacity {r['capacity_actors_transitions']})")
+    axes[0].legend()
+    msgs = [s["messages_per_s"] for s in ts]
+    fits = r["model"]["fits"]
+    for key, fit, style in (("replay_cpu", "replay_cpu_vs_messages_per_s", "o"),
+                            ("router_cpu", "router_cpu_vs_messages_per_s", "s"), ("learner_cpu", None, "^")):
+        line = axes[1].plot(msgs, [s[key] if s[key] is not None else float("nan") for s in ts], style,
+                            label=key.replace("_", " "))
+        if fit is not None and msgs:
+            f = fits[fit]
+            xs = [0.0, max(msgs)]
+            axes[1].plot(xs, [f["intercept"] + f["slope"] * x for x in xs], "-", c=line[0].get_color(), lw=1)
+    axes[1].set_xlabel("accepted messages/s")
+    axes[1].set_title("CPU, cores (lines: the fitted model)")
+    axes[1].legend()
+    sub = [s["subscribers"] for s in ws]
+    axes[2].plot(sub, [s["weights"]["arrived_share"] or 0.0 for s in ws], "o-", label="arrived in one period")
+    axes[2].axhline(r["criteria"]["arrive_min"], ls=":", c="gray")
+    ax2 = axes[2].twinx()
+    ax2.plot(sub, [s["weights_bytes_per_s"] / 1e6 for s in ws], "s--", c="tab:red", label="MB/s delivered")
+    axes[2].set_xscale("log", base=2)
+    axes[2].set_xlabel("weights subscribers")
+    axes[2].set_title(f"weights (capacity {r['capacity_actors_weights']})")
+    axes[2].legend(loc="lower left")
+    ax2.legend(loc="lower right")
+    proj = r["projection"]
+    resources = list(next(iter(proj.values()))["utilisation"])
+    width = 0.8 / len(proj)
+    for k, (label, p) in enumerate(proj.items()):
+        axes[3].bar([i + k * width for i in range(len(resources))], [p["utilisation"][q] for q in resources],
+                    width, label=f"{label} actors")
+    axes[3].axhline(1.0, ls="--", c="k", lw=1)
+    axes[3].set_yscale("log")
+    axes[3].set_xticks([i + width for i in range(len(resources))], [q.replace("_", "\n") for q in resources])
+    axes[3].set_title(f"projected utilisation (bottleneck at 1024: {r['bottleneck_at_1024']})")
+    axes[3].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _capacity(cfg, quick: bool, steps_per_s: float, honour_flow: bool, as_json: bool, out: Path | None) -> None:
+    from benchmarks.capacity import FULL, QUICK, run_capacity
+
+    results = run_capacity(cfg, QUICK if quick else FULL, steps_per_s=steps_per_s, honour_flow=honour_flow,
+                           progress=lambda phase: log.info("capacity: %s", phase))
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "capacity.json").write_text(json.dumps(results, indent=2))
+        plot_capacity(results, out / "capacity.png")
+    if as_json:
+        typer.echo(json.dumps(results))
+    else:
+        _print_capacity(results)
+
+
 def bench(
     quick: Annotated[bool, typer.Option(help="Short windows (a few minutes) instead of steadier ones.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print the figures as JSON.")] = False,
-    out: Annotated[Path | None, typer.Option(help="Also write bench.json and bench.png to this folder.")] = None,
+    out: Annotated[Path | None, typer.Option(help="Also write bench.json and bench.png (with --capacity: "
+                                                  "capacity.json and capacity.png) to this folder.")] = None,
     config: Annotated[Path | None, typer.Option(help="Run config (TOML) to benchmark with.")] = None,
+    capacity: Annotated[bool, typer.Option(help="Instead: how many actors one replay (durable log on), router and "
+                                                "learner carry, with synthetic actors, and a model projected to "
+                                                "64, 256 and 1024 actors.")] = False,
+    actor_steps_per_s: Annotated[float, typer.Option(min=0.1, help="With --capacity: env steps (rows) a second each "
+                                                                   "synthetic actor publishes (a real actor's "
+                                                                   "rate).")] = 100.0,
+    honour_flow: Annotated[bool, typer.Option(help="With --capacity: synthetic actors pause while the replay raises "
+                                                   "back-pressure, as real actors do (off: they only count "
+                                                   "it).")] = True,
 ) -> None:
-    """Measure MAC against bare loops and Stable-Baselines3 DDPG, as ratios from one run."""
+    """Measure MAC against bare loops and Stable-Baselines3 DDPG, as ratios from one run (or, with --capacity,
+    how many actors the services carry)."""
     from rich.progress import Progress
 
     from benchmarks.figures import FULL, QUICK, run_bench
 
     cfg = load_config(config)
+    if capacity:
+        _capacity(cfg, quick, actor_steps_per_s, honour_flow, as_json, out)
+        return
     budget = QUICK if quick else FULL
     with Progress(transient=True) as progress:
         task = progress.add_task("bench", total=None)

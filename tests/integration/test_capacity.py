@@ -1,0 +1,87 @@
+"""`mac bench --capacity` on a tiny budget: every field is there with sane types and ranges (speed is never
+asserted), and the model's arithmetic holds; the real replay, router and learner run, with synthetic actors."""
+
+from __future__ import annotations
+
+import json
+import math
+import tempfile
+from pathlib import Path
+
+import pytest
+
+from benchmarks.capacity import TINY, run_capacity, weights_arrivals
+from benchmarks.capacity_model import fit_line
+from common.config import load_config
+from mac.bench import plot_capacity
+
+
+def _rate(x) -> bool:
+    return isinstance(x, float | int) and math.isfinite(x) and x >= 0
+
+
+def test_fit_line_and_arrivals():
+    f = fit_line([1.0, 2.0, 4.0], [1.5, 2.5, 4.5])
+    assert f["slope"] == pytest.approx(1.0) and f["intercept"] == pytest.approx(0.5)
+    assert fit_line([2.0], [1.0]) == {"intercept": 0.0, "slope": 0.5, "points": 1}
+    assert fit_line([1.0, 2.0], [3.0, 1.0])["slope"] == 0.0  # costs never fall with load: flat
+    # broadcasts 1 s apart; subscriber b misses version 2 and gets version 3 late
+    arrivals = {"a": [(1, 10.0), (2, 11.0), (3, 12.0), (4, 13.0)],
+                "b": [(1, 10.1), (3, 13.5), (4, 13.2)]}
+    w = weights_arrivals(arrivals, 10.0, 14.0)
+    assert w["period_s"] == pytest.approx(1.0) and w["broadcasts_counted"] == 4
+    assert w["arrived_share"] == pytest.approx(6 / 8)
+
+
+@pytest.mark.slow
+def test_capacity_tiny_budget(tmp_path):
+    temp = Path(tempfile.gettempdir())
+    before = set(temp.glob("mac-capacity-*"))
+    r = run_capacity(load_config(None), TINY)
+    assert set(temp.glob("mac-capacity-*")) <= before  # its run folder (the durable log) is gone
+
+    ts, ws = r["transitions_steps"], r["weights_steps"]
+    assert [s["actors"] for s in ts] == list(TINY.transitions_ladder[:len(ts)]) and ts
+    assert [s["subscribers"] for s in ws] == list(TINY.weights_ladder[:len(ws)]) and ws
+    assert r["durable_log"] is True and r["obs_dim"] == load_config(None).obs_dim
+    for s in ts:
+        assert s["offered_rows_per_s"] == pytest.approx(s["actors"] * r["steps_per_s_per_actor"])
+        assert s["accepted_rows_per_s"] > 0, "the replay stored nothing from the synthetic actors"
+        assert 0 < s["accepted_share"] <= 1.5 and 0 <= s["put_latency_p99_s"] < 60
+        assert s["log_bytes_per_s"] > 0  # the durable log was on and written
+        for key in ("replay_cpu", "router_cpu", "learner_cpu", "learner_updates_per_s", "weights_bytes_per_s"):
+            assert _rate(s[key]), (key, s[key])
+        assert s["message_bytes"] > 64 * r["obs_dim"] * 4 * 2  # obs and next obs of 64 rows at least
+    for s in ws:
+        assert s["actors"] == 0 and s["accepted_rows_per_s"] == 0
+        assert s["weights"]["broadcasts_seen"] > 0 and 0 <= s["weights"]["arrived_share"] <= 1
+    assert r["rows_per_s"] == [{"actors": s["actors"], "offered": s["offered_rows_per_s"],
+                                "accepted": s["accepted_rows_per_s"]} for s in ts]
+
+    assert isinstance(r["capacity_actors_transitions"], int) and 0 <= r["capacity_actors_transitions"] <= 2
+    assert isinstance(r["capacity_actors_weights"], int) and 0 <= r["capacity_actors_weights"] <= 2
+    assert isinstance(r["capacity_transitions_reached"], bool) and isinstance(r["capacity_weights_reached"], bool)
+    assert _rate(r["replay_cpu_at_capacity"]) and _rate(r["router_cpu_at_capacity"])
+    assert r["weights_bytes"] > 100_000 and r["broadcasts_per_s"] > 0  # a 400-300 actor: ~0.6 MB a broadcast
+    assert len(r["learner_sample_latency"]) == len(ts)
+
+    m = r["model"]
+    per = m["per_actor"]
+    assert per["messages_per_s"] == pytest.approx(r["steps_per_s_per_actor"] / r["publish_batch"])
+    assert per["bytes_per_s"] == pytest.approx(per["messages_per_s"] * m["per_message"]["bytes"])
+    assert per["weights_bytes_per_s"] == pytest.approx(r["weights_bytes"] * r["broadcasts_per_s"])
+    assert m["per_message"]["replay_cpu_s"] >= 0 and m["per_message"]["router_cpu_s"] >= 0
+    assert set(m["limits"]) == {"replay_cpu", "router_cpu", "weights_bandwidth", "replay_actor_ids"}
+    assert set(r["projection"]) == {"64", "256", "1024"}
+    for n, p in r["projection"].items():
+        assert p["actors"] == int(n) and p["bottleneck"] in m["limits"]
+        assert p["demand"]["weights_bandwidth"] == pytest.approx(int(n) * per["weights_bytes_per_s"])
+        assert p["utilisation"]["replay_actor_ids"] == pytest.approx(int(n) / m["limits"]["replay_actor_ids"])
+        assert p["bottleneck"] == max(p["utilisation"], key=p["utilisation"].get)
+    assert r["bottleneck_at_1024"] == r["projection"]["1024"]["bottleneck"]
+    # demand grows with the actors
+    assert r["projection"]["1024"]["demand"]["replay_cpu"] >= r["projection"]["64"]["demand"]["replay_cpu"]
+
+    json.dumps(r)  # the --json output is plain JSON
+    plot_capacity(r, tmp_path / "capacity.png")
+    assert (tmp_path / "capacity.png").stat().st_size > 10_000
