@@ -13,7 +13,7 @@ import pytest
 from benchmarks.capacity import TINY, run_capacity, weights_arrivals
 from benchmarks.capacity_model import fit_line
 from common.config import load_config
-from mac.bench import plot_capacity
+from mac.bench import _print_capacity, plot_capacity
 
 
 def _rate(x) -> bool:
@@ -34,7 +34,7 @@ def test_fit_line_and_arrivals():
 
 
 @pytest.mark.slow
-def test_capacity_tiny_budget(tmp_path):
+def test_capacity_tiny_budget(tmp_path, capsys):
     temp = Path(tempfile.gettempdir())
     before = set(temp.glob("mac-capacity-*"))
     r = run_capacity(load_config(None), TINY)
@@ -83,5 +83,8 @@ def test_capacity_tiny_budget(tmp_path):
     assert r["projection"]["1024"]["demand"]["replay_cpu"] >= r["projection"]["64"]["demand"]["replay_cpu"]
 
     json.dumps(r)  # the --json output is plain JSON
+    _print_capacity(r)  # the table `mac bench --capacity` prints
+    printed = capsys.readouterr().out
+    assert f"bottleneck at 1024 actors: {r['bottleneck_at_1024']}" in printed and "projected at 256 actors" in printed
     plot_capacity(r, tmp_path / "capacity.png")
     assert (tmp_path / "capacity.png").stat().st_size > 10_000
