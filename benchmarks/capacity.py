@@ -421,4 +421,5 @@ def summarise(tr: dict, wt: dict, budget: CapacityBudget, cfg: RunConfig, steps_
         "model_capacity": capacity_estimate(model),
         "projection": projection,
         "bottleneck_at_1024": projection["1024"]["bottleneck"],
+        "bottleneck_at_1024_limit_kind": projection["1024"]["bottleneck_limit_kind"],
     }

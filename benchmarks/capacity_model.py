@@ -14,7 +14,8 @@ the router's weights forwarding, fitted on the weights-only steps, is taken out)
   the weights ladder never failed)
 - replay actor ids: `replay.max_actors` (rows from more actor ids are refused)
 A resource's utilisation is demand / limit; the bottleneck is the resource with the highest utilisation, and
-`actors_at_limit` is where its demand line crosses its limit.
+`actors_at_limit` is where its demand line crosses its limit. `bottleneck_limit_kind` says how that limit is
+known: a "lower bound" (a ladder that never failed) can make a resource look like the bottleneck too early.
 """
 
 from __future__ import annotations
@@ -69,6 +70,9 @@ def fit_model(transitions_steps: list[dict], weights_steps: list[dict], constant
                    "weights_bandwidth": float(c["weights_ceiling_bytes_per_s"]),
                    "replay_actor_ids": float(c["max_actors"])},
         "weights_bandwidth_limit_kind": c["weights_ceiling_kind"],
+        # how each limit is known: a limit only known as a lower bound may not be where that resource gives
+        "limit_kinds": {"replay_cpu": "assumed (one GIL)", "router_cpu": "the machine's cores",
+                        "weights_bandwidth": c["weights_ceiling_kind"], "replay_actor_ids": "configured"},
     }
 
 
@@ -113,6 +117,7 @@ def project(model: dict, actors: tuple[int, ...] = (64, 256, 1024)) -> dict:
             "demand": demand,
             "utilisation": util,
             "bottleneck": max(util, key=util.get),
+            "bottleneck_limit_kind": model["limit_kinds"][max(util, key=util.get)],
             "fits": all(u <= 1.0 for u in util.values()),
         }
     return out

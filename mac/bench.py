@@ -115,7 +115,8 @@ def _print_capacity(r: dict) -> None:
     for n, p in r["projection"].items():
         u = ", ".join(f"{k} {v:.2f}" for k, v in p["utilisation"].items())
         typer.echo(f"projected at {n} actors: utilisation {u}; bottleneck {p['bottleneck']}")
-    typer.echo(f"bottleneck at 1024 actors: {r['bottleneck_at_1024']}")
+    typer.echo(f"bottleneck at 1024 actors: {r['bottleneck_at_1024']} (its limit: "
+               f"{r['bottleneck_at_1024_limit_kind']})")
 
 
 def _f(x, digits: int = 1) -> str:

@@ -79,6 +79,7 @@ def test_capacity_tiny_budget(tmp_path, capsys):
         assert p["utilisation"]["replay_actor_ids"] == pytest.approx(int(n) / m["limits"]["replay_actor_ids"])
         assert p["bottleneck"] == max(p["utilisation"], key=p["utilisation"].get)
     assert r["bottleneck_at_1024"] == r["projection"]["1024"]["bottleneck"]
+    assert r["bottleneck_at_1024_limit_kind"] == m["limit_kinds"][r["bottleneck_at_1024"]]
     # demand grows with the actors
     assert r["projection"]["1024"]["demand"]["replay_cpu"] >= r["projection"]["64"]["demand"]["replay_cpu"]
 
