@@ -49,6 +49,8 @@ ACCEPT_MIN = 0.95  # accepted / offered rows below this: the transitions limit
 P99_MAX_S = 1.0  # put latency p99 above this: the transitions limit
 ARRIVE_MIN = 0.95  # share of (broadcast, subscriber) pairs arriving within one broadcast period
 PROJECT_TO = (64, 256, 1024)
+REPLAY_COUNTERS = ("rejected", "rejected_quota", "rejected_rate", "rejected_bounds", "out_of_order", "duplicates",
+                   "lost")
 
 
 @dataclass(frozen=True)
@@ -212,6 +214,7 @@ class CapacityRun:
         """Counters of the replay and the learner as their latest stats carry them, and CPU seconds now."""
         rp, ln = self.service.stats("replay"), self.service.stats("learner")
         return {"inserted": number(rp, "total_inserted"), "replay_time": number(rp, "time"),
+                **{k: number(rp, k) for k in REPLAY_COUNTERS},
                 "log_bytes": number(rp, "log_bytes"), "updates": number(ln, "updates"),
                 "wait_s": number(ln, "wait_s"), "learner_time": number(ln, "time"),
                 "cpu": _cpu_all(self.pids), "mono": time.monotonic()}
@@ -291,6 +294,9 @@ class CapacityRun:
             "schedule_lateness_p99_s": _percentile([p[3] for p in puts if p[0] >= t0], 0.99),
             "deferred_by_flow": sum(r["deferred_flow"] for r in results),
             "deferred_by_backlog": sum(r["deferred_backlog"] for r in results),
+            "resent_rows": sum(r["resent_rows"] for r in results),
+            # the replay's own counts over the window: refused by admission, gaps waiting for a resend, ...
+            "replay_counts": {k: z[k] - a[k] for k in REPLAY_COUNTERS},
             "replay_cpu": cpu["replay"],
             "router_cpu": cpu["router"],
             "learner_cpu": cpu["learner"],

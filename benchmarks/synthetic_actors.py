@@ -12,8 +12,10 @@ not-yet-durable rows fill `resend_rows`, like `services.actor.server.TransitionW
 learner's `weights` (it records each arrival's version and time). The env, encoder and policy are left out:
 they cost the actor's own host, not the services measured. One scheduling loop per process publishes for all
 its actors at the nominal env rate (`steps_per_s` rows a second each, staggered); a put's duration is its
-publish latency (BLOCK: a congested router makes it wait). Real actors do not resend into a replay that never
-restarts, so neither do these: they keep only the row counts of what is not durable yet, not the payloads.
+publish latency (BLOCK: a congested router makes it wait). Like real actors they keep what the replay has not
+made durable and resend what it did not receive (a batch its admission refused leaves a gap that holds back
+every later one until the resend), but they keep at most MAX_KEPT_ROWS (not the config's resend_buffer), so
+that hundreds of them fit in one process; a full backlog holds an actor back as it does a real one.
 """
 
 from __future__ import annotations
@@ -38,6 +40,8 @@ from common.wire.protocol import TransitionBatch
 log = logging.getLogger("benchmarks.synthetic_actors")
 
 RETRY_S = 0.01  # how soon a held-back actor (flow or full backlog) looks again, as the actor service does
+RESEND_AFTER_S = 2.0  # as ActorServer.RESEND_AFTER_S: resend what the replay has not received after this long
+MAX_KEPT_ROWS = 1024  # rows kept for a resend per synthetic actor (about 10 s of a real actor's rows)
 
 
 def synthetic_rows(n: int, obs_dim: int, state_dim: int = 0, seed: int = 0) -> TransitionBatch:
@@ -119,13 +123,16 @@ class SyntheticActor:
                  resend_rows: int):
         self.id = actor_id
         self.shared = shared
-        self.resend_rows = resend_rows
+        self.resend_rows = min(resend_rows, MAX_KEPT_ROWS)
         keys = protocol.Keys(run)
         self.session = bus.open_session(mode="client", connect=[endpoint])
         self.incarnation = secrets.randbits(62) + 1
         self.seq = 0
-        self.backlog: deque[tuple[int, int]] = deque()  # (first row, rows) not durable yet
+        self.backlog: deque[tuple[int, int, bytes, float]] = deque()  # (first row, rows, payload, sent at)
         self.backlog_rows = 0
+        self.received = 0  # the replay's received mark for this actor (from its flow messages)
+        self.resent = 0
+        self._last_resend = 0.0
         self.insert_ok = True
         self.arrivals: list[tuple[int, float]] = []  # (weights version, wall time)
         self._lock = threading.Lock()
@@ -155,6 +162,7 @@ class SyntheticActor:
             return
         mark = flow.actors.get(self.id)
         if mark is not None and mark.incarnation == self.incarnation:
+            self.received = mark.received
             with self._lock:  # forget what the replay holds durably
                 while self.backlog and self.backlog[0][0] + self.backlog[0][1] <= mark.durable:
                     self.backlog_rows -= self.backlog.popleft()[1]
@@ -164,13 +172,35 @@ class SyntheticActor:
         with self._lock:
             base = self.backlog[0][0] if self.backlog else self.seq
             first = self.seq
-            self.backlog.append((first, len(rows)))
-            self.backlog_rows += len(rows)
             self.seq += len(rows)
         payload = protocol.encode_transitions(self.id, rows, protocol.Stream(self.incarnation, first, base))
+        with self._lock:
+            self.backlog.append((first, len(rows), payload, time.monotonic()))
+            self.backlog_rows += len(rows)
         t0 = time.perf_counter()
         self.pub.put(payload)
         return time.perf_counter() - t0
+
+    def maybe_resend(self) -> int:
+        """Put again every kept message past the replay's received mark, once the oldest of them has waited
+        RESEND_AFTER_S (and no resend went out in that long); returns the rows resent."""
+        now = time.monotonic()
+        if self.received >= self.seq or now - self._last_resend < RESEND_AFTER_S:
+            return 0
+        with self._lock:
+            late = [(i, m) for i, m in enumerate(self.backlog) if m[0] + m[1] > self.received]
+        if not late or now - late[0][1][3] < RESEND_AFTER_S:
+            return 0
+        rows = 0
+        for i, (first, n, payload, _t) in late:
+            self.pub.put(payload)
+            with self._lock:
+                if i < len(self.backlog) and self.backlog[i][0] == first:
+                    self.backlog[i] = (first, n, payload, now)
+            rows += n
+        self._last_resend = now
+        self.resent += rows
+        return rows
 
     def held_back(self) -> str:
         """Why this actor may not publish now ("" when it may): "backlog" or "flow"."""
@@ -204,6 +234,7 @@ def drive(actors: list[SyntheticActor], rows: TransitionBatch, seconds: float, s
     heapq.heapify(heap)
     puts: list[tuple[float, float, int, float]] = []  # (wall time, put seconds, rows, lateness seconds)
     deferred = {"flow": 0, "backlog": 0}
+    resent = 0
     cpu0 = os.times()
     while True:
         now = time.monotonic()
@@ -218,6 +249,7 @@ def drive(actors: list[SyntheticActor], rows: TransitionBatch, seconds: float, s
             continue
         heapq.heappop(heap)
         a = pubs[i]
+        resent += a.maybe_resend()
         why = a.held_back()
         if why == "backlog" or (why == "flow" and honour_flow):
             deferred[why] += 1
@@ -229,7 +261,7 @@ def drive(actors: list[SyntheticActor], rows: TransitionBatch, seconds: float, s
         heapq.heappush(heap, (nxt if nxt > now - period else now, i))
     cpu1 = os.times()
     return {"puts": puts, "offered_messages": offered, "deferred_flow": deferred["flow"],
-            "deferred_backlog": deferred["backlog"],
+            "deferred_backlog": deferred["backlog"], "resent_rows": resent,
             "cpu_s": (cpu1.user - cpu0.user) + (cpu1.system - cpu0.system), "wall_s": time.monotonic() - t0}
 
 

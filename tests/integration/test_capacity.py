@@ -52,6 +52,9 @@ def test_capacity_tiny_budget(tmp_path, capsys):
         for key in ("replay_cpu", "router_cpu", "learner_cpu", "learner_updates_per_s", "weights_bytes_per_s"):
             assert _rate(s[key]), (key, s[key])
         assert s["message_bytes"] > 64 * r["obs_dim"] * 4 * 2  # obs and next obs of 64 rows at least
+        # the numbered streams are what the replay expects: nothing refused, lost or waiting for a resend
+        counts = s["replay_counts"]
+        assert counts["rejected"] == counts["rejected_quota"] == counts["lost"] == counts["out_of_order"] == 0, counts
     for s in ws:
         assert s["actors"] == 0 and s["accepted_rows_per_s"] == 0
         assert s["weights"]["broadcasts_seen"] > 0 and 0 <= s["weights"]["arrived_share"] <= 1
