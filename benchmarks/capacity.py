@@ -18,6 +18,7 @@ the replay, not from this machine's slow learner.
 2. weights: 1, 2, 4, ... weights-only subscribers until fewer than ARRIVE_MIN of the broadcasts reach them
    within one broadcast period (counted from the first subscriber that got it); bytes/s through the router.
 3. a linear model fitted to the steps and projected to 64, 256 and 1024 actors (`benchmarks.capacity_model`).
+The router's CPU is this process's: the router session plus the stats board and the sample probe (both light).
 Each ladder stops at its criterion, at its end, or when its time budget would be exceeded; `*_reached` says
 whether a criterion stopped it (False: the capacity is a lower bound).
 """

@@ -92,3 +92,28 @@ def test_capacity_tiny_budget(tmp_path, capsys):
     assert f"bottleneck at 1024 actors: {r['bottleneck_at_1024']}" in printed and "projected at 256 actors" in printed
     plot_capacity(r, tmp_path / "capacity.png")
     assert (tmp_path / "capacity.png").stat().st_size > 10_000
+
+
+@pytest.mark.slow
+def test_synthetic_actor_resends_what_the_replay_refused(tmp_path):
+    """A replay whose per-actor rate limit refuses some batches: the synthetic actor resends them, so the
+    replay's stream for it goes on without loss (a refused batch would otherwise hold back every later one)."""
+    from benchmarks.figures import ServiceRun
+    from benchmarks.synthetic_actors import ActorPool
+    from common.stats import number
+
+    cfg = load_config(None)
+    with ServiceRun(cfg, [("replay", "0")], tmp_path, "resend", replay={"snapshot_interval_s": 0.0,
+                                                                          "max_rows_per_s_per_actor": 100.0}) as run:
+        pool = ActorPool(run.config.listen, run.config.run, cfg.obs_dim, cfg.state_dim, 64, 20_000, processes=1)
+        try:
+            pool.open(["r0"], transitions=True)
+            # 400 rows/s against a bucket of 100 rows/s (burst 200): most batches are refused at first
+            out = pool.drive(6.0, 400.0, honour_flow=True)[0]
+        finally:
+            pool.stop()
+        run.wait(lambda: number(run.stats("replay"), "rejected_rate") > 0, 10)
+        st = run.stats("replay")
+    assert out["resent_rows"] > 0, out
+    # the burst holds 3 batches; the 4th is refused and every later one waits behind its gap: past 3 only by resends
+    assert number(st, "lost") == 0 and number(st, "total_inserted") >= 64 * 4, st
