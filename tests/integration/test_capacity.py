@@ -9,11 +9,13 @@ import tempfile
 from pathlib import Path
 
 import pytest
+from typer.testing import CliRunner
 
-from benchmarks.capacity import TINY, run_capacity, weights_arrivals
+from benchmarks.capacity import TINY, weights_arrivals
 from benchmarks.capacity_model import fit_line
 from common.config import load_config
-from mac.bench import _print_capacity, plot_capacity
+from mac.bench import _print_capacity
+from mac.cli import app
 
 
 def _rate(x) -> bool:
@@ -34,11 +36,19 @@ def test_fit_line_and_arrivals():
 
 
 @pytest.mark.slow
-def test_capacity_tiny_budget(tmp_path, capsys):
+def test_capacity_tiny_budget(tmp_path, capsys, monkeypatch):
+    """Through the CLI (`mac bench --capacity --quick --json --out DIR`, its quick budget made the tiny one)."""
+    import benchmarks.capacity
+
+    monkeypatch.setattr(benchmarks.capacity, "QUICK", TINY)
     temp = Path(tempfile.gettempdir())
     before = set(temp.glob("mac-capacity-*"))
-    r = run_capacity(load_config(None), TINY)
+    result = CliRunner().invoke(app, ["bench", "--capacity", "--quick", "--json", "--out", str(tmp_path)])
+    assert result.exit_code == 0, result.output
     assert set(temp.glob("mac-capacity-*")) <= before  # its run folder (the durable log) is gone
+    r = json.loads((tmp_path / "capacity.json").read_text())
+    assert r["budget"] == "tiny" and json.loads(result.stdout.strip().splitlines()[-1]) == r
+    assert (tmp_path / "capacity.png").stat().st_size > 10_000
 
     ts, ws = r["transitions_steps"], r["weights_steps"]
     assert [s["actors"] for s in ts] == list(TINY.transitions_ladder[:len(ts)]) and ts
@@ -86,12 +96,10 @@ def test_capacity_tiny_budget(tmp_path, capsys):
     # demand grows with the actors
     assert r["projection"]["1024"]["demand"]["replay_cpu"] >= r["projection"]["64"]["demand"]["replay_cpu"]
 
-    json.dumps(r)  # the --json output is plain JSON
-    _print_capacity(r)  # the table `mac bench --capacity` prints
+    capsys.readouterr()
+    _print_capacity(r)  # the table `mac bench --capacity` prints without --json
     printed = capsys.readouterr().out
     assert f"bottleneck at 1024 actors: {r['bottleneck_at_1024']}" in printed and "projected at 256 actors" in printed
-    plot_capacity(r, tmp_path / "capacity.png")
-    assert (tmp_path / "capacity.png").stat().st_size > 10_000
 
 
 @pytest.mark.slow
