@@ -1,0 +1,127 @@
+"""`mac bench --capacity` on a tiny budget: every field is there with sane types and ranges (speed is never
+asserted), and the model's arithmetic holds; the real replay, router and learner run, with synthetic actors."""
+
+from __future__ import annotations
+
+import json
+import math
+import tempfile
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from benchmarks.capacity import TINY, weights_arrivals
+from benchmarks.capacity_model import fit_line
+from common.config import load_config
+from mac.bench import _print_capacity
+from mac.cli import app
+
+
+def _rate(x) -> bool:
+    return isinstance(x, float | int) and math.isfinite(x) and x >= 0
+
+
+def test_fit_line_and_arrivals():
+    f = fit_line([1.0, 2.0, 4.0], [1.5, 2.5, 4.5])
+    assert f["slope"] == pytest.approx(1.0) and f["intercept"] == pytest.approx(0.5)
+    assert fit_line([2.0], [1.0]) == {"intercept": 0.0, "slope": 0.5, "points": 1}
+    assert fit_line([1.0, 2.0], [3.0, 1.0])["slope"] == 0.0  # costs never fall with load: flat
+    # broadcasts 1 s apart; subscriber b misses version 2 and gets version 3 late
+    arrivals = {"a": [(1, 10.0), (2, 11.0), (3, 12.0), (4, 13.0)],
+                "b": [(1, 10.1), (3, 13.5), (4, 13.2)]}
+    w = weights_arrivals(arrivals, 10.0, 14.0)
+    assert w["period_s"] == pytest.approx(1.0) and w["broadcasts_counted"] == 4
+    assert w["arrived_share"] == pytest.approx(6 / 8)
+
+
+@pytest.mark.slow
+def test_capacity_tiny_budget(tmp_path, capsys, monkeypatch):
+    """Through the CLI (`mac bench --capacity --quick --json --out DIR`, its quick budget made the tiny one)."""
+    import benchmarks.capacity
+
+    monkeypatch.setattr(benchmarks.capacity, "QUICK", TINY)
+    temp = Path(tempfile.gettempdir())
+    before = set(temp.glob("mac-capacity-*"))
+    result = CliRunner().invoke(app, ["bench", "--capacity", "--quick", "--json", "--out", str(tmp_path)])
+    assert result.exit_code == 0, result.output
+    assert set(temp.glob("mac-capacity-*")) <= before  # its run folder (the durable log) is gone
+    r = json.loads((tmp_path / "capacity.json").read_text())
+    assert r["budget"] == "tiny" and json.loads(result.stdout.strip().splitlines()[-1]) == r
+    assert (tmp_path / "capacity.png").stat().st_size > 10_000
+
+    ts, ws = r["transitions_steps"], r["weights_steps"]
+    assert [s["actors"] for s in ts] == list(TINY.transitions_ladder[:len(ts)]) and ts
+    assert [s["subscribers"] for s in ws] == list(TINY.weights_ladder[:len(ws)]) and ws
+    assert r["durable_log"] is True and r["obs_dim"] == load_config(None).obs_dim
+    for s in ts:
+        assert s["offered_rows_per_s"] == pytest.approx(s["actors"] * r["steps_per_s_per_actor"])
+        assert s["accepted_rows_per_s"] > 0, "the replay stored nothing from the synthetic actors"
+        assert 0 < s["accepted_share"] <= 1.5 and 0 <= s["put_latency_p99_s"] < 60
+        assert s["log_bytes_per_s"] > 0  # the durable log was on and written
+        for key in ("replay_cpu", "router_cpu", "learner_cpu", "learner_updates_per_s", "weights_bytes_per_s"):
+            assert _rate(s[key]), (key, s[key])
+        assert s["message_bytes"] > 64 * r["obs_dim"] * 4 * 2  # obs and next obs of 64 rows at least
+        # the numbered streams are what the replay expects: nothing refused, lost or waiting for a resend
+        counts = s["replay_counts"]
+        assert counts["rejected"] == counts["rejected_quota"] == counts["lost"] == counts["out_of_order"] == 0, counts
+    for s in ws:
+        assert s["actors"] == 0 and s["accepted_rows_per_s"] == 0
+        assert s["weights"]["broadcasts_seen"] > 0 and 0 <= s["weights"]["arrived_share"] <= 1
+    assert r["rows_per_s"] == [{"actors": s["actors"], "offered": s["offered_rows_per_s"],
+                                "accepted": s["accepted_rows_per_s"]} for s in ts]
+
+    assert isinstance(r["capacity_actors_transitions"], int) and 0 <= r["capacity_actors_transitions"] <= 2
+    assert isinstance(r["capacity_actors_weights"], int) and 0 <= r["capacity_actors_weights"] <= 2
+    assert isinstance(r["capacity_transitions_reached"], bool) and isinstance(r["capacity_weights_reached"], bool)
+    assert _rate(r["replay_cpu_at_capacity"]) and _rate(r["router_cpu_at_capacity"])
+    assert r["weights_bytes"] > 100_000 and r["broadcasts_per_s"] > 0  # a 400-300 actor: ~0.6 MB a broadcast
+    assert len(r["learner_sample_latency"]) == len(ts)
+
+    m = r["model"]
+    per = m["per_actor"]
+    assert per["messages_per_s"] == pytest.approx(r["steps_per_s_per_actor"] / r["publish_batch"])
+    assert per["bytes_per_s"] == pytest.approx(per["messages_per_s"] * m["per_message"]["bytes"])
+    assert per["weights_bytes_per_s"] == pytest.approx(r["weights_bytes"] * r["broadcasts_per_s"])
+    assert m["per_message"]["replay_cpu_s"] >= 0 and m["per_message"]["router_cpu_s"] >= 0
+    assert set(m["limits"]) == {"replay_cpu", "router_cpu", "weights_bandwidth", "replay_actor_ids"}
+    assert set(r["projection"]) == {"64", "256", "1024"}
+    for n, p in r["projection"].items():
+        assert p["actors"] == int(n) and p["bottleneck"] in m["limits"]
+        assert p["demand"]["weights_bandwidth"] == pytest.approx(int(n) * per["weights_bytes_per_s"])
+        assert p["utilisation"]["replay_actor_ids"] == pytest.approx(int(n) / m["limits"]["replay_actor_ids"])
+        assert p["bottleneck"] == max(p["utilisation"], key=p["utilisation"].get)
+    assert r["bottleneck_at_1024"] == r["projection"]["1024"]["bottleneck"]
+    assert r["bottleneck_at_1024_limit_kind"] == m["limit_kinds"][r["bottleneck_at_1024"]]
+    # demand grows with the actors
+    assert r["projection"]["1024"]["demand"]["replay_cpu"] >= r["projection"]["64"]["demand"]["replay_cpu"]
+
+    capsys.readouterr()
+    _print_capacity(r)  # the table `mac bench --capacity` prints without --json
+    printed = capsys.readouterr().out
+    assert f"bottleneck at 1024 actors: {r['bottleneck_at_1024']}" in printed and "projected at 256 actors" in printed
+
+
+@pytest.mark.slow
+def test_synthetic_actor_resends_what_the_replay_refused(tmp_path):
+    """A replay whose per-actor rate limit refuses some batches: the synthetic actor resends them, so the
+    replay's stream for it goes on without loss (a refused batch would otherwise hold back every later one)."""
+    from benchmarks.figures import ServiceRun
+    from benchmarks.synthetic_actors import ActorPool
+    from common.stats import number
+
+    cfg = load_config(None)
+    with ServiceRun(cfg, [("replay", "0")], tmp_path, "resend", replay={"snapshot_interval_s": 0.0,
+                                                                          "max_rows_per_s_per_actor": 100.0}) as run:
+        pool = ActorPool(run.config.listen, run.config.run, cfg.obs_dim, cfg.state_dim, 64, 20_000, processes=1)
+        try:
+            pool.open(["r0"], transitions=True)
+            # 400 rows/s against a bucket of 100 rows/s (burst 200): most batches are refused at first
+            out = pool.drive(6.0, 400.0, honour_flow=True)[0]
+        finally:
+            pool.stop()
+        run.wait(lambda: number(run.stats("replay"), "rejected_rate") > 0, 10)
+        st = run.stats("replay")
+    assert out["resent_rows"] > 0, out
+    # the burst holds 3 batches; the 4th is refused and every later one waits behind its gap: past 3 only by resends
+    assert number(st, "lost") == 0 and number(st, "total_inserted") >= 64 * 4, st
