@@ -39,23 +39,28 @@ def run_name(plan: ExperimentPlan, body: str, seed: int) -> str:
     return f"{plan.name}-{body}-s{seed}"
 
 
+SESSION_GAP_S = 120.0  # a running mac up logs its progress every 10 s: a longer silence is a stopped run
+
+
 def sessions(*logs: Path) -> list[tuple[float, float]]:
     """(start, end) epoch seconds of each `mac up` session of a run, from the logs its supervisor wrote (detached:
-    supervisor.log; in the foreground: its stderr, kept as <run>.experiment.log): a session starts at "started
-    replay/0" and ends at its last line."""
-    out: list[list[float]] = []
+    supervisor.log; in the foreground: its stderr, kept as <run>.experiment.log): a session begins at a line after
+    more than SESSION_GAP_S of silence and ends at its last line (a stop and a resume within it count as one)."""
+    stamps: list[float] = []
     for path in logs:
         if not path.exists():
             continue
         for line in path.read_text(errors="replace").splitlines():
             m = _STAMP.match(line)
-            if not m:
-                continue
-            t = datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S").timestamp() + int(m.group(2)) / 1000
-            if "started replay/0" in line or not out:
-                out.append([t, t])
-            out[-1][1] = max(out[-1][1], t)
-    return sorted((a, b) for a, b in out)
+            if m:
+                t = datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S").timestamp() + int(m.group(2)) / 1000
+                stamps.append(t)
+    out: list[list[float]] = []
+    for t in sorted(stamps):
+        if not out or t - out[-1][1] > SESSION_GAP_S:
+            out.append([t, t])
+        out[-1][1] = t
+    return [(a, b) for a, b in out]
 
 
 _STEPS = re.compile(r" steps ([\d,]+)(?:/[\d,]+)?  ")
@@ -156,12 +161,29 @@ def run_distributed(cfg_file: Path | None, plan: ExperimentPlan, out: Path, step
     t0 = time.monotonic()
     for body, seed in plan.run_names():
         if (run_folder(out, body, seed) / "done.json").exists():
+            refresh_times(run_folder(out, body, seed) / "done.json", run_dir)
             continue
         folder = train_run(cfg_file, plan, body, seed, steps, actors, run_dir, progress)
         progress(f"{body} s{seed}: test block")
         finish_run(plan, body, seed, folder, out)
         write_outputs(cfg, plan, out, finished_runs(out), time.monotonic() - t0)
     return write_outputs(cfg, plan, out, finished_runs(out), time.monotonic() - t0)
+
+
+def refresh_times(done_file: Path, run_dir: Path) -> None:
+    """Recount a finished run's training wall time from its logs (no new evaluation)."""
+    done = json.loads(done_file.read_text())
+    folder = run_dir / done["run"]
+    spans = sessions(folder / "supervisor.log", run_dir / f"{done['run']}.experiment.log")
+    if not spans or not (folder / "evaluator" / "evals.jsonl").exists():
+        return
+    times = [json.loads(line)["time"] for line in (folder / "evaluator" / "evals.jsonl").read_text().splitlines()
+             if line.strip()]
+    for e, t in zip(done["evals"], times, strict=False):
+        e["train_wall_s"] = train_wall_s(spans, t)
+    done["wall_s"] = train_wall_s(spans)
+    done["wall_s_to_80"] = first_reaching(done["evals"], "train_wall_s")
+    done_file.write_text(json.dumps(done, indent=1))
 
 
 def finished_runs(out: Path) -> list[dict]:

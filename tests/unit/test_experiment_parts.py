@@ -62,3 +62,34 @@ def test_heldout_env_from_the_env_section():
         env.close()
     with pytest.raises(PolicyFileError, match="morphology"):
         heldout_env(cfg, pol, "squeezable", 77)
+
+
+def test_training_wall_time_counts_each_mac_up_session_once_across_logs(tmp_path):
+    from datetime import datetime
+
+    from mac.experiment_distributed import first_reaching, last_env_steps, sessions, train_wall_s
+
+    def lines(start: str, minutes: int, steps0: int) -> list[str]:
+        t0 = datetime.strptime(start, "%Y-%m-%d %H:%M:%S").timestamp()
+        out = []
+        for k in range(minutes * 6 + 1):  # a progress line every 10 s
+            stamp = datetime.fromtimestamp(t0 + 10 * k).strftime("%Y-%m-%d %H:%M:%S")
+            out.append(f"{stamp},000 INFO mac.run: steps {steps0 + 600 * k:,}/100,000  60 steps/s  updates 1")
+        return out
+
+    detached = tmp_path / "supervisor.log"
+    detached.write_text("\n".join(lines("2026-12-17 10:00:00", 10, 0)) + "\n")
+    foreground = tmp_path / "run.experiment.log"  # resumed 20 min later, for 5 min; then a restart 5 s after
+    foreground.write_text("\n".join(lines("2026-12-17 10:30:00", 5, 36_000) + ["a line without a stamp"]
+                                    + lines("2026-12-17 10:35:05", 1, 54_000)) + "\n")
+    spans = sessions(detached, foreground, tmp_path / "missing.log")
+    assert len(spans) == 2 and [round(b - a) for a, b in spans] == [600, 365]
+    start = spans[0][0]
+    assert train_wall_s(spans) == pytest.approx(965.0)
+    assert train_wall_s(spans, start + 300) == pytest.approx(300.0)
+    assert train_wall_s(spans, start + 1500) == pytest.approx(600.0)  # in the pause: the first session whole
+    assert train_wall_s(spans, spans[1][0] + 60) == pytest.approx(660.0)
+    assert last_env_steps(detached, foreground) == 54_000 + 600 * 6
+    evals = [{"success_rate": 0.5, "env_steps": 10}, {"success_rate": 0.8, "env_steps": 20},
+             {"success_rate": 1.0, "env_steps": 30}]
+    assert first_reaching(evals, "env_steps") == 20 and first_reaching(evals[:1], "env_steps") is None
