@@ -66,6 +66,15 @@ class EvalResult:
         }
 
 
+def better(new: dict, old: dict | None) -> bool:
+    """Whether evaluation figures `new` beat `old` (None: nothing yet): higher success, then on equal success more
+    gap passes, then a higher mean return. Equal on all three is not better (the first such weights stay)."""
+    if old is None:
+        return True
+    key = ("success_rate", "gap_pass_rate", "mean_return")
+    return tuple(float(new[k]) for k in key) > tuple(float(old[k]) for k in key)
+
+
 def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
     """95 % Wilson score interval for a success rate k / n."""
     if n == 0:

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from common.agent.actor import NetPolicy
-from common.agent.evaluate import evaluate
+from common.agent.evaluate import better, evaluate
 from common.config import RunConfig
 from common.nets.vae import DepthEncoder
 from common.service import ServiceShell, WeightsClient
@@ -92,8 +92,10 @@ class EvaluatorServer:
         history = read_evals(self.evals_file)
         self.evaluations = len(history)
         self.last: dict = history[-1] if history else {}
-        best = max(history, key=lambda e: e["success_rate"], default=None)  # the first of equals: max keeps it
-        self.best: dict = best or {}
+        self.best: dict = {}
+        for e in history:
+            if better(e, self.best or None):
+                self.best = e
         self._result_pub = shell.session.declare_publisher(shell.keys.evaluation)
         self._replay = StatsBoard(shell.session, config.run, services="replay", on_reject=shell.reject)
         self.started = time.time()
@@ -131,7 +133,7 @@ class EvaluatorServer:
     def record(self, rec: dict, tensors: dict) -> None:
         self.evaluations += 1
         self.last = rec
-        if not self.best or rec["success_rate"] > self.best["success_rate"]:
+        if better(rec, self.best or None):
             self.best = rec
         try:
             with open(self.evals_file, "a") as fh:  # one line per evaluation, fsync'ed: the curve survives a kill

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 import zenoh
 
+from common.agent.evaluate import better
 from common.agent.learner import DDPG
 from common.agent.spec import OBS_DIM
 from common.agent.types import ACT_DIM
@@ -218,6 +219,7 @@ class LearnerServer:
         self.best_file = best_file
         self.best_success: float | None = None
         self.best_version: int | None = None
+        self.best_figures: dict | None = None  # the evaluation best.pt holds (common.agent.evaluate.better)
         self.best_writes = 0
         self._best_lock = threading.Lock()
         self._shapes = {k: tuple(v.shape) for k, v in ddpg.actor.state_dict().items()}
@@ -299,6 +301,7 @@ class LearnerServer:
         try:
             meta = load_policy(self.best_file).meta
             self.best_success, self.best_version = float(meta["eval"]["success_rate"]), int(meta["version"])
+            self.best_figures = dict(meta["eval"])
         except (PolicyFileError, KeyError, TypeError, ValueError) as exc:
             log.warning("learner: %s is unreadable (%s); the next evaluation replaces it", self.best_file, exc)
 
@@ -309,10 +312,11 @@ class LearnerServer:
             self.shell.reject("evaluation", exc)
             return
         with self._best_lock:  # Zenoh may call in from several threads
-            if self.best_success is not None and ev.figures["success_rate"] <= self.best_success:
-                return  # only a strictly better evaluation replaces best.pt
+            if not better(ev.figures, self.best_figures):
+                return  # only a better evaluation replaces best.pt
             if self._write_best(ev):
                 self.best_success, self.best_version = ev.figures["success_rate"], ev.version
+                self.best_figures = dict(ev.figures)
                 self.best_writes += 1
                 log.info("learner: best.pt now version %d (held-out success %.2f over %d scenes from seed %d)",
                          ev.version, ev.figures["success_rate"], ev.episodes, ev.seed)

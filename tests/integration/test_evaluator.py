@@ -28,11 +28,12 @@ def _evaluated(run: str, run_dir, n: int) -> dict | None:
     return s if (ev.get("evaluations") or 0) >= n and ev.get("eval_success_rate") is not None else None
 
 
-def _put_evaluation(endpoint: str, run: str, success: float, tensors: dict, version: int) -> None:
+def _put_evaluation(endpoint: str, run: str, success: float, tensors: dict, version: int,
+                    mean_return: float = 1.0) -> None:
     with bus.open_session(mode="client", connect=[endpoint]) as s:
         pub = s.declare_publisher(protocol.Keys(run).evaluation)
         time.sleep(0.5)  # the learner's subscriber must hear of this publisher first
-        figs = {k: 0.0 for k in protocol.EVAL_RATES} | {"success_rate": success, "mean_return": 1.0}
+        figs = {k: 0.0 for k in protocol.EVAL_RATES} | {"success_rate": success, "mean_return": mean_return}
         pub.put(protocol.encode_evaluation(version, 10, 950_000, 1234, figs, tensors))
         time.sleep(1.0)
 
@@ -79,11 +80,14 @@ def test_a_tiny_run_shows_held_out_success_in_status_and_keeps_the_best_evaluati
         # ... an equal or worse one does not, and nothing half-written is left beside it
         halves = {k: np.full(v, 0.02, np.float32) for k, v in shapes.items()}
         _put_evaluation(endpoint, "ev", 1.0, halves, 10**9 + 1)
-        _put_evaluation(endpoint, "ev", 0.5, halves, 10**9 + 2)
+        _put_evaluation(endpoint, "ev", 0.5, halves, 10**9 + 2, mean_return=500.0)
         assert load_policy(best).meta["version"] == 10**9
+        # on equal success (and gap passes) a higher return is better
+        _put_evaluation(endpoint, "ev", 1.0, halves, 10**9 + 3, mean_return=2.0)
+        wait_until(lambda: load_policy(best).meta["version"] == 10**9 + 3, 20, "best.pt replaced on a higher return")
         assert {p.name for p in best.parent.glob("best*")} <= {"best.pt", "best.pt.prev"}  # no half-written file
         s = status_json("ev", run_dir)
-        assert s["learner"]["best_success_rate"] == 1.0 and s["learner"]["best_version"] == 10**9
+        assert s["learner"]["best_success_rate"] == 1.0 and s["learner"]["best_version"] == 10**9 + 3
     finally:
         down = mac("down", "--run", "ev", "--run-dir", str(run_dir))
     assert down.returncode == 0, down.stderr
