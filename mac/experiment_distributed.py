@@ -267,9 +267,9 @@ def write_report(out: Path, plan: ExperimentPlan, summary: dict, runs: list[dict
              f"figures below fly it on {plan.eval_episodes} test scenes from seed {plan.eval_seed}, a block used "
              "for nothing else, normal start, deterministic actor.", "",
              "## Per run", "",
-             "| body | seed | env steps | wall time | test success | gap passes | collisions | best evaluator "
-             "success (at env steps) | env steps to 80 % | wall time to 80 % |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| body | seed | env steps | wall time | policy flown | test success | gap passes | collisions | best "
+             "evaluator success (at env steps) | env steps to 80 % | wall time to 80 % |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in runs:
         h = r["heldout"]
         kinds = ", ".join(f"{k} {v}" for k, v in h["collisions_by_kind"].items() if v) or "none"
@@ -277,7 +277,7 @@ def write_report(out: Path, plan: ExperimentPlan, summary: dict, runs: list[dict
         to80 = "-" if r["steps_to_80"] is None else f"{r['steps_to_80']:,}"
         w80 = "-" if r["wall_s_to_80"] is None else f"{r['wall_s_to_80'] / 60:.1f} min"
         lines.append(f"| {r['body']} | {r['seed']} | {r['env_steps']:,} | {r['wall_s'] / 60:.1f} min | "
-                     f"{h['success_rate']:.2f} | {h['gap_pass_rate']:.2f} | {kinds} | "
+                     f"{r.get('policy', 'best.pt')} | {h['success_rate']:.2f} | {h['gap_pass_rate']:.2f} | {kinds} | "
                      f"{be.get('success_rate', 0):.2f} ({be.get('env_steps', 0):,}) | {to80} | {w80} |")
     lines += ["", "## Per body (test block)", "",
               "| body | seeds | pooled success | 95 % interval | mean ± sd over seeds | gap passes |",

@@ -32,7 +32,7 @@ def test_a_tiny_distributed_experiment_writes_every_output_and_keeps_finished_ru
     assert summary["runner"] == "distributed" and summary["heldout"]["squeezable"]["seeds"] == 1
     for f in ("report.md", "heldout_curve.png", "squeezable.toml", "config.toml", "plan.json"):
         assert (out / f).exists(), f
-    assert f"| squeezable | 0 | {done['env_steps']:,} |" in (out / "report.md").read_text()
+    assert f"| squeezable | 0 | {done['env_steps']:,} | " in (out / "report.md").read_text()
     assert (tmp_path / "runs" / "tiny-squeezable-s0" / "learner" / "checkpoint.pt").exists()  # not in results/
     # a second call keeps the finished run (no new training) and writes the outputs again
     log = tmp_path / "runs" / "tiny-squeezable-s0.experiment.log"  # mac up's output, one session per call
