@@ -66,8 +66,12 @@ def test_evaluate_does_not_depend_on_batching(teacher_dir):
         return EnvConfig(max_episode_steps=50).make(obs_mode="state")
     one = evaluate(pol.act, make, 5, seed=10, n_envs=1).summary()
     many = evaluate(pol.act, make, 5, seed=10, n_envs=5).summary()
-    # batched matmuls round differently in the last bits: outcomes equal, returns to 1e-6
+    # batched matmuls round differently in the last bits: outcomes equal, returns to 1e-6, energies and distances
+    # (sums over many steps) to 1e-6 relative
     assert one.pop("mean_return") == pytest.approx(many.pop("mean_return"), abs=1e-6)
+    for k in ("energy_j_mean", "energy_per_success_j", "time_squeezed_s", "xi_onset_distance_m", "mean_xi_at_wall"):
+        a, b = one.pop(k), many.pop(k)
+        assert (a is None and b is None) or a == pytest.approx(b, rel=1e-6), k
     assert one == many
 
 

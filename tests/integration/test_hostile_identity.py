@@ -313,7 +313,7 @@ def test_compose_services_run_without_capabilities_and_never_see_the_ca_key():
     added = anchor.split("cap_add: [", 1)[1].split("]", 1)[0].replace(" ", "").split(",")
     assert set(added) <= {"CHOWN", "DAC_OVERRIDE", "FOWNER", "SETUID", "SETGID", "KILL"}, added  # KILL: tini
     blocks = _service_blocks(text)
-    assert set(blocks) == {"router", "replay", "learner", "actor"}
+    assert set(blocks) == {"router", "replay", "learner", "evaluator", "actor"}
     for name, block in blocks.items():
         assert "<<: *mac-service" in block, name
         assert "cap_add" not in block and "privileged" not in block and "security_opt" not in block, name
