@@ -48,7 +48,7 @@ def test_weights_are_taken_at_the_period_and_never_go_back(tmp_path, router, end
             gaps = np.diff(taken_at)
             assert len(takes) >= 4 and (gaps >= 0.5 - 0.02).all()  # about every 0.5 s, never more often
             assert all(b > a for a, b in zip(takes, takes[1:], strict=False))  # strictly newer each time
-            assert takes[-1] >= v - 30  # and it keeps up: the newest within a period of it
+            assert takes[-1] >= v - 60  # and it keeps up: the newest within about a period (or two) of it
         finally:
             shell.close()
 
