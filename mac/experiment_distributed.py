@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.agent.evaluate import better
+from common.agent.evaluate import best_of
 from common.config import RunConfig, load_config, save_config
 from common.local.experiment.heldout import evaluate_policy
 from common.local.experiment.plan import ExperimentPlan, run_folder
@@ -92,14 +92,6 @@ def first_reaching(evals: list[dict], key: str, target: float = TARGET):
     return next((e[key] for e in evals if e["success_rate"] >= target), None)
 
 
-def _best(evals: list[dict]) -> dict | None:
-    best = None
-    for e in evals:
-        if better(e, best):
-            best = e
-    return best
-
-
 def train_run(cfg_file: Path | None, plan: ExperimentPlan, body: str, seed: int, steps: int, actors: int,
               run_dir: Path, progress) -> Path:
     """Train (or resume) one run through `mac up`; returns its folder."""
@@ -150,7 +142,7 @@ def finish_run(plan: ExperimentPlan, body: str, seed: int, folder: Path, out: Pa
         "evaluator": {"seed": cfg.evaluator.seed, "episodes": cfg.evaluator.episodes},
         "evals": [{k: e[k] for k in ("version", "env_steps", "train_wall_s", "success_rate", "gap_pass_rate",
                                      "collision_rate")} for e in evals],
-        "best_eval": _best(evals),
+        "best_eval": best_of(evals),
         "steps_to_80": first_reaching(evals, "env_steps"), "wall_s_to_80": first_reaching(evals, "train_wall_s"),
     }
     (dest / "done.json").write_text(json.dumps(done, indent=1))

@@ -75,6 +75,15 @@ def better(new: dict, old: dict | None) -> bool:
     return tuple(float(new[k]) for k in key) > tuple(float(old[k]) for k in key)
 
 
+def best_of(records) -> dict | None:
+    """The first of the best evaluations in `records` by `better` (None when there are none)."""
+    best = None
+    for r in records:
+        if better(r, best):
+            best = r
+    return best
+
+
 def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
     """95 % Wilson score interval for a success rate k / n."""
     if n == 0:

@@ -503,6 +503,10 @@ def encode_weights(version: int, tensors: Mapping[str, np.ndarray], dtype: str =
         raise ValueError(f"dtype: expected one of {sorted(WEIGHT_DTYPES)}, got {dtype!r}")
     if type(version) is not int or not 0 <= version <= _INT_MAX:
         raise ValueError(f"version: expected an int in [0, 2**63), got {version!r}")
+    return _pack("weights", {"version": version, "tensors": _tensors_to_wire(tensors, dtype)})
+
+
+def _tensors_to_wire(tensors: Mapping[str, np.ndarray], dtype: str = "float32") -> dict[str, Any]:
     if not 1 <= len(tensors) <= MAX_WEIGHT_TENSORS:
         raise ValueError(f"tensors: expected 1..{MAX_WEIGHT_TENSORS} arrays, got {len(tensors)}")
     wire = {}
@@ -512,7 +516,7 @@ def encode_weights(version: int, tensors: Mapping[str, np.ndarray], dtype: str =
         if dtype == "float16" and np.abs(np.asarray(arr)).max(initial=0.0) > np.finfo(np.float16).max:
             raise ValueError(f"{name}: a value beyond float16's range; send these weights as float32")
         wire[name] = _array_to_wire(arr, WEIGHT_DTYPES[dtype], name)
-    return _pack("weights", {"version": version, "tensors": wire})
+    return wire
 
 
 def decode_weights(
@@ -521,8 +525,10 @@ def decode_weights(
     """``(version, {name: float32 array})`` (float16 on the wire is widened), checked against ``expected``
     names/shapes when given."""
     msg = _unpack(payload, "weights")
-    version = _get_int(msg, "version", 0, _INT_MAX)
-    wire = msg.get("tensors")
+    return _get_int(msg, "version", 0, _INT_MAX), _tensors_from_wire(msg.get("tensors"), expected)
+
+
+def _tensors_from_wire(wire: object, expected: Mapping[str, tuple[int, ...]] | None) -> dict[str, np.ndarray]:
     if type(wire) is not dict or not 1 <= len(wire) <= MAX_WEIGHT_TENSORS:
         got = len(wire) if isinstance(wire, dict) else type(wire).__name__
         raise ProtocolError(f"tensors: expected a map of 1..{MAX_WEIGHT_TENSORS} arrays, got {got}")
@@ -545,7 +551,7 @@ def decode_weights(
         if budget < 0:
             raise ProtocolError(f"tensors: expected at most {MAX_WEIGHT_ELEMENTS} elements in total")
         out[name] = _array_body(name, dtype, shape, data, copy=True).astype(np.float32, copy=False)
-    return version, out
+    return out
 
 
 # -------------------------------------------------------------------------------------- evaluation
@@ -577,9 +583,8 @@ def encode_evaluation(version: int, episodes: int, seed: int, env_steps: int, fi
         if not math.isfinite(x) or (k in EVAL_RATES and not 0.0 <= x <= 1.0) or abs(x) > MAX_ABS_REWARD * 1e3:
             raise ValueError(f"{k}: expected a finite figure (a rate in [0, 1]), got {x!r}")
         figs[k] = x
-    weights = msgpack.unpackb(encode_weights(version, tensors), raw=False)["tensors"]
     return _pack("evaluation", {"version": version, "episodes": episodes, "seed": seed, "env_steps": env_steps,
-                                "figures": figs, "tensors": weights})
+                                "figures": figs, "tensors": _tensors_to_wire(tensors)})
 
 
 def decode_evaluation(payload: bytes, expected: Mapping[str, tuple[int, ...]]) -> Evaluation:
@@ -599,9 +604,7 @@ def decode_evaluation(payload: bytes, expected: Mapping[str, tuple[int, ...]]) -
                 k in EVAL_RATES and not 0.0 <= x <= 1.0):
             raise ProtocolError(f"figures.{k}: expected a finite number (a rate in [0, 1]), got {_short(x)}")
         figures[k] = float(x)
-    inner = _pack("weights", {"version": version, "tensors": msg.get("tensors")})
-    _, tensors = decode_weights(inner, expected)
-    return Evaluation(version, episodes, seed, env_steps, figures, tensors)
+    return Evaluation(version, episodes, seed, env_steps, figures, _tensors_from_wire(msg.get("tensors"), expected))
 
 
 # ------------------------------------------------------------------------------------ stats/control

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from common.agent.actor import NetPolicy
-from common.agent.evaluate import better, evaluate
+from common.agent.evaluate import best_of, better, evaluate
 from common.config import RunConfig
 from common.nets.vae import DepthEncoder
 from common.service import ServiceShell, WeightsClient
@@ -92,10 +92,7 @@ class EvaluatorServer:
         history = read_evals(self.evals_file)
         self.evaluations = len(history)
         self.last: dict = history[-1] if history else {}
-        self.best: dict = {}
-        for e in history:
-            if better(e, self.best or None):
-                self.best = e
+        self.best: dict = best_of(history) or {}
         self._result_pub = shell.session.declare_publisher(shell.keys.evaluation)
         self._replay = StatsBoard(shell.session, config.run, services="replay", on_reject=shell.reject)
         self.started = time.time()
