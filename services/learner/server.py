@@ -217,7 +217,6 @@ class LearnerServer:
         self._actor_stats = StatsBoard(s, shell.config.run, services="actor", on_reject=shell.reject)
         # best.pt: the weights of the best held-out evaluation (the evaluator sends each one with its weights)
         self.best_file = best_file
-        self.best_success: float | None = None
         self.best_version: int | None = None
         self.best_figures: dict | None = None  # the evaluation best.pt holds (common.agent.evaluate.better)
         self.best_writes = 0
@@ -300,8 +299,7 @@ class LearnerServer:
             return
         try:
             meta = load_policy(self.best_file).meta
-            self.best_success, self.best_version = float(meta["eval"]["success_rate"]), int(meta["version"])
-            self.best_figures = dict(meta["eval"])
+            self.best_version, self.best_figures = int(meta["version"]), dict(meta["eval"])
         except (PolicyFileError, KeyError, TypeError, ValueError) as exc:
             log.warning("learner: %s is unreadable (%s); the next evaluation replaces it", self.best_file, exc)
 
@@ -315,8 +313,7 @@ class LearnerServer:
             if not better(ev.figures, self.best_figures):
                 return  # only a better evaluation replaces best.pt
             if self._write_best(ev):
-                self.best_success, self.best_version = ev.figures["success_rate"], ev.version
-                self.best_figures = dict(ev.figures)
+                self.best_version, self.best_figures = ev.version, dict(ev.figures)
                 self.best_writes += 1
                 log.info("learner: best.pt now version %d (held-out success %.2f over %d scenes from seed %d)",
                          ev.version, ev.figures["success_rate"], ev.episodes, ev.seed)
@@ -398,7 +395,7 @@ class LearnerServer:
             "skipped_updates": self.ddpg.skipped,
             "checkpoint_age_s": time.time() - self.last_checkpoint,
             "weights_queries_refused": self.weights_queries_refused,
-            "best_success_rate": self.best_success,
+            "best_success_rate": None if self.best_figures is None else self.best_figures["success_rate"],
             "best_version": self.best_version,
             "best_writes": self.best_writes,
         }
