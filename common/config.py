@@ -74,6 +74,11 @@ class AgentConfig:
     # (carried beside every transition) and the action, the actor its vision input. Training-time only: the
     # policy file holds the vision actor alone.
     asymmetric: bool = False
+    # Demonstrations (Wu et al. 2026 seed RL with planner flights): each actor core's first demo_episodes episodes
+    # per env are flown by the scripted privileged pilot (common.sim.scripted; it squeezes only a squeezable body)
+    # instead of the policy, and their rows go to the replay like the policy's (policy_version -1). 0: none.
+    demo_episodes: int = 0
+    demo_noise: bool = False  # the exploration noise (noise, noise_sigma) on top of the pilot's actions
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -101,6 +106,9 @@ class AgentConfig:
             raise ValueError(f"noise: expected one of {NOISE_KINDS}, got {self.noise!r}")
         if self.warmup_steps < 0:
             raise ValueError(f"warmup_steps: expected >= 0, got {self.warmup_steps}")
+        if self.demo_episodes < 0:
+            raise ValueError(f"demo_episodes: expected >= 0 (episodes per env the scripted pilot flies; 0: none), "
+                             f"got {self.demo_episodes}")
 
 
 @dataclass(frozen=True)

@@ -45,12 +45,17 @@ def _table(summary: dict):
         return "-" if x is None else (format(x, spec) if isinstance(x, int | float) else str(x))
 
     actors = Table(title=f"run {summary['run']}: actors")
-    for col in ("id", "env steps", "steps/s", "episodes", "mean return", "success", "gap passed", "version"):
+    # demonstrations (agent.demo_episodes): a column only in runs that fly them
+    demos = any(isinstance(a.get("demo_steps"), int) and a["demo_steps"] > 0 for a in summary["actors"])
+    for col in ("id", "env steps", "steps/s", "episodes", "mean return", "success", "gap passed", "version",
+                *(("demos",) if demos else ())):
         actors.add_column(col, justify="right")
     for a in summary["actors"]:
+        demo = (f"{f(a.get('demo_episodes'), ',')} ({f(a.get('demo_steps'), ',')} steps, "
+                f"{f(a.get('demo_success_rate'), '.0%')} success)",) if demos else ()
         actors.add_row(a["id"], f(a.get("env_steps"), ","), f(a.get("steps_per_s")), f(a.get("episodes"), ","),
                        f(a.get("mean_return")), f(a.get("success_rate"), ".0%"), f(a.get("gap_pass_rate"), ".0%"),
-                       f(a.get("policy_version"), ","))
+                       f(a.get("policy_version"), ","), *demo)
     r, lrn = summary["replay"], summary["learner"]
     services = Table(title="replay, learner and evaluator")
     for col in ("service", "figures"):

@@ -16,6 +16,13 @@ core acts uniformly at random. Actions are the policy's output plus noise, clipp
 
 With `state_fn` (asymmetric actor-critic), every row also carries the env's privileged state at its obs and at
 its next obs: `state_fn(envs) -> (n, state_dim)` is read after every reset and step, beside `obs_fn`.
+
+Demonstrations (`demo_episodes` N > 0): each env's first N episodes are flown by a scripted pilot instead
+(`pilot_fn(env) -> pilot`, `pilot.act() -> action`; default `ScriptedPilot.for_env`, which reads the raw env's
+privileged scene and squeezes only a squeezable body), with the exploration noise on top if `demo_noise`. Their
+rows go out like every other row (same n-step assembly, same fields) with `policy_version` `DEMO_VERSION` (-1).
+Demo steps count as env steps (warm-up included); demo episodes count in `episodes` and in the `demo_*` stats,
+not in the recent-episode means, which stay the policy's own.
 """
 
 from __future__ import annotations
@@ -28,7 +35,7 @@ import numpy as np
 import torch
 
 from common.agent.adder import NStepAssembler, rows_to_batch
-from common.agent.types import ACT_DIM, TransitionBatch
+from common.agent.types import ACT_DIM, DEMO_VERSION, TransitionBatch
 from common.nets.policy import Actor, load_actor_weights
 
 
@@ -59,6 +66,12 @@ class Policy(Protocol):
     version: int
 
     def act(self, obs: np.ndarray) -> np.ndarray: ...
+
+
+class Pilot(Protocol):
+    """A demonstrator bound to one env (`ScriptedPilot`): the action for the env's state now, read from the env."""
+
+    def act(self) -> np.ndarray: ...
 
 
 class NetPolicy:
@@ -96,9 +109,12 @@ class ActorCore:
     def __init__(self, envs: Sequence, obs_fn: Callable[[list], np.ndarray], policy: Policy,
                  noise: Noise | None, rng: np.random.Generator, n_step: int = 1, gamma: float = 0.95,
                  warmup_steps: int = 0, episode_base: int = 0, stats_window: int = 20,
-                 state_fn: Callable[[Sequence], np.ndarray] | None = None):
+                 state_fn: Callable[[Sequence], np.ndarray] | None = None, demo_episodes: int = 0,
+                 demo_noise: bool = False, pilot_fn: Callable[[object], Pilot] | None = None):
         if not envs:
             raise ValueError("ActorCore needs at least one env")
+        if demo_episodes < 0:
+            raise ValueError(f"demo_episodes: expected >= 0 episodes per env, got {demo_episodes}")
         self.envs = list(envs)
         self.obs_fn = obs_fn  # raw observations (list) -> policy inputs (n, obs_dim) float32
         self.state_fn = state_fn  # envs -> their privileged states (n, state_dim) float32, or None
@@ -118,6 +134,19 @@ class ActorCore:
         self.episode_ids = np.zeros(n, np.int64)
         self._versions: list[deque] = [deque() for _ in range(n)]  # version of each pending step
         self.obs: np.ndarray | None = None
+        self.demo_episodes, self.demo_noise = int(demo_episodes), bool(demo_noise)
+        self._pilots: list[Pilot] = []
+        if self.demo_episodes:
+            if pilot_fn is None:
+                from common.sim.scripted import ScriptedPilot  # only demonstrations need the simulator's pilot
+
+                pilot_fn = ScriptedPilot.for_env
+            self._pilots = [pilot_fn(env) for env in self.envs]
+        self._demos_begun = np.zeros(n, np.int64)  # demonstration episodes begun, per env
+        self.demo = np.zeros(n, bool)  # whether env i's current episode is a demonstration
+        self.demo_steps = 0  # env steps the pilot flew
+        self.demos = 0  # demonstration episodes ended
+        self.demo_successes = 0
 
     @property
     def version(self) -> int:
@@ -138,17 +167,36 @@ class ActorCore:
         if self.state_fn is not None:
             self.state = self.state_fn(self.envs)
         for i in range(n):
-            self.episode_ids[i] = self._new_episode_id()
-            if self.noise is not None:
-                self.noise.reset(i)
+            self._begin_episode(i)
+
+    def _begin_episode(self, i: int) -> None:
+        """Env i has just been reset: a new episode id, fresh noise, and whether the pilot flies this one."""
+        self.episode_ids[i] = self._new_episode_id()
+        if self.noise is not None:
+            self.noise.reset(i)
+        self.demo[i] = self._demos_begun[i] < self.demo_episodes
+        self._demos_begun[i] += int(self.demo[i])
 
     def actions(self) -> np.ndarray:
+        """Every env's action now: uniform in warm-up (or before the first weights), else the policy's plus noise;
+        in a demonstration episode the pilot's (plus the noise with `demo_noise`). Clipped to [-1, 1]."""
         n = len(self.envs)
+        noise = None
         if self.policy.version == 0 or self.env_steps < self.warmup_steps:
-            return self.rng.uniform(-1, 1, (n, ACT_DIM)).astype(np.float32)
-        a = self.policy.act(self.obs)
-        if self.noise is not None:
-            a = a + self.noise.sample()
+            a = self.rng.uniform(-1, 1, (n, ACT_DIM)).astype(np.float32)
+        else:
+            a = self.policy.act(self.obs)
+            if self.noise is not None:
+                noise = self.noise.sample()
+                a = a + noise
+        if self.demo.any():
+            a = np.array(a, np.float32)  # a copy: the policy's own output stays as it was
+            if self.demo_noise and self.noise is not None and noise is None:
+                noise = self.noise.sample()
+            for i in np.flatnonzero(self.demo):
+                a[i] = self._pilots[i].act()
+                if self.demo_noise and noise is not None:
+                    a[i] += noise[i]
         return np.clip(a, -1.0, 1.0).astype(np.float32)
 
     def step(self) -> TransitionBatch:
@@ -157,13 +205,14 @@ class ActorCore:
             raise RuntimeError("call reset() before step()")
         actions = self.actions()
         version = self.policy.version
+        demo = self.demo.copy()  # the episodes stepped now (a reset below may begin a demonstration)
         results = [env.step(actions[i]) for i, env in enumerate(self.envs)]
         next_obs = self.obs_fn([r[0] for r in results])
         next_state = self.state_fn(self.envs) if self.state_fn is not None else None
         rows, versions, episode_ids = [], [], []
         for i, (_, r, term, trunc, info) in enumerate(results):
             self._ep_return[i] += r
-            self._versions[i].append(version)
+            self._versions[i].append(DEMO_VERSION if demo[i] else version)
             states = (self.state[i], next_state[i].copy()) if next_state is not None else (None, None)
             # (copies: a reset below reuses the rows of next_obs and next_state)
             done = self.nstep.add(i, self.obs[i], actions[i], r, next_obs[i].copy(), term, trunc, *states)
@@ -173,24 +222,28 @@ class ActorCore:
                 episode_ids.append(self.episode_ids[i])
             if term or trunc:
                 self.episodes += 1
-                self.recent.append((float(self._ep_return[i]), float(info["is_success"]), float(info["gap_passed"]),
-                                    info["outcome"]))
+                if demo[i]:
+                    self.demos += 1
+                    self.demo_successes += int(bool(info["is_success"]))
+                else:
+                    self.recent.append((float(self._ep_return[i]), float(info["is_success"]),
+                                        float(info["gap_passed"]), info["outcome"]))
                 self._ep_return[i] = 0.0
-                if self.noise is not None:
-                    self.noise.reset(i)
-                self.episode_ids[i] = self._new_episode_id()
                 fresh, _ = self.envs[i].reset()
+                self._begin_episode(i)
                 next_obs[i] = self.obs_fn([fresh])[0]
                 if next_state is not None:
                     next_state[i] = self.state_fn([self.envs[i]])[0]
         self.obs = next_obs
         self.state = next_state
         self.env_steps += len(self.envs)
+        self.demo_steps += int(demo.sum())
         return rows_to_batch(rows, self.obs.shape[1], ACT_DIM, versions, episode_ids,
                              0 if next_state is None else next_state.shape[1])
 
     def stats(self) -> dict:
-        """Counters and the means over the last `stats_window` episodes (None before the first)."""
+        """Counters and the means over the policy's last `stats_window` episodes (None before the first), and the
+        demonstrations' counters (their success rate None before the first ends)."""
         r = list(self.recent)
 
         def mean(k: int) -> float | None:
@@ -203,6 +256,9 @@ class ActorCore:
             "success_rate": mean(1),
             "gap_pass_rate": mean(2),
             "policy_version": self.policy.version,
+            "demo_episodes": self.demos,
+            "demo_steps": self.demo_steps,
+            "demo_success_rate": self.demo_successes / self.demos if self.demos else None,
         }
 
     def close(self) -> None:

@@ -13,11 +13,13 @@ import numpy as np
 
 ACT_DIM = 5  # vx, vy, vz, yaw rate, squeeze; each in [-1, 1]
 MAX_N_STEPS = 32  # longest n-step window a transition row may span
+DEMO_VERSION = -1  # the policy_version of a demonstration row: the scripted pilot acted, no weights did
 
 
 @dataclass(frozen=True, eq=False)
 class TransitionBatch:
-    """n transitions, one row each. ``policy_version`` is the weights version that acted.
+    """n transitions, one row each. ``policy_version`` is the weights version that acted (``DEMO_VERSION``, -1:
+    a demonstration, flown by the scripted pilot).
 
     A row may span ``n_steps`` env steps (n-step returns): ``reward`` is then the discounted sum
     r_0 + g r_1 + ... + g^(k-1) r_(k-1) and ``next_obs`` the observation k steps later; the learner

@@ -44,7 +44,8 @@ class LocalRunner:
         self.limiter = RateLimiter(agent.samples_per_insert, agent.min_size_to_sample, window)
         noise = Noise(agent.noise, agent.noise_sigma, agent.ou_theta, len(envs), self.rng)
         self.core = ActorCore(envs, obs_fn, LearnerPolicy(self.learner), noise, self.rng, n_step=agent.n_step,
-                              gamma=agent.gamma, warmup_steps=agent.warmup_steps, stats_window=stats_window)
+                              gamma=agent.gamma, warmup_steps=agent.warmup_steps, stats_window=stats_window,
+                              demo_episodes=agent.demo_episodes, demo_noise=agent.demo_noise)
         self.metrics: dict[str, float] = {}
 
     @property

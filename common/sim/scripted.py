@@ -20,6 +20,13 @@ class ScriptedPilot:
         self.cruise = cruise
         self.squeeze_distance = squeeze_distance
 
+    @classmethod
+    def for_env(cls, env) -> ScriptedPilot:
+        """The pilot of `env` (a Gymnasium env, wrapped or not) for the body it flies: it squeezes only a
+        squeezable drone (a welded body ignores the squeeze action; its pilot commands X, -1)."""
+        raw = env.unwrapped
+        return cls(raw, squeeze=raw.morphology == "squeezable")
+
     def act(self, obs=None) -> np.ndarray:
         e = self.env
         d = e.data

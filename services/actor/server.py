@@ -9,6 +9,8 @@ on a subscriber and are swapped in between steps: the env loop never waits for t
 Exploration noise: Gaussian N(0, sigma) per action dimension (default sigma 0.2 in [-1, 1] units),
 or Ornstein-Uhlenbeck (theta 0.15, same sigma) with `actor.noise = "ou"`; actions are clipped.
 When the replay raises back-pressure (`replay/flow`), the loop pauses before the next env step.
+With `agent.demo_episodes` N, each env's first N episodes are flown by the scripted pilot (demonstrations, rows
+with policy_version -1; see `ActorCore`); a restarted actor flies its N again. Stats count them (`demo_*`).
 """
 
 from __future__ import annotations
@@ -141,7 +143,8 @@ class ActorServer:
         episode_base = (actor_index << 40) | ((int(time.time()) & 0xFFFF) << 24)
         self.core = ActorCore(envs, obs_fn, self.policy, Noise(ag.noise, ag.noise_sigma, ag.ou_theta, len(envs), rng),
                               rng, n_step=ag.n_step, gamma=ag.gamma, warmup_steps=ag.warmup_steps,
-                              episode_base=episode_base, state_fn=privileged_states if config.state_dim else None)
+                              episode_base=episode_base, state_fn=privileged_states if config.state_dim else None,
+                              demo_episodes=ag.demo_episodes, demo_noise=ag.demo_noise)
         self.writer = TransitionWriter(shell, shell.id, ac.publish_batch, ac.resend_buffer, self.obs_dim,
                                        config.state_dim)
         self.publish_interval_s = ac.publish_interval_s

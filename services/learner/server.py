@@ -3,7 +3,8 @@
 The sampler keeps `prefetch` sample queries in flight, so the bus round trip overlaps the update.
 Weights go out on `weights` every `publish_every` updates with version = number of updates so far
 (monotonic, restored on resume); a queryable on the same key answers late-joining actors with the
-latest weights. Policy lag = current version - the version that produced each sampled transition.
+latest weights. Policy lag = current version - the version that produced each sampled transition
+(demonstrations, flown by the scripted pilot with no weights, left out).
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ import zenoh
 from common.agent.evaluate import better
 from common.agent.learner import DDPG
 from common.agent.spec import OBS_DIM
-from common.agent.types import ACT_DIM
+from common.agent.types import ACT_DIM, DEMO_VERSION
 from common.config import RunConfig
 from common.persist import (
     EXIT_CONFIG,
@@ -467,8 +468,9 @@ class LearnerServer:
                 continue
             self.metrics = metrics
             self.updates.add(1)
-            lag = self.version - batch.policy_version
-            self.lag = (int(lag.min()), float(lag.mean()), int(lag.max()))
+            lag = self.version - batch.policy_version[batch.policy_version != DEMO_VERSION]
+            if lag.size:
+                self.lag = (int(lag.min()), float(lag.mean()), int(lag.max()))
             if self.ddpg.updates % self.publish_every == 0:
                 self.publish()
             if self.ddpg.updates % self.log_every == 0:
