@@ -101,7 +101,7 @@ class TeacherTrainer:
 
     def train_stats(self) -> dict:
         st = self.runner.core.stats()
-        if not st["episodes"]:
+        if st["mean_return"] is None:  # no episode of the policy's has ended yet (demonstrations do not count)
             return {"train_return": 0.0, "train_success": 0.0, "train_gap": 0.0}
         return {"train_return": st["mean_return"], "train_success": st["success_rate"],
                 "train_gap": st["gap_pass_rate"]}

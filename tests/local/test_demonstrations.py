@@ -12,7 +12,7 @@ from common.agent.actor import ActorCore, NetPolicy, Noise
 from common.agent.spec import ObsSpec, privileged_states, state_obs
 from common.agent.types import ACT_DIM, DEMO_VERSION, TransitionBatch
 from common.config import AgentConfig, ConfigError, EnvConfig, load_config, to_toml
-from common.local.runner import LocalRunner
+from common.local.teacher import TeacherTrainer
 from common.sim.scripted import ScriptedPilot
 from common.wire import protocol
 
@@ -132,16 +132,16 @@ def test_the_config_refuses_negative_demo_episodes_and_keeps_the_setting():
     assert "demo_episodes = 20" in to_toml(cfg) and "demo_noise = true" in to_toml(cfg)
 
 
-def test_the_local_runner_trains_on_the_demonstrations():
-    agent = load_config(None, {"agent.demo_episodes": 1, "agent.hidden": [32, 32], "agent.batch_size": 32,
-                               "agent.min_size_to_sample": 64, "agent.samples_per_insert": 1.0}).agent
-    runner = LocalRunner([_env(steps=60), _env(steps=60)], state_obs, STATE_DIM, agent, seed=0)
-    runner.reset()
-    for _ in range(60):
-        runner.step()
-    st = runner.core.stats()
-    assert (st["demo_episodes"], st["demo_steps"]) == (2, 120)  # every step so far was the pilot's
-    assert len(runner.buffer) == 120 and runner.learner.updates > 0  # in the buffer, and learnt from
-    runner.step()
-    assert runner.core.stats()["demo_steps"] == 120  # the second episodes are the policy's
-    runner.close()
+def test_the_teacher_trains_on_the_demonstrations():
+    """`mac teacher`'s trainer (the local runner) reads agent.demo_episodes from the run's config."""
+    cfg = load_config(None, {"agent.demo_episodes": 1, "agent.hidden": [32, 32], "agent.batch_size": 32,
+                             "agent.min_size_to_sample": 64, "agent.samples_per_insert": 1.0, "agent.warmup_steps": 0,
+                             "env.max_episode_steps": 60, "teacher.n_envs": 2, "teacher.steps": 124,
+                             "teacher.eval_every": 10**9, "eval.episodes": 1})
+    tr = TeacherTrainer.from_config(cfg, seed=0)
+    seen = []
+    tr.train(lambda steps, stats: seen.append((tr.runner.core.stats()["demo_steps"], f"{stats['train_success']:.2f}")))
+    assert seen[59] == (120, "0.00") and seen[-1][0] == 120  # 60 steps of 2 envs flown by the pilot, then the policy
+    st = tr.runner.core.stats()
+    assert (st["demo_episodes"], st["demo_success_rate"], st["env_steps"]) == (2, 0.0, 124)  # 60 steps: no arrival
+    assert len(tr.buffer) == 124 and tr.ddpg.updates > 0  # every row in the buffer, and learnt from
