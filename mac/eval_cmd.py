@@ -4,14 +4,17 @@ from __future__ import annotations
 
 import json
 import logging
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
-import numpy as np
 import typer
 
 from common.config import EvalConfig
 from common.sim.registration import ENV_ID, MAX_EPISODE_STEPS
+
+if TYPE_CHECKING:
+    from common.nets.policy_file import Policy
 
 log = logging.getLogger("mac.eval")
 HELD_OUT = EvalConfig()  # the [eval] defaults: the tuning block's first scene, 30 episodes
@@ -27,7 +30,19 @@ def eval_cmd(
     seed: Annotated[int, typer.Option(help="Seed of the first held-out scene (keep it out of training): "
                                            "900000 on is the tuning block, 2000000 on the test block.")
                  ] = HELD_OUT.seed,
-    gap_width: Annotated[float, typer.Option(help="Gap width in metres (the paper: 0.50).")] = 0.5,
+    gap_width: Annotated[str, typer.Option(help="Gap width in metres (the paper: 0.50), or a range MIN,MAX drawn "
+                                                "per scene, e.g. 0.45,0.55.")] = "0.5",
+    gap_lateral: Annotated[str | None, typer.Option(
+        help="Gap centre |y| in metres: a maximum, or MIN,MAX to put every gap there (0.8,1.0 lies beyond the "
+             "training scenes' 0.8); default: the training range.")] = None,
+    gap_z: Annotated[str | None, typer.Option(
+        help="Gap centre height in metres, or a range MIN,MAX (training: 0.9,1.6).")] = None,
+    depth_noise: Annotated[float, typer.Option(
+        help="Gaussian noise on every depth pixel, standard deviation in metres (e.g. 0.02-0.05); depth policies "
+             "only. Seeded per scene: the same seed, the same noise.", min=0.0)] = 0.0,
+    pixel_dropout: Annotated[float, typer.Option(
+        help="Fraction of depth pixels read as far (no return), e.g. 0.01; depth policies only. Seeded per scene.",
+        min=0.0, max=0.99)] = 0.0,
     max_steps: Annotated[int, typer.Option(help="Time limit per episode, in policy steps.",
                                            min=1)] = MAX_EPISODE_STEPS,
     envs: Annotated[int, typer.Option(help="Envs stepped together (batched inference).", min=1)] = HELD_OUT.n_envs,
@@ -39,38 +54,25 @@ def eval_cmd(
     --json adds energy_j_mean (rotor energy per episode, J), energy_per_success_j (all episodes' energy over the
     successes; null without one), time_squeezed_s (mean time with xi > 0.5 per episode), mean_xi_at_wall (xi when
     the centre of mass crosses the wall plane, over the episodes that reach it) and xi_onset_distance_m (distance
-    to the wall plane where xi first exceeds 0.5, over the episodes where it does)."""
-    from common.agent.evaluate import evaluate
-    from common.nets.policy_file import PolicyFileError, load_policy
+    to the wall plane where xi first exceeds 0.5, over the episodes where it does).
 
-    summary_extra: dict = {}
-    if policy == "scripted":
-        morph = morphology or "squeezable"
-        obs_mode, proprio, state_gap = "state", False, False
-        summary_extra["policy"] = "scripted (privileged pilot)"
-    else:
-        try:
-            pol = load_policy(policy)
-        except PolicyFileError as exc:
-            raise typer.BadParameter(str(exc), param_hint="--policy") from exc
-        morph = morphology or pol.env.get("morphology", "squeezable")
-        obs_mode, proprio = pol.obs_mode, bool(pol.env.get("proprio", False))
-        state_gap = bool(pol.env.get("state_gap", False))
-        kwargs = {"morphology": morph, "obs_mode": obs_mode, "proprio": proprio, "state_gap": state_gap}
-        try:
-            pol.check_env(kwargs)
-        except PolicyFileError as exc:
-            raise typer.BadParameter(str(exc), param_hint="--morphology") from exc
-        summary_extra["policy"] = str(policy)
-    make = _env_factory(morph, obs_mode, gap_width, max_steps, proprio=proprio, state_gap=state_gap)
-    if policy == "scripted":
+    --gap-width MIN,MAX, --gap-lateral, --gap-z, --depth-noise and --pixel-dropout test a policy beyond its
+    training scenes without retraining (defaults: the training scenes, no sensor faults)."""
+    from common.agent.evaluate import evaluate
+
+    target = load_target(policy, morphology)
+    morph, obs_mode, pol = target.morphology, target.obs_mode, target.policy
+    task = task_kwargs(gap_width, gap_lateral, gap_z, depth_noise, pixel_dropout, obs_mode)
+    summary_extra = {"policy": target.label, **({"env": dict(task)} if set(task) != {"gap_width"} else {})}
+    make = _env_factory(morph, obs_mode, task.pop("gap_width"), max_steps, proprio=target.proprio,
+                        state_gap=target.state_gap, **task)
+    if pol is None:
         result = _evaluate_scripted(make, episodes, seed, morph)
     else:
         result = evaluate(pol.act, make, episodes, seed, n_envs=envs)
     summary = {**result.summary(), "morphology": morph, "seed": seed, **summary_extra}
     if video is not None:
-        _video(video, morph, obs_mode, gap_width, max_steps, seed, pol if policy != "scripted" else None, proprio,
-               state_gap)
+        _video(video, morph, obs_mode, make, seed, pol, max_steps)
         summary["video"] = str(video)
     if as_json:
         typer.echo(json.dumps(summary))
@@ -91,41 +93,97 @@ def eval_cmd(
                f"squeezed {summary['time_squeezed_s']:.2f} s")
 
 
-def _env_factory(morphology: str, obs_mode: str, gap_width: float, max_steps: int, render: bool = False,
-                 proprio: bool = False, state_gap: bool = False):
+@dataclass(frozen=True)
+class EvalTarget:
+    """What `--policy` names: a policy file (`policy`) or the scripted pilot (`policy` None), the body it flies
+    and the env input it needs."""
+
+    policy: Policy | None
+    label: str
+    morphology: str
+    obs_mode: str
+    proprio: bool = False
+    state_gap: bool = False
+
+
+def load_target(policy: str, morphology: str | None) -> EvalTarget:
+    """`--policy` and `--morphology` as an EvalTarget; a usage error for an unreadable file or a mismatched body."""
+    from common.nets.policy_file import PolicyFileError, load_policy
+
+    if policy == "scripted":
+        return EvalTarget(None, "scripted (privileged pilot)", morphology or "squeezable", "state")
+    try:
+        pol = load_policy(policy)
+    except PolicyFileError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--policy") from exc
+    morph = morphology or pol.env.get("morphology", "squeezable")
+    proprio, state_gap = bool(pol.env.get("proprio", False)), bool(pol.env.get("state_gap", False))
+    try:
+        pol.check_env({"morphology": morph, "obs_mode": pol.obs_mode, "proprio": proprio, "state_gap": state_gap})
+    except PolicyFileError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--morphology") from exc
+    return EvalTarget(pol, str(policy), morph, pol.obs_mode, proprio, state_gap)
+
+
+def parse_size(text: str, option: str) -> float | tuple[float, float]:
+    """A size in metres ("0.5") or a range ("0.45,0.55") as the env takes it; a usage error otherwise."""
+    try:
+        parts = [float(p) for p in text.split(",")]
+    except ValueError:
+        parts = []
+    if len(parts) == 1:
+        return parts[0]
+    if len(parts) == 2 and parts[0] <= parts[1]:
+        return (parts[0], parts[1])
+    raise typer.BadParameter(f"expected metres (0.5) or a range MIN,MAX (0.45,0.55), got {text!r}", param_hint=option)
+
+
+def task_kwargs(gap_width: str, gap_lateral: str | None, gap_z: str | None, depth_noise: float,
+                pixel_dropout: float, obs_mode: str) -> dict:
+    """The env keyword arguments of the scene and sensor options (only those set, but the gap width)."""
+    if obs_mode == "state" and (depth_noise or pixel_dropout):
+        raise typer.BadParameter("--depth-noise and --pixel-dropout corrupt the depth image, and this policy (or "
+                                 "the scripted pilot) sees the privileged state: leave them at 0",
+                                 param_hint="--depth-noise")
+    out: dict = {"gap_width": parse_size(gap_width, "--gap-width")}
+    if gap_lateral is not None:
+        out["gap_lateral"] = parse_size(gap_lateral, "--gap-lateral")
+    if gap_z is not None:
+        out["gap_z"] = parse_size(gap_z, "--gap-z")
+    if depth_noise:
+        out["depth_noise"] = depth_noise
+    if pixel_dropout:
+        out["pixel_dropout"] = pixel_dropout
+    return out
+
+
+def _env_factory(morphology: str, obs_mode: str, gap_width, max_steps: int, render: bool = False,
+                 proprio: bool = False, state_gap: bool = False, **task):
+    """A factory of eval envs; `task`: more env keyword arguments (gap position, sensor faults)."""
     import gymnasium as gym
 
-    def make():
-        return gym.make(ENV_ID, morphology=morphology, obs_mode=obs_mode, gap_width=gap_width,
-                        max_episode_steps=max_steps, render_mode="rgb_array" if render else None,
-                        proprio=proprio and obs_mode == "depth", state_gap=state_gap and obs_mode == "state")
+    def make(render: bool = render):
+        try:
+            return gym.make(ENV_ID, morphology=morphology, obs_mode=obs_mode, gap_width=gap_width,
+                            max_episode_steps=max_steps, render_mode="rgb_array" if render else None,
+                            proprio=proprio and obs_mode == "depth", state_gap=state_gap and obs_mode == "state",
+                            **task)
+        except ValueError as exc:  # a scene option out of the hallway's bounds
+            raise typer.BadParameter(str(exc)) from exc
     return make
 
 
 def _evaluate_scripted(make, episodes: int, seed: int, morphology: str):
-    from common.agent.evaluate import evaluate
-    from common.sim.scripted import ScriptedPilot
+    from common.agent.evaluate import evaluate_scripted
 
-    envs: list = []
-
-    def make_tracked():
-        e = make()
-        envs.append(e)
-        return e
-
-    def act(_obs):  # one env at a time, so the pilot reads that env's own state
-        return np.stack([ScriptedPilot(envs[0].unwrapped, squeeze=morphology == "squeezable").act()])
-
-    return evaluate(act, make_tracked, episodes, seed, n_envs=1)
+    return evaluate_scripted(make, episodes, seed, squeeze=morphology == "squeezable")
 
 
-def _video(path: Path, morphology, obs_mode, gap_width, max_steps, seed, pol, proprio: bool,
-           state_gap: bool = False) -> None:
+def _video(path: Path, morphology, obs_mode, make, seed, pol, max_steps: int) -> None:
     from common.agent.evaluate import fly, write_video
     from common.sim.scripted import ScriptedPilot
 
-    env = _env_factory(morphology, obs_mode, gap_width, max_steps, render=True, proprio=proprio,
-                       state_gap=state_gap)()
+    env = make(render=True)
     pilot = ScriptedPilot(env.unwrapped, squeeze=morphology == "squeezable") if pol is None else None
 
     def act(obs):  # the scripted pilot reads the env's own state

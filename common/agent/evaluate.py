@@ -2,6 +2,8 @@
 
     result = evaluate(act, make_env, episodes=30, seed=12345, n_envs=8)
     result.summary()  # {"episodes", "success_rate", "success_ci95", "gap_pass_rate", ..., "energy_j_mean", ...}
+    scripted = evaluate_scripted(make_env, episodes=30, seed=12345, squeeze=True)  # the privileged pilot
+    xi_profile(result.episodes, edges)  # mean xi against distance to the wall (needs keep_trace=True)
 
 `act(obs_list) -> (n, 5) actions` sees the raw observations of the envs still flying;
 `make_env()` builds one env (with its TimeLimit). Episode i always uses scene seed `seed + i`,
@@ -143,6 +145,49 @@ def evaluate(act: Callable[[list], np.ndarray], make_env: Callable[[], object], 
         env.close()
     done.sort(key=lambda e: e.seed)
     return EvalResult(done)
+
+
+def evaluate_scripted(make_env: Callable[[], object], episodes: int, seed: int, squeeze: bool,
+                      keep_trace: bool = False) -> EvalResult:
+    """`evaluate` with the privileged scripted pilot (`common.sim.scripted.ScriptedPilot`, squeezing before the
+    wall when `squeeze`) in place of a policy: one env at a time, since the pilot reads that env's own state."""
+    from common.sim.scripted import ScriptedPilot
+
+    envs: list = []
+
+    def make_tracked():
+        env = make_env()
+        envs.append(env)
+        return env
+
+    def act(_obs):
+        return np.stack([ScriptedPilot(envs[0].unwrapped, squeeze=squeeze).act()])
+
+    return evaluate(act, make_tracked, episodes, seed, n_envs=1, keep_trace=keep_trace)
+
+
+def xi_profile(episodes: list[Episode], edges) -> dict:
+    """Mean normalised xi against distance to the wall plane, from the episodes' traces (`keep_trace=True`): for
+    each bin [edges[k], edges[k + 1]) of distance (m, ascending; > 0 before the wall) the mean over the episodes
+    that flew through it of each one's mean xi there (every episode counts once per bin), and how many did
+    (`episodes`); None where none did."""
+    edges = np.asarray(edges, dtype=float)
+    if edges.ndim != 1 or len(edges) < 2 or np.any(np.diff(edges) <= 0):
+        raise ValueError(f"edges: at least two ascending distances, got {edges.tolist()}")
+    total, count = np.zeros(len(edges) - 1), np.zeros(len(edges) - 1, dtype=int)
+    for e in episodes:
+        if not e.trace:
+            continue
+        dist, xi = np.asarray(e.trace, dtype=float).T
+        k = np.searchsorted(edges, dist, side="right") - 1
+        inside = (k >= 0) & (k < len(total))
+        sums = np.bincount(k[inside], weights=xi[inside], minlength=len(total))
+        steps = np.bincount(k[inside], minlength=len(total))
+        flown = steps > 0
+        total[flown] += sums[flown] / steps[flown]
+        count[flown] += 1
+    mean = [float(t / c) if c else None for t, c in zip(total, count, strict=True)]
+    return {"mean_xi": mean, "episodes": count.tolist()}
 
 
 @dataclass

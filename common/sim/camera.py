@@ -8,6 +8,23 @@ import numpy as np
 from common.sim.drone import DRONE_GEOM_GROUP
 from common.sim.registration import DEFAULT_DEPTH_SHAPE, NATIVE_DEPTH_SHAPE  # noqa: F401 (re-exported)
 
+# What a dropped pixel reads (normalised depth): the far value, as a pixel with no return reads after the clip.
+DROPOUT_DEPTH = 1.0
+
+
+def corrupt_depth(depth: np.ndarray, rng: np.random.Generator, noise_m: float, dropout: float,
+                  max_range: float) -> np.ndarray:
+    """Sensor faults on a normalised depth image, in place (and returned): Gaussian noise of standard deviation
+    `noise_m` metres on every pixel, clipped back to [0, 1], then a fraction `dropout` of the pixels (each
+    independently) set to DROPOUT_DEPTH. Pure but for `rng`'s draws: the same generator state, the same faults."""
+    if noise_m > 0.0:
+        noise = rng.standard_normal(depth.shape, dtype=np.float32)
+        depth += noise * np.float32(noise_m / max_range)
+        np.clip(depth, 0.0, 1.0, out=depth)
+    if dropout > 0.0:
+        depth[rng.random(depth.shape, dtype=np.float32) < dropout] = DROPOUT_DEPTH
+    return depth
+
 
 class DepthCamera:
     """Renders normalised depth in [0, 1] (distance / max_range, clipped) without the drone's own geoms."""

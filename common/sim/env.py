@@ -10,7 +10,7 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
-from common.sim.camera import DEFAULT_DEPTH_SHAPE, ChaseCamera, DepthCamera
+from common.sim.camera import DEFAULT_DEPTH_SHAPE, ChaseCamera, DepthCamera, corrupt_depth
 from common.sim.controller import Mixer, VelocityController
 from common.sim.drone import ARM_NAMES, ROTOR_SPIN, DroneParams, drone_mjcf, interference_factor
 from common.sim.energy import hover_power, rotor_power
@@ -40,6 +40,16 @@ PROPRIO_INDEX = tuple(STATE_FIELDS.index(f) for f in PROPRIO_FIELDS)
 SQUEEZED_XI = 0.5  # `time_squeezed_s` counts the time with normalised xi above this
 HIT_KINDS = ("wall", "gap_edge", "obstacle", "floor", "ceiling", "side_wall")
 _GAP_EDGE_M = 0.08  # a wall contact within this distance of the gap's opening is a gap-edge hit
+
+
+def body_width_m(morphology: str, drone: DroneParams | None = None) -> float:
+    """The narrowest lateral width (m, prop tip to prop tip) the body can take: the X width for "fixed", the H width
+    for "fixed-h" and "squeezable" (0.47 m and 0.246 m with the default drone). A gap's slack per side is
+    (gap width - this) / 2."""
+    if morphology not in MORPHOLOGIES:
+        raise ValueError(f"morphology must be one of {MORPHOLOGIES}, got {morphology!r}")
+    p = drone or DroneParams()
+    return 2.0 * p.half_width(0.0 if morphology == "fixed" else p.xi_max)
 
 
 def state_dim(state_gap: bool = False) -> int:
@@ -143,6 +153,16 @@ class SqueezeDroneEnv(gym.Env):
     the time since reset with normalised xi above `SQUEEZED_XI` (also per physics step), and
     `hover_power_w` (the X hover power, the energy term's reference).
 
+    ## Robustness (evaluation without retraining; all off by default)
+    `depth_noise` (m): Gaussian noise of this standard deviation on every depth pixel; `pixel_dropout`: this
+    fraction of the depth pixels read as far (`camera.DROPOUT_DEPTH`), like pixels without a return. Both corrupt
+    the depth observation only (not `render_depth()`) and draw from a generator seeded at every reset from the
+    episode's generator, after the scene: `reset(seed=s)` gives the same scene as without them and the same
+    faults every time. `gap_lateral` (|y| of the gap centre at most, or a (min, max) range of |y|: (0.8, 1.0) puts
+    every gap beyond the default 0.8) and `gap_z` (a height or a (min, max) range of the gap centre's height)
+    move the gap; a scene drawn with a range of |y| has the start pose and the person of the same seed's default
+    scene (its obstacles are placed along the new route).
+
     ## Arguments
     `morphology` ("squeezable" | "fixed": welded at X | "fixed-h": welded at H), `obs_mode`
     ("depth" | "state"), `proprio`, `depth_shape` (H, W; (480, 848) reproduces the paper), `max_depth`,
@@ -150,7 +170,8 @@ class SqueezeDroneEnv(gym.Env):
     `progress_weight`, `success_bonus`, `collision_penalty`, `gap_bonus`, `time_penalty`,
     `squeeze_cost`, `heading_penalty`, `energy_weight`, `energy_ramp_steps`, `lateral_weight`,
     `success_radius`, `start_curriculum`, `state_gap`,
-    `gap_width` / `gap_height` (a size or a (min, max) range; None keeps `scene`'s),
+    `gap_width` / `gap_height` (a size or a (min, max) range; None keeps `scene`'s), `gap_lateral`, `gap_z`,
+    `depth_noise`, `pixel_dropout` (see "Robustness"),
     `interference_loss` (None keeps `drone`'s), `drone` (DroneParams), `scene` (SceneParams),
     `render_mode` ("rgb_array" for a chase camera).
     """
@@ -185,6 +206,10 @@ class SqueezeDroneEnv(gym.Env):
         state_gap: bool = False,
         gap_width: float | tuple[float, float] | None = None,
         gap_height: float | tuple[float, float] | None = None,
+        gap_lateral: float | tuple[float, float] | None = None,
+        gap_z: float | tuple[float, float] | None = None,
+        depth_noise: float = 0.0,
+        pixel_dropout: float = 0.0,
         interference_loss: float | None = None,
         drone: DroneParams | None = None,
         scene: SceneParams | None = None,
@@ -212,7 +237,21 @@ class SqueezeDroneEnv(gym.Env):
             sp = replace(sp, gap_width=_range(gap_width))
         if gap_height is not None:
             sp = replace(sp, gap_height=_range(gap_height))
+        if gap_lateral is not None:
+            sp = _with_gap_lateral(sp, gap_lateral)
+        if gap_z is not None:
+            sp = _with_gap_z(sp, gap_z)
         self.scene_params = sp
+        if not 0.0 <= depth_noise < math.inf:
+            raise ValueError(f"depth_noise is a standard deviation in metres (>= 0), got {depth_noise!r}")
+        if not 0.0 <= pixel_dropout < 1.0:
+            raise ValueError(f"pixel_dropout is a fraction of the pixels in [0, 1), got {pixel_dropout!r}")
+        if obs_mode == "state" and (depth_noise or pixel_dropout):
+            raise ValueError("depth_noise and pixel_dropout corrupt the depth observation, and obs_mode='state' "
+                             "renders none: use obs_mode='depth' or leave them at 0")
+        self.depth_noise = float(depth_noise)
+        self.pixel_dropout = float(pixel_dropout)
+        self._depth_rng: np.random.Generator | None = None  # the depth faults' generator, seeded at each reset
         self.depth_shape = (int(depth_shape[0]), int(depth_shape[1]))
         self.max_depth = float(max_depth)
         self.timestep = float(timestep)
@@ -485,6 +524,8 @@ class SqueezeDroneEnv(gym.Env):
         self._prev_action = np.zeros(5, np.float32)
         self._gap_passed = self._drone_rear_x() > self.scene_params.wall_x + self.scene_params.wall_half_thickness
         self._prev_dist = self.route_distance(self.data.qpos[0:3].copy())
+        if self.depth_noise or self.pixel_dropout:  # drawn last, and only then: without faults nothing changes
+            self._depth_rng = np.random.default_rng(int(self.np_random.integers(2**63)))
         return self._obs(), self._info(False, None, False, False, (0.0,) * 8, 0.0, 0.0)
 
     def _start_pose(self, start: str) -> tuple[np.ndarray, float, float]:
@@ -624,7 +665,10 @@ class SqueezeDroneEnv(gym.Env):
         if self.obs_mode == "state":
             return self.privileged_state()
         xi = np.array([self.xi_normalised], dtype=np.float32)
-        obs = {"depth": self._camera.render(self.data), "xi": xi}
+        depth = self._camera.render(self.data)
+        if self._depth_rng is not None:
+            corrupt_depth(depth, self._depth_rng, self.depth_noise, self.pixel_dropout, self.max_depth)
+        obs = {"depth": depth, "xi": xi}
         if self.proprio:
             obs["proprio"] = self.privileged_state()[list(PROPRIO_INDEX)]
         return obs
@@ -689,6 +733,26 @@ def _range(v) -> tuple[float, float]:
     if not 0.05 <= lo <= hi:
         raise ValueError(f"a gap size range needs 0.05 <= min <= max, got {v!r}")
     return (lo, hi)
+
+
+def _with_gap_lateral(sp: SceneParams, v) -> SceneParams:
+    """`sp` with the gap centre's |y| at most `v`, or in the range `v` = (min, max); the gap stays in the hallway."""
+    lo, hi = (0.0, float(v)) if isinstance(v, int | float) else (float(x) for x in v)
+    room = sp.half_width - sp.gap_width[1] / 2
+    if not 0.0 <= lo <= hi <= room:
+        raise ValueError(f"gap_lateral: |y| of the gap centre, a maximum or (min, max) with 0 <= min <= max <= "
+                         f"{room:.3f} (the hallway's half width less half the widest gap), got {v!r}")
+    return replace(sp, gap_lateral=hi, gap_lateral_min=lo)
+
+
+def _with_gap_z(sp: SceneParams, v) -> SceneParams:
+    """`sp` with the gap centre's height in `v` (a height or a (min, max) range); the gap stays in the hallway."""
+    lo, hi = (float(v), float(v)) if isinstance(v, int | float) else (float(x) for x in v)
+    half = sp.gap_height[1] / 2
+    if not half <= lo <= hi <= sp.height - half:
+        raise ValueError(f"gap_z: height of the gap centre, a value or (min, max) within [{half:.3f}, "
+                         f"{sp.height - half:.3f}] (half the tallest gap from floor and ceiling), got {v!r}")
+    return replace(sp, gap_z=(lo, hi))
 
 
 def _support(gtype: int, size: np.ndarray, rot: np.ndarray, axis: np.ndarray) -> float:

@@ -8,6 +8,7 @@ of the compiled model (no XML recompile per episode).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,6 +29,7 @@ class SceneParams:
     gap_width: tuple[float, float] = (0.50, 0.50)  # (min, max); equal = fixed size
     gap_height: tuple[float, float] = (0.50, 0.50)
     gap_lateral: float = 0.8  # |y| of the gap centre at most
+    gap_lateral_min: float = 0.0  # |y| of the gap centre at least (> 0: gaps off the hallway's middle only)
     gap_z: tuple[float, float] = (0.9, 1.6)
     obstacles_before: tuple[int, int] = (1, 3)
     obstacles_after: tuple[int, int] = (0, 2)
@@ -62,7 +64,11 @@ def generate_scene(rng: np.random.Generator, p: SceneParams) -> Scene:
     """Draw a random scene. Pure: the same generator state gives the same scene."""
     gw = float(rng.uniform(*p.gap_width))
     gh = float(rng.uniform(*p.gap_height))
-    gy = float(rng.uniform(-p.gap_lateral, p.gap_lateral))
+    if p.gap_lateral_min > 0.0:  # |y| in [min, max], either side; one draw, as below
+        u = float(rng.uniform(-1.0, 1.0))
+        gy = math.copysign(p.gap_lateral_min + abs(u) * (p.gap_lateral - p.gap_lateral_min), u)
+    else:
+        gy = float(rng.uniform(-p.gap_lateral, p.gap_lateral))
     gz = float(rng.uniform(*p.gap_z))
     gap = (p.wall_x, gy, gz)
     jx, jy, jz, jyaw = p.start_jitter
