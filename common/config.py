@@ -185,6 +185,9 @@ class DistillConfig:
 # while choosing rules and settings; TEST_SEEDS are for final figures only.
 TUNING_SEEDS = 900_000
 TEST_SEEDS = 2_000_000
+# The co-design study's block (`mac experiment --study codesign`, `mac sweep`, `mac robustness`): fresh scenes, flown
+# at every gap width and robustness condition of the study; used for nothing else.
+STUDY_SEEDS = 3_000_000
 
 
 @dataclass(frozen=True)

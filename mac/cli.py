@@ -19,6 +19,7 @@ from mac import (
     run_cmd,
     sim_cmd,
     status_cmd,
+    study_cmd,
     teacher_cmd,
     vae_cmd,
 )
@@ -59,6 +60,8 @@ def main(
 
 app.command("sim")(sim_cmd.sim)
 app.command("eval")(eval_cmd.eval_cmd)
+app.command("sweep")(study_cmd.sweep)
+app.command("robustness")(study_cmd.robustness)
 app.command("teacher")(teacher_cmd.teacher)
 app.command("distill")(distill_cmd.distill)
 app.command("experiment")(experiment_cmd.experiment)

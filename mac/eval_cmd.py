@@ -64,7 +64,7 @@ def eval_cmd(
     morph, obs_mode, pol = target.morphology, target.obs_mode, target.policy
     task = task_kwargs(gap_width, gap_lateral, gap_z, depth_noise, pixel_dropout, obs_mode)
     summary_extra = {"policy": target.label, **({"env": dict(task)} if set(task) != {"gap_width"} else {})}
-    make = _env_factory(morph, obs_mode, task.pop("gap_width"), max_steps, proprio=target.proprio,
+    make = env_factory(morph, obs_mode, task.pop("gap_width"), max_steps, proprio=target.proprio,
                         state_gap=target.state_gap, **task)
     if pol is None:
         result = _evaluate_scripted(make, episodes, seed, morph)
@@ -157,7 +157,7 @@ def task_kwargs(gap_width: str, gap_lateral: str | None, gap_z: str | None, dept
     return out
 
 
-def _env_factory(morphology: str, obs_mode: str, gap_width, max_steps: int, render: bool = False,
+def env_factory(morphology: str, obs_mode: str, gap_width, max_steps: int, render: bool = False,
                  proprio: bool = False, state_gap: bool = False, **task):
     """A factory of eval envs; `task`: more env keyword arguments (gap position, sensor faults)."""
     import gymnasium as gym

@@ -9,7 +9,8 @@ from typing import Annotated
 
 import typer
 
-from common.config import TEST_SEEDS, ConfigError, DistillConfig, EvalConfig, load_config
+from common.agent.sweep import SWEEP_WIDTHS
+from common.config import STUDY_SEEDS, TEST_SEEDS, ConfigError, DistillConfig, EvalConfig, load_config
 from common.sim.registration import MAX_EPISODE_STEPS, MORPHOLOGIES
 
 log = logging.getLogger("mac.experiment")
@@ -44,18 +45,37 @@ def experiment(
         help="Students also see velocity, roll/pitch, previous action.")] = DISTILL.proprio,
     jobs: Annotated[int, typer.Option(help="Runs trained at once, one process each (about one core each).",
                                       min=1)] = 1,
+    study: Annotated[str | None, typer.Option(
+        help="codesign: once the runs are trained, fly every run's policy at each of --widths (and the scripted "
+             "pilot as the ceiling), each body's best seed under the robustness conditions; adds the co-design "
+             "part to summary.json and report.md, codesign_*.png and robustness.md.")] = None,
+    widths: Annotated[str, typer.Option(help="Study: gap widths in metres, comma separated.")
+                      ] = ",".join(f"{w:.2f}" for w in SWEEP_WIDTHS),
+    width_episodes: Annotated[int, typer.Option(help="Study: scenes per gap width (the same scenes at each).",
+                                                min=1)] = 100,
+    robust_episodes: Annotated[int, typer.Option(help="Study: scenes per robustness condition; 0: no robustness "
+                                                      "table.", min=0)] = 100,
+    study_seed: Annotated[int, typer.Option(help="Study: first scene's seed (a block used for nothing else).")
+                          ] = STUDY_SEEDS,
 ) -> None:
     """Train teacher and student for every body x seed, evaluate on held-out scenes, write the report.
 
-    Finished runs are kept; an interrupted run is redone from scratch, so it can be carried out in parts.
+    Finished runs are kept; an interrupted run is redone from scratch, so it can be carried out in parts. With
+    --study codesign the study follows; a width or condition already flown for a run is kept, not flown again.
     """
     from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
     from common.local.experiment.plan import ExperimentPlan
     from common.local.experiment.run import run_experiment
+    from common.local.experiment.study import STUDIES, StudyPlan
+    from mac.study_cmd import parse_widths
 
     if runner not in ("local", "distributed"):
         raise typer.BadParameter(f"runner: local or distributed, got {runner!r}", param_hint="--runner")
+    if study is not None and study not in STUDIES:
+        raise typer.BadParameter(f"study: one of {list(STUDIES)}, got {study!r}", param_hint="--study")
+    study_plan = StudyPlan(parse_widths(widths), width_episodes, study_seed, eval_max_steps, robust_episodes) \
+        if study else None
     preset = preset or ("pixels" if runner == "distributed" else "mac")
     if eval_seed is None:
         eval_seed = TEST_SEEDS if runner == "distributed" else EVAL.seed
@@ -80,11 +100,24 @@ def experiment(
             task = bar.add_task("starting", total=None)
             summary = run_distributed(config, plan, folder, plan.teacher_steps, actors,
                                       lambda msg: bar.update(task, description=msg))
+            extra = _study(folder, study_plan, lambda msg: bar.update(task, description=msg))
         typer.echo(json.dumps({"out": str(folder), "runner": "distributed",
-                               "heldout": {b: a["success_rate"] for b, a in summary["heldout"].items()}}))
+                               "heldout": {b: a["success_rate"] for b, a in summary["heldout"].items()}, **extra}))
         return
     with Progress(SpinnerColumn(), TextColumn("[bold]experiment[/] {task.description}"), TimeElapsedColumn()) as bar:
         task = bar.add_task("starting", total=None)
         summary = run_experiment(cfg, plan, folder, lambda msg: bar.update(task, description=msg), jobs=jobs)
+        extra = _study(folder, study_plan, lambda msg: bar.update(task, description=msg))
     typer.echo(json.dumps({"out": str(folder), "student": {b: a["success_rate"] for b, a in summary["student"].items()},
-                           "teacher": {b: a["success_rate"] for b, a in summary["teacher"].items()}}))
+                           "teacher": {b: a["success_rate"] for b, a in summary["teacher"].items()}, **extra}))
+
+
+def _study(folder: Path, study_plan, progress) -> dict:
+    """Run the study (if any) over the experiment's finished runs; its pooled success per body and width."""
+    if study_plan is None:
+        return {}
+    from common.local.experiment.study import run_study
+
+    codesign = run_study(folder, study_plan, progress)
+    return {"codesign": {b: {f"{w['gap_width_m']:.2f}": w["success_rate"] for w in rows}
+                         for b, rows in codesign["bodies"].items()}}

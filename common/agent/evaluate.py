@@ -147,10 +147,11 @@ def evaluate(act: Callable[[list], np.ndarray], make_env: Callable[[], object], 
     return EvalResult(done)
 
 
-def evaluate_scripted(make_env: Callable[[], object], episodes: int, seed: int, squeeze: bool,
+def evaluate_scripted(make_env: Callable[[], object], episodes: int, seed: int, squeeze: bool = True,
                       keep_trace: bool = False) -> EvalResult:
     """`evaluate` with the privileged scripted pilot (`common.sim.scripted.ScriptedPilot`, squeezing before the
-    wall when `squeeze`) in place of a policy: one env at a time, since the pilot reads that env's own state."""
+    wall when `squeeze`) in place of a policy: one env at a time, since the pilot reads that env's own state. A
+    welded body ignores the squeeze action, so the default is every body's ceiling."""
     from common.sim.scripted import ScriptedPilot
 
     envs: list = []

@@ -100,7 +100,7 @@ def _conditions() -> tuple[Condition, ...]:
         Condition("depth noise 0.02 m", {"gap_width": w, "depth_noise": 0.02}, depth_only=True),
         Condition("depth noise 0.05 m", {"gap_width": w, "depth_noise": 0.05}, depth_only=True),
         Condition("pixel dropout 1 %", {"gap_width": w, "pixel_dropout": 0.01}, depth_only=True),
-        Condition(f"gap |y| {lateral:.2f}-{lateral + 0.2:.2f} m (training: up to {lateral:.2f})",
+        Condition(f"gap centre {lateral:.2f}-{lateral + 0.2:.2f} m off the axis (training: up to {lateral:.2f})",
                   {"gap_width": w, "gap_lateral": (lateral, lateral + 0.2)}),
         Condition("gap width 0.45-0.55 m", {"gap_width": (0.45, 0.55)}),
     )
