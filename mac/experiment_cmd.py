@@ -9,8 +9,7 @@ from typing import Annotated
 
 import typer
 
-from common.agent.sweep import SWEEP_WIDTHS
-from common.config import STUDY_SEEDS, TEST_SEEDS, ConfigError, DistillConfig, EvalConfig, load_config
+from common.config import STUDY_SEEDS, STUDY_WIDTHS, TEST_SEEDS, ConfigError, DistillConfig, EvalConfig, load_config
 from common.sim.registration import MAX_EPISODE_STEPS, MORPHOLOGIES
 
 log = logging.getLogger("mac.experiment")
@@ -50,7 +49,7 @@ def experiment(
              "pilot as the ceiling), each body's best seed under the robustness conditions; adds the co-design "
              "part to summary.json and report.md, codesign_*.png and robustness.md.")] = None,
     widths: Annotated[str, typer.Option(help="Study: gap widths in metres, comma separated.")
-                      ] = ",".join(f"{w:.2f}" for w in SWEEP_WIDTHS),
+                      ] = ",".join(f"{w:.2f}" for w in STUDY_WIDTHS),
     width_episodes: Annotated[int, typer.Option(help="Study: scenes per gap width (the same scenes at each).",
                                                 min=1)] = 100,
     robust_episodes: Annotated[int, typer.Option(help="Study: scenes per robustness condition; 0: no robustness "

@@ -9,8 +9,7 @@ from typing import Annotated
 
 import typer
 
-from common.agent.sweep import SWEEP_WIDTHS
-from common.config import STUDY_SEEDS, EvalConfig
+from common.config import STUDY_SEEDS, STUDY_WIDTHS, EvalConfig
 from common.sim.registration import MAX_EPISODE_STEPS
 from mac.eval_cmd import env_factory, load_target
 
@@ -36,7 +35,7 @@ def sweep(
     policy: Annotated[str, typer.Option(help=POLICY_HELP)],
     morphology: Annotated[str | None, typer.Option(help=MORPH_HELP)] = None,
     widths: Annotated[str, typer.Option(help="Gap widths in metres, comma separated.")
-                      ] = ",".join(f"{w:.2f}" for w in SWEEP_WIDTHS),
+                      ] = ",".join(f"{w:.2f}" for w in STUDY_WIDTHS),
     episodes: Annotated[int, typer.Option("--episodes", "-n", help="Scenes per width.", min=1)] = 100,
     seed: Annotated[int, typer.Option(help=SEED_HELP)] = STUDY_SEEDS,
     max_steps: Annotated[int, typer.Option(help="Time limit per episode, in policy steps.",

@@ -19,13 +19,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from common.agent.evaluate import EvalResult, wilson_interval, xi_profile
+from common.config import STUDY_WIDTHS
 from common.sim.env import HIT_KINDS
 from common.sim.scene import SceneParams
 
-SWEEP_WIDTHS = (0.28, 0.32, 0.40, 0.50, 0.60, 0.70)  # m: below the H width's slack to wider than the X drone
-# Bins of distance to the wall plane (m; > 0 before it) of the xi profile: from 2 m past the wall to 5 m before
-# it (the start is about 5 m before the wall), 0.25 m each.
-PROFILE_EDGES = tuple(round(-2.0 + 0.25 * k, 2) for k in range(29))
+SWEEP_WIDTHS = STUDY_WIDTHS  # m: from below the H width's slack to wider than the X drone (common.config)
+# Bins of distance to the wall plane (m; > 0 before it) of the xi profile: from 2 m past the wall to 5.5 m before
+# it (the start is 4.8-5.2 m before the wall), 0.25 m each.
+PROFILE_EDGES = tuple(round(-2.0 + 0.25 * k, 2) for k in range(31))
 ROBUSTNESS_GAP_M = 0.50  # the paper's gap: every robustness condition flies it but the width one
 
 

@@ -186,12 +186,23 @@ def best_seeds(out: Path, runs: list[dict], pooled_by_run: dict) -> dict[str, in
 def run_study(out: Path, study: StudyPlan, progress: Callable[[str], None] = lambda _m: None) -> dict:
     """Sweep every finished run, the scripted pilot per body and each body's best seed under the robustness
     conditions; write summary.json's "codesign" part, report.md's co-design section and the plots."""
-    from common.local.experiment.study_report import write_study_outputs
+    import torch
 
     out = Path(out)
     runs = finished_runs(out)
     if not runs:
         raise FileNotFoundError(f"{out} holds no finished run (runs/*/done.json): train them first")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # batches of 8 small images: one thread is fastest, and many on contended cores crawl
+    try:
+        return _run_study(out, runs, study, progress)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _run_study(out: Path, runs: list[dict], study: StudyPlan, progress: Callable[[str], None]) -> dict:
+    from common.local.experiment.study_report import write_study_outputs
+
     t0 = time.monotonic()
     cfg = load_config(out / "config.toml")
     sweeps = {(r["body"], r["seed"]): sweep_policy(out, r, study, progress) for r in runs}

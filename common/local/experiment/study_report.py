@@ -85,8 +85,8 @@ def make_study_plots(out: Path, codesign: dict) -> list[str]:
     for ax, (body, rows) in zip(axes[0], bodies.items(), strict=False):
         cmap = matplotlib.colormaps["viridis"]
         for k, r in enumerate(rows):
-            ax.plot(centres, [_num(v) for v in r["xi_profile"]["mean_xi"]], color=cmap(k / max(1, len(rows) - 1)),
-                    label=f"{r['gap_width_m']:.2f} m")
+            ax.plot(centres, [_num(v) for v in r["xi_profile"]["mean_xi"]], ".-", ms=3,
+                    color=cmap(k / max(1, len(rows) - 1)), label=f"{r['gap_width_m']:.2f} m")
         ax.axvline(0.0, color="k", lw=0.8)
         ax.set_xlim(edges[-1], edges[0])  # flying toward the wall: distance falls from left to right
         ax.set_ylim(-0.02, 1.02)
@@ -180,11 +180,11 @@ def study_markdown(codesign: dict, plots: list[str]) -> str:
         lines.append(f"| {body} | scripted | - | " + " | ".join(f"{w['success_rate']:.2f}" for w in rows)
                      + f" | {_f(rows[ki]['energy_per_success_j'], '.0f')} | "
                        f"{_f(rows[ki]['xi_onset_distance_m'])} |")
-    lines += ["", "### Per run: energy per successful flight (J) and mean xi at the wall", "",
+    lines += ["", "### Per run: energy per successful flight (J) / mean xi at the wall", "",
               f"| body | seed | {wcols} |", "|---" * (2 + len(widths)) + "|"]
     for r in codesign["runs"]:
         lines.append(f"| {r['body']} | {r['seed']} | " + " | ".join(
-            f"{_f(w['energy_per_success_j'], '.0f')} J, xi {_f(w['mean_xi_at_wall'])}" for w in r["sweep"]) + " |")
+            f"{_f(w['energy_per_success_j'], '.0f')} / {_f(w['mean_xi_at_wall'])}" for w in r["sweep"]) + " |")
     lines += ["", "### Per body: mean ± sd over seeds, success also pooled over every episode (95 % interval)", "",
               "| body | gap (m) | slack (m) | seeds | success | pooled | scripted pilot | gap passes | collisions | "
               "energy per success (J) | xi at the wall | xi onset (m) |", "|---" * 12 + "|"]
