@@ -12,12 +12,14 @@ import typer
 
 from common.config import EvalConfig
 from common.sim.registration import ENV_ID, MAX_EPISODE_STEPS
+from common.sim.scene import SceneParams
 
 if TYPE_CHECKING:
     from common.nets.policy_file import Policy
 
 log = logging.getLogger("mac.eval")
 HELD_OUT = EvalConfig()  # the [eval] defaults: the tuning block's first scene, 30 episodes
+_SCENE = SceneParams()  # the training scenes' ranges
 
 
 def eval_cmd(
@@ -33,10 +35,12 @@ def eval_cmd(
     gap_width: Annotated[str, typer.Option(help="Gap width in metres (the paper: 0.50), or a range MIN,MAX drawn "
                                                 "per scene, e.g. 0.45,0.55.")] = "0.5",
     gap_lateral: Annotated[str | None, typer.Option(
-        help="Gap centre |y| in metres: a maximum, or MIN,MAX to put every gap there (0.8,1.0 lies beyond the "
-             "training scenes' 0.8); default: the training range.")] = None,
+        help=f"Gap centre |y| in metres: a maximum, or MIN,MAX to put every gap there ({_SCENE.gap_lateral:g},"
+             f"{_SCENE.gap_lateral + 0.2:.1f} lies beyond the training scenes' {_SCENE.gap_lateral:g}); default: the "
+             "training range.")] = None,
     gap_z: Annotated[str | None, typer.Option(
-        help="Gap centre height in metres, or a range MIN,MAX (training: 0.9,1.6).")] = None,
+        help=f"Gap centre height in metres, or a range MIN,MAX (training: {_SCENE.gap_z[0]:g},{_SCENE.gap_z[1]:g})."
+    )] = None,
     depth_noise: Annotated[float, typer.Option(
         help="Gaussian noise on every depth pixel, standard deviation in metres (e.g. 0.02-0.05); depth policies "
              "only. Seeded per scene: the same seed, the same noise.", min=0.0)] = 0.0,

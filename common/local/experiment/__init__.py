@@ -6,6 +6,9 @@ the paper's vision actor), held-out evaluation, aggregation, plots, a report. Re
     heldout.py  the held-out envs and evaluation of a policy file, from the run's [env] section
     run.py      each body x seed: teacher -> student -> held-out evaluation; resumable
     report.py   aggregation, statistics, plots, the GIF, report.md and summary.json
+    study.py    `--study codesign` over the finished runs (either runner's): gap-width sweeps, the scripted
+                ceiling, robustness; resumable per width (runs/<body>-s<seed>/sweep.json)
+    study_report.py  the study's plots, report.md section, summary.json part and robustness table
 
 Layout of `out` (results/NAME)::
 
