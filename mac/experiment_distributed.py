@@ -29,6 +29,7 @@ from common.config import RunConfig, load_config, save_config
 from common.local.experiment.heldout import evaluate_policy
 from common.local.experiment.plan import ExperimentPlan, run_folder
 from common.local.experiment.report import COLORS, aggregate, make_gif
+from common.local.experiment.study import finished_runs
 from common.sim.registration import MORPHOLOGIES
 
 log = logging.getLogger("mac.experiment")
@@ -185,12 +186,6 @@ def refresh_times(done_file: Path, run_dir: Path) -> None:
     done["wall_s"] = train_wall_s(spans)
     done["wall_s_to_80"] = first_reaching(done["evals"], "train_wall_s")
     done_file.write_text(json.dumps(done, indent=1))
-
-
-def finished_runs(out: Path) -> list[dict]:
-    """Every finished run in the results folder (also those an earlier call with other bodies or seeds made)."""
-    runs = [json.loads(p.read_text()) for p in (out / "runs").glob("*/done.json")]
-    return sorted(runs, key=lambda r: (MORPHOLOGIES.index(r["body"]), r["seed"]))
 
 
 def write_outputs(cfg: RunConfig, plan: ExperimentPlan, out: Path, runs: list[dict], wall_s: float) -> dict:
