@@ -15,7 +15,7 @@ log = logging.getLogger("mac.distill")
 def distill(
     teacher: Annotated[Path, typer.Option(help="The teacher's policy file (state policy, from mac teacher).")],
     out: Annotated[Path, typer.Option(help="Folder for student.pt (depth policy), distill.json, config.toml.")],
-    config: Annotated[Path | None, typer.Option(help="TOML config; its [env], [distill] and [eval] sections "
+    config: Annotated[Path | None, typer.Option(help=r"TOML config; its \[env], \[distill] and \[eval] sections "
                                                      "are used.")] = None,
     preset: Annotated[str, typer.Option(help="Task rules: mac (the recommended recipe) or paper.")] = "mac",
     rounds: Annotated[int | None, typer.Option(help="DAgger rounds (round 0 is flown by the teacher); "

@@ -89,7 +89,7 @@ def router(
                                          "purpose (every certificate of the CA may then put and read every key)."
                                          )] = False,
     max_message_size: Annotated[int, typer.Option(help="Bytes one message may have on a link (0: Zenoh's 1 GiB). "
-                                                       "Default: the run config's [bus] max_message_size.",
+                                                       "Default: the run config's \\[bus] max_message_size.",
                                                   min=0)] = BusConfig.max_message_size,
 ) -> None:
     """Run a Zenoh router alone (loopback by default) until SIGTERM or Ctrl-C."""

@@ -14,7 +14,7 @@ log = logging.getLogger("mac.teacher")
 
 def teacher(
     out: Annotated[Path, typer.Option(help="Folder for teacher.pt (policy file), evals.json, curve.png.")],
-    config: Annotated[Path | None, typer.Option(help="TOML config; its [env], [agent], [teacher] and [eval] "
+    config: Annotated[Path | None, typer.Option(help=r"TOML config; its \[env], \[agent], \[teacher] and \[eval] "
                                                      "sections are used.")] = None,
     preset: Annotated[str, typer.Option(help="Task rules and algorithm: mac (the recommended recipe) or paper "
                                              "(Table 1 and the paper's episode rules).")] = "mac",
