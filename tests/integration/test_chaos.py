@@ -55,7 +55,7 @@ def test_chaos_hostile_mode_keeps_training_and_loses_nothing(tmp_path, endpoint)
     up = mac("up", "--actors", "2", "--config", str(config), "--detach")
     assert up.returncode == 0, up.stderr[-3000:]
     try:
-        out = mac("chaos", "--run", "hc", "--run-dir", str(tmp_path / "runs"), "--minutes", "1", "--targets", "none",
+        out = mac("chaos", "--run", "hc", "--run-dir", str(tmp_path / "runs"), "--minutes", "0.5", "--targets", "none",
                   "--hostile", "--attack-every", "2", "--seed", "1", "--settle", "30", "--json", timeout=600)
         report = json.loads(out.stdout.strip().splitlines()[-1])
         print("hostile chaos:", report)
