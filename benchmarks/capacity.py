@@ -323,15 +323,22 @@ def _ladder(run: CapacityRun, counts: tuple[int, ...], prefix: str, transitions:
     step_s = b.warmup_s + b.window_s + run.service.config.stats_interval_s + 2.0
     t_start = time.monotonic()
     steps: list[dict] = []
-    stop = "ladder"  # why it stopped: a criterion ("accept", "latency", "arrivals"), the "budget", or its end
-    opened = 0
+    stop = "ladder"  # why it stopped: a criterion ("accept", "latency", "arrivals"), sessions that would not
+    # open ("open"), the "budget", or its end
+    opened, open_failed = 0, None
     for n in counts:
         if steps and time.monotonic() - t_start + step_s * (1 + n / 256) > b.phase_budget_s:
             stop = "budget"
             break
         if progress is not None:
             progress(f"{prefix}: {n}")
-        run.pool.open([f"{prefix}{i}" for i in range(opened, n)], transitions=transitions)
+        try:
+            run.pool.open([f"{prefix}{i}" for i in range(opened, n)], transitions=transitions)
+        except RuntimeError as exc:  # the router took no more sessions: a limit too, recorded, not a crash
+            log.warning("capacity %s %d: could not open the sessions (%s)", prefix, n, exc)
+            open_failed = {"at": n, "error": str(exc)[:500]}
+            stop = "open"
+            break
         opened = n
         s = run.step(n if transitions else 0, n)
         why = passed(s)
@@ -341,10 +348,13 @@ def _ladder(run: CapacityRun, counts: tuple[int, ...], prefix: str, transitions:
         if why:
             stop = why
             break
-    run.pool.close([f"{prefix}{i}" for i in range(opened)])
+    try:
+        run.pool.close([f"{prefix}{i}" for i in range(opened)])
+    except RuntimeError as exc:
+        log.warning("capacity %s: closing the synthetic actors failed (%s)", prefix, exc)
     ok = [s for s in steps if s["passed"]]
     return {"steps": steps, "capacity": max((s["subscribers"] for s in ok), default=0),
-            "reached": stop not in ("ladder", "budget"), "stopped_by": stop}
+            "reached": stop not in ("ladder", "budget"), "stopped_by": stop, "open_failed": open_failed}
 
 
 def _transitions_failed(s: dict) -> str:
@@ -417,6 +427,7 @@ def summarise(tr: dict, wt: dict, budget: CapacityBudget, cfg: RunConfig, steps_
         "capacity_actors_weights": wt["capacity"],
         "capacity_weights_reached": wt["reached"],
         "capacity_weights_stopped_by": wt["stopped_by"],
+        "open_failed": {"transitions": tr.get("open_failed"), "weights": wt.get("open_failed")},
         "weights_bytes_per_s_at_capacity": w_at_cap["weights_bytes_per_s"],
         "weights_bytes": weights_bytes,
         "broadcasts_per_s": broadcasts_per_s,

@@ -125,3 +125,30 @@ def test_synthetic_actor_resends_what_the_replay_refused(tmp_path):
     assert out["resent_rows"] > 0, out
     # the burst holds 3 batches; the 4th is refused and every later one waits behind its gap: past 3 only by resends
     assert number(st, "lost") == 0 and number(st, "total_inserted") >= 64 * 4, st
+
+
+def test_a_ladder_whose_sessions_will_not_open_stops_there_and_reports_it():
+    """The router refusing more client sessions is a limit of its own: the ladder records where and why and
+    returns what it measured below it, instead of the whole bench ending with no figures."""
+    from types import SimpleNamespace
+
+    from benchmarks.capacity import _ladder
+
+    class Pool:
+        def __init__(self):
+            self.closed = []
+
+        def open(self, ids, transitions):
+            if len(ids) + sum(1 for _ in self.closed) > 2:  # the third session is refused
+                raise RuntimeError("synthetic actor process 0: open: ZError: Unable to connect")
+            self.closed.extend(ids)
+
+        def close(self, ids):
+            pass
+
+    run = SimpleNamespace(budget=TINY, service=SimpleNamespace(config=SimpleNamespace(stats_interval_s=0.0)),
+                          pool=Pool(), step=lambda actors, subscribers: {"subscribers": subscribers})
+    out = _ladder(run, (1, 2, 4), "w", False, lambda s: "", None)
+    assert out["stopped_by"] == "open" and out["reached"] and out["capacity"] == 2
+    assert out["open_failed"]["at"] == 4 and "Unable to connect" in out["open_failed"]["error"]
+    assert [s["subscribers"] for s in out["steps"]] == [1, 2]
