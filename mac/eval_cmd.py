@@ -62,7 +62,7 @@ def eval_cmd(
 
     --gap-width MIN,MAX, --gap-lateral, --gap-z, --depth-noise and --pixel-dropout test a policy beyond its
     training scenes without retraining (defaults: the training scenes, no sensor faults)."""
-    from common.agent.evaluate import evaluate
+    from common.agent.evaluate import evaluate, evaluate_scripted
 
     target = load_target(policy, morphology)
     morph, obs_mode, pol = target.morphology, target.obs_mode, target.policy
@@ -71,12 +71,12 @@ def eval_cmd(
     make = env_factory(morph, obs_mode, task.pop("gap_width"), max_steps, proprio=target.proprio,
                         state_gap=target.state_gap, **task)
     if pol is None:
-        result = _evaluate_scripted(make, episodes, seed, morph)
+        result = evaluate_scripted(make, episodes, seed, squeeze=morph == "squeezable")
     else:
         result = evaluate(pol.act, make, episodes, seed, n_envs=envs)
     summary = {**result.summary(), "morphology": morph, "seed": seed, **summary_extra}
     if video is not None:
-        _video(video, morph, obs_mode, make, seed, pol, max_steps)
+        _video(video, make, seed, pol, max_steps)
         summary["video"] = str(video)
     if as_json:
         typer.echo(json.dumps(summary))
@@ -177,18 +177,12 @@ def env_factory(morphology: str, obs_mode: str, gap_width, max_steps: int, rende
     return make
 
 
-def _evaluate_scripted(make, episodes: int, seed: int, morphology: str):
-    from common.agent.evaluate import evaluate_scripted
-
-    return evaluate_scripted(make, episodes, seed, squeeze=morphology == "squeezable")
-
-
-def _video(path: Path, morphology, obs_mode, make, seed, pol, max_steps: int) -> None:
+def _video(path: Path, make, seed, pol, max_steps: int) -> None:
     from common.agent.evaluate import fly, write_video
     from common.sim.scripted import ScriptedPilot
 
     env = make(render=True)
-    pilot = ScriptedPilot(env.unwrapped, squeeze=morphology == "squeezable") if pol is None else None
+    pilot = ScriptedPilot.for_env(env) if pol is None else None
 
     def act(obs):  # the scripted pilot reads the env's own state
         return pilot.act() if pilot is not None else pol.act([obs])[0]

@@ -33,7 +33,7 @@ def sim(
         ENV_ID, morphology=morphology, gap_width=gap_width,
         render_mode="rgb_array" if video else None,
     )
-    pilot = ScriptedPilot(env.unwrapped, squeeze=morphology == "squeezable")
+    pilot = ScriptedPilot.for_env(env)
     rng = np.random.default_rng(seed)
 
     def act(obs):

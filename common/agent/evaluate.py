@@ -154,15 +154,15 @@ def evaluate_scripted(make_env: Callable[[], object], episodes: int, seed: int, 
     welded body ignores the squeeze action, so the default is every body's ceiling."""
     from common.sim.scripted import ScriptedPilot
 
-    envs: list = []
+    pilots: list[ScriptedPilot] = []  # the one env's pilot, made with it (it reads the env, keeps no state)
 
     def make_tracked():
         env = make_env()
-        envs.append(env)
+        pilots.append(ScriptedPilot(env.unwrapped, squeeze=squeeze))
         return env
 
     def act(_obs):
-        return np.stack([ScriptedPilot(envs[0].unwrapped, squeeze=squeeze).act()])
+        return np.stack([pilots[0].act()])
 
     return evaluate(act, make_tracked, episodes, seed, n_envs=1, keep_trace=keep_trace)
 
