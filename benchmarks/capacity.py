@@ -150,7 +150,7 @@ def weights_arrivals(arrivals: dict[str, list[tuple[int, float]]], t0: float, t1
     times = sorted(first.values())
     gaps = [b - a for a, b in zip(times, times[1:], strict=False)]
     period = statistics.median(gaps) if gaps else None
-    out = {"subscribers": len(arrivals), "broadcasts_seen": len(first), "period_s": period,
+    out = {"mode": "push", "subscribers": len(arrivals), "broadcasts_seen": len(first), "period_s": period,
            "arrived_share": None, "broadcasts_counted": 0,
            "arrivals_per_s": sum(1 for g in arrivals.values() for _, t in g if t0 <= t <= t1) / max(1e-9, t1 - t0)}
     if period is None or not arrivals:
@@ -163,6 +163,19 @@ def weights_arrivals(arrivals: dict[str, list[tuple[int, float]]], t0: float, t1
     out.update(arrived_share=hits / (len(counted) * len(arrivals)), broadcasts_counted=len(counted),
                broadcasts_per_s=1.0 / period if period > 0 else None)
     return out
+
+
+def pull_answers(asks: dict[str, list[list]], arrivals: dict[str, list[tuple[int, float]]], t0: float, t1: float,
+                 period: float) -> dict:
+    """Pulling actors (`actor.weights_pull`): of the asks made in [t0, t1 - period], the share answered within
+    one pull period; arrivals (replies) a second. Asks are [asked at, answered at or None] per actor."""
+    counted = [(a, b) for got in asks.values() for a, b in got if t0 <= a <= t1 - period]
+    hits = sum(1 for a, b in counted if b is not None and b - a <= period)
+    return {"mode": "pull", "subscribers": len(asks),
+            "broadcasts_seen": len({v for got in arrivals.values() for v, _ in got}), "period_s": period,
+            "arrived_share": hits / len(counted) if counted else None, "broadcasts_counted": len(counted),
+            "arrivals_per_s": sum(1 for g in arrivals.values() for _, t in g if t0 <= t <= t1) / max(1e-9, t1 - t0),
+            "broadcasts_per_s": 1.0 / period}
 
 
 class CapacityRun:
@@ -183,8 +196,9 @@ class CapacityRun:
             self._fill(2048)
             run.wait(lambda: number(run.stats("learner"), "policy_version") > 0, 120)
             cfg = run.config
+            self.pull_s = cfg.actor.weights_period_s if cfg.actor.weights_pull else 0.0
             self.pool = ActorPool(cfg.listen, cfg.run, cfg.obs_dim, cfg.state_dim, cfg.actor.publish_batch,
-                                  cfg.actor.resend_buffer, self.budget.processes)
+                                  cfg.actor.resend_buffer, self.budget.processes, pull_s=self.pull_s)
             child = {c.service: c.pid for c in run.sup.children}
             self.pids = {"replay": [child["replay"]], "learner": [child["learner"]], "router": [os.getpid()],
                          "synthetic_actors": self.pool.pids}
@@ -258,7 +272,11 @@ class CapacityRun:
         in_window = [p for p in puts if t0 <= p[0] <= t1]
         lat = [p[1] for p in puts if p[0] >= t0]  # from the window on (after the warm-up)
         arrivals = {aid: got for r in results for aid, got in r["arrivals"].items()}
-        weights = weights_arrivals(arrivals, t0, t1)
+        if self.pull_s > 0:
+            weights = pull_answers({aid: got for r in results for aid, got in r["asks"].items()}, arrivals, t0, t1,
+                                   self.pull_s)
+        else:
+            weights = weights_arrivals(arrivals, t0, t1)
         weights_bytes = max(r["weights_bytes"] for r in results)
         message_bytes = results[0]["message_bytes"]
         accepted = (z["inserted"] - a["inserted"]) / span
@@ -413,6 +431,11 @@ def summarise(tr: dict, wt: dict, budget: CapacityBudget, cfg: RunConfig, steps_
         "obs_dim": cfg.obs_dim,
         "durable_log": True,
         "honour_flow": honour_flow,
+        # how actors take weights: "push" (every broadcast to every actor) or "pull" (a query every period);
+        # broadcasts_per_s below is the weights messages a second each actor receives (pull: 1 / its period)
+        "weights_mode": "pull" if cfg.actor.weights_pull else "push",
+        "weights_period_s": cfg.actor.weights_period_s if cfg.actor.weights_pull else None,
+        "weights_dtype": cfg.learner.weights_dtype,
         "cores": constants["cores"],
         "criteria": {"accept_min": ACCEPT_MIN, "put_latency_p99_max_s": P99_MAX_S, "arrive_min": ARRIVE_MIN},
         "transitions_steps": t_steps,

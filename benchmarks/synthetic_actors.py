@@ -9,7 +9,9 @@ Each synthetic actor is what a real actor is to the router and the replay: its o
 router), a BLOCK publisher of `publish_batch`-row transition messages numbered by `protocol.Stream` (incarnation,
 first row, oldest row kept), a subscriber on the replay's flow (it waits while `insert_ok` is false or while its
 not-yet-durable rows fill `resend_rows`, like `services.actor.server.TransitionWriter`) and a subscriber on the
-learner's `weights` (it records each arrival's version and time). The env, encoder and policy are left out:
+learner's `weights` (it records each arrival's version and time), or, with `pull_s` > 0 (`actor.weights_pull`),
+no subscriber but a query of the learner's weights every `pull_s` seconds (each ask and its reply recorded).
+The env, encoder and policy are left out:
 they cost the actor's own host, not the services measured. One scheduling loop per process publishes for all
 its actors at the nominal env rate (`steps_per_s` rows a second each, staggered); a put's duration is its
 publish latency (BLOCK: a congested router makes it wait). Like real actors they keep what the replay has not
@@ -120,11 +122,11 @@ class SyntheticActor:
     """One actor's session, publisher and subscribers (`transitions=False`: a weights subscriber only)."""
 
     def __init__(self, actor_id: str, endpoint: str, run: str, shared: _Shared, transitions: bool,
-                 resend_rows: int):
+                 resend_rows: int, pull: bool = False):
         self.id = actor_id
+        self.keys = keys = protocol.Keys(run)
         self.shared = shared
         self.resend_rows = min(resend_rows, MAX_KEPT_ROWS)
-        keys = protocol.Keys(run)
         self.session = bus.open_session(mode="client", connect=[endpoint])
         self.incarnation = secrets.randbits(62) + 1
         self.seq = 0
@@ -135,8 +137,9 @@ class SyntheticActor:
         self._last_resend = 0.0
         self.insert_ok = True
         self.arrivals: list[tuple[int, float]] = []  # (weights version, wall time)
+        self.asks: list[list] = []  # pulling: [asked at, answered at or None] (wall times)
         self._lock = threading.Lock()
-        self._weights = self.session.declare_subscriber(keys.weights, zenoh.handlers.Callback(
+        self._weights = None if pull else self.session.declare_subscriber(keys.weights, zenoh.handlers.Callback(
             self._on_weights, indirect=False))
         self.pub = None
         if transitions:
@@ -152,6 +155,29 @@ class SyntheticActor:
         if version is not None:
             with self._lock:
                 self.arrivals.append((version, t))
+
+    def ask(self) -> None:
+        """Pulling: one query of the learner's weights; its reply is an arrival and answers this ask."""
+        entry = [time.time(), None]
+        with self._lock:
+            self.asks.append(entry)
+
+        def on_reply(reply) -> None:
+            if reply.ok is None:  # refused (the learner's per-querier rate) or failed: unanswered
+                return
+            t = time.time()
+            version = self.shared.version(reply.ok.payload.to_bytes())
+            if version is not None:
+                with self._lock:
+                    entry[1] = t
+                    self.arrivals.append((version, t))
+
+        self.session.get(self.keys.weights, handler=zenoh.handlers.Callback(on_reply), timeout=5.0)
+
+    def take_asks(self) -> list[list]:
+        with self._lock:
+            out, self.asks = self.asks, []
+        return out
 
     def _on_flow(self, sample) -> None:
         flow = self.shared.flow(sample.payload.to_bytes())
@@ -218,11 +244,12 @@ class SyntheticActor:
 
 
 def drive(actors: list[SyntheticActor], rows: TransitionBatch, seconds: float, steps_per_s: float,
-          honour_flow: bool) -> dict:
+          honour_flow: bool, pull_s: float = 0.0) -> dict:
     """Publish for every actor with a publisher, `steps_per_s` rows a second each (one message of len(rows)
     every len(rows) / steps_per_s seconds, phases staggered), for `seconds`. Held back by flow (when
     `honour_flow`) or by a full backlog, an actor waits RETRY_S and looks again; it never catches up later
-    than one period (an actor that paused stepped no env meanwhile)."""
+    than one period (an actor that paused stepped no env meanwhile). `pull_s` > 0: every actor also asks for
+    the learner's weights every `pull_s` seconds (phases staggered)."""
     pubs = [a for a in actors if a.pub is not None]
     period = len(rows) / steps_per_s
     t0 = time.monotonic()
@@ -230,7 +257,9 @@ def drive(actors: list[SyntheticActor], rows: TransitionBatch, seconds: float, s
     firsts = [t0 + period * i / max(1, len(pubs)) for i in range(len(pubs))]
     # what actors stepping at steps_per_s without a pause would have published before `end`
     offered = sum(int((end - f) // period) + 1 for f in firsts if f < end)
-    heap = [(f, i) for i, f in enumerate(firsts)]
+    heap = [(f, 0, i) for i, f in enumerate(firsts)]  # (due, 0 publish / 1 pull, index)
+    if pull_s > 0:
+        heap += [(t0 + pull_s * (i + 0.5) / max(1, len(actors)), 1, i) for i in range(len(actors))]
     heapq.heapify(heap)
     puts: list[tuple[float, float, int, float]] = []  # (wall time, put seconds, rows, lateness seconds)
     deferred = {"flow": 0, "backlog": 0}
@@ -243,22 +272,26 @@ def drive(actors: list[SyntheticActor], rows: TransitionBatch, seconds: float, s
         if not heap:
             time.sleep(min(0.05, end - now))
             continue
-        due, i = heap[0]
+        due, kind, i = heap[0]
         if due > now:
             time.sleep(min(due, end) - now)
             continue
         heapq.heappop(heap)
+        if kind == 1:
+            actors[i].ask()
+            heapq.heappush(heap, (max(due + pull_s, now), 1, i))
+            continue
         a = pubs[i]
         resent += a.maybe_resend()
         why = a.held_back()
         if why == "backlog" or (why == "flow" and honour_flow):
             deferred[why] += 1
-            heapq.heappush(heap, (now + RETRY_S, i))
+            heapq.heappush(heap, (now + RETRY_S, 0, i))
             continue
         dur = a.publish(rows)
         puts.append((time.time(), dur, len(rows), now - due))
         nxt = due + period
-        heapq.heappush(heap, (nxt if nxt > now - period else now, i))
+        heapq.heappush(heap, (nxt if nxt > now - period else now, 0, i))
     cpu1 = os.times()
     return {"puts": puts, "offered_messages": offered, "deferred_flow": deferred["flow"],
             "deferred_backlog": deferred["backlog"], "resent_rows": resent,
@@ -266,7 +299,7 @@ def drive(actors: list[SyntheticActor], rows: TransitionBatch, seconds: float, s
 
 
 def _worker(conn, endpoint: str, run: str, obs_dim: int, state_dim: int, publish_batch: int, resend_rows: int,
-            seed: int) -> None:
+            seed: int, pull_s: float = 0.0) -> None:
     """One process of synthetic actors, driven over `conn` ((command, args) in, a dict out)."""
     logging.basicConfig(level=logging.WARNING)
     shared = _Shared()
@@ -278,13 +311,17 @@ def _worker(conn, endpoint: str, run: str, obs_dim: int, state_dim: int, publish
             if cmd == "open":
                 t0 = time.perf_counter()
                 for aid in args["ids"]:
-                    actors[aid] = SyntheticActor(aid, endpoint, run, shared, args["transitions"], resend_rows)
+                    actors[aid] = SyntheticActor(aid, endpoint, run, shared, args["transitions"], resend_rows,
+                                                 pull=pull_s > 0)
                 conn.send({"open_s": time.perf_counter() - t0})
             elif cmd == "drive":
                 for a in actors.values():
-                    a.take_arrivals()  # arrivals before the window are not its own
-                out = drive(list(actors.values()), rows, args["seconds"], args["steps_per_s"], args["honour_flow"])
+                    a.take_arrivals()  # arrivals (and asks) before the window are not its own
+                    a.take_asks()
+                out = drive(list(actors.values()), rows, args["seconds"], args["steps_per_s"], args["honour_flow"],
+                            pull_s)
                 out["arrivals"] = {aid: a.take_arrivals() for aid, a in actors.items()}
+                out["asks"] = {aid: a.take_asks() for aid, a in actors.items()}
                 out["weights_bytes"] = shared.weights_bytes
                 out["message_bytes"] = len(protocol.encode_transitions("x" * 8, rows, protocol.Stream(1, 0, 0)))
                 conn.send(out)
@@ -309,7 +346,7 @@ class ActorPool:
     """`processes` worker processes (spawned: each opens its own sessions) holding synthetic actors."""
 
     def __init__(self, endpoint: str, run: str, obs_dim: int, state_dim: int, publish_batch: int,
-                 resend_rows: int, processes: int = 2):
+                 resend_rows: int, processes: int = 2, pull_s: float = 0.0):
         ctx = mp.get_context("spawn")
         self.conns = []
         self.procs = []
@@ -318,7 +355,8 @@ class ActorPool:
         for k in range(processes):
             parent, child = ctx.Pipe()
             p = ctx.Process(target=_worker, args=(child, endpoint, run, obs_dim, state_dim, publish_batch,
-                                                   resend_rows, k), daemon=True, name=f"synthetic-actors-{k}")
+                                                   resend_rows, k, pull_s), daemon=True,
+                           name=f"synthetic-actors-{k}")
             p.start()
             self.conns.append(parent)
             self.procs.append(p)

@@ -132,13 +132,14 @@ class EnvConfig:
     start_curriculum: float = 0.0  # fraction of training episodes that start before or past the wall
     obs_mode: str = "depth"  # what actors observe: "depth" (VAE latent + xi, the paper) or "state" (privileged)
     proprio: bool = False  # depth mode: add velocity, attitude and the previous action to the policy input
-    state_gap: bool = False  # state mode: append the gap's width and height to the privileged state
+    state_gap: bool = False  # append the gap's width and height to the privileged state (a state policy's input;
+    # in depth mode with `[agent] asymmetric`, the critics')
 
     def env_kwargs(self, obs_mode: str | None = None) -> dict:
         """Keyword arguments of `gymnasium.make(ENV_ID, ...)` for this section."""
         obs_mode = obs_mode or self.obs_mode
         extra = {"proprio": True} if self.proprio and obs_mode == "depth" else {}
-        if self.state_gap and obs_mode == "state":
+        if self.state_gap:
             extra["state_gap"] = True
         return dict(
             **extra, morphology=self.morphology, obs_mode=obs_mode, depth_shape=tuple(self.depth_shape),
@@ -240,6 +241,9 @@ class ActorConfig:
     torch_threads: int = 1
     resend_buffer: int = 20_000  # transitions kept until the replay says they are durable; full: stop stepping
     weights_period_s: float = 0.0  # take new weights at most this often (Acme's VariableClient period); 0: always
+    # ask the learner for weights once a weights_period_s (a query) instead of receiving every broadcast: the bus
+    # then carries one weights message per actor a period, whatever the learner's publish rate
+    weights_pull: bool = False
     vae_path: str = ""  # empty: the shipped VAE for env.depth_shape
 
 
@@ -344,13 +348,13 @@ class RunConfig:
 
     @property
     def state_dim(self) -> int:
-        """The privileged state's width carried beside each transition: the env's state size with
-        `[agent] asymmetric` in depth mode, else 0 (none)."""
+        """The privileged state's width carried beside each transition: the env's state size (with the gap's
+        size under `[env] state_gap`) with `[agent] asymmetric` in depth mode, else 0 (none)."""
         if not self.agent.asymmetric or self.env.obs_mode != "depth":
             return 0
         from common.agent.spec import ObsSpec
 
-        return ObsSpec(obs_mode="state").dim
+        return ObsSpec(obs_mode="state", state_gap=self.env.state_gap).dim
 
 
 @dataclass(frozen=True)
@@ -626,6 +630,10 @@ def _validate(c: RunConfig) -> None:
         rng("evaluator.torch_threads", c.evaluator.torch_threads, 1),
         rng("evaluator.max_cpu_share", c.evaluator.max_cpu_share, 0.01, 1.0),
         rng("actor.weights_period_s", a.weights_period_s, 0.0),
+        (not a.weights_pull or a.weights_period_s * lr.weights_queries_per_s >= 1.0,
+         f"actor.weights_pull needs actor.weights_period_s >= 1 / learner.weights_queries_per_s = "
+         f"{1.0 / lr.weights_queries_per_s:g} s (the learner refuses queries more often than that), got "
+         f"{a.weights_period_s:g}"),
         (not _overlaps(training_seeds(c), (c.evaluator.seed, c.evaluator.seed + c.evaluator.episodes)),
          f"evaluator.seed = {c.evaluator.seed}: its {c.evaluator.episodes} scenes overlap the run's training seeds "
          f"{list(training_seeds(c))}; pick a block outside them"),

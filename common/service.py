@@ -280,18 +280,33 @@ def service_main(name: str, run: Callable[..., None], argv: list[str] | None = N
 class WeightsClient:
     """A variable client (Acme's `VariableClient`): holds the newest weights seen on the bus (a subscriber, and
     one query for a late joiner); `take()` hands them over once, without blocking, never an older version than
-    the last taken, and at most once every `period_s` seconds (0: whenever newer weights came)."""
+    the last taken, and at most once every `period_s` seconds (0: whenever newer weights came).
 
-    def __init__(self, shell: ServiceShell, expected_shapes: dict, period_s: float = 0.0):
+    `pull=True` (needs `period_s` > 0): no subscriber; `take()` asks the learner's queryable once a period and
+    hands over the reply at the first call after it came, so the bus carries one weights message per actor a
+    period instead of every broadcast to every actor (the learner limits each querier to
+    `learner.weights_queries_per_s`; a refused query is asked again a period later)."""
+
+    def __init__(self, shell: ServiceShell, expected_shapes: dict, period_s: float = 0.0, pull: bool = False):
+        if pull and period_s <= 0:
+            raise ValueError("a pulling weights client needs period_s > 0")
         self.shell = shell
         self.expected = expected_shapes
         self.period_s = float(period_s)
+        self.pull = bool(pull)
         self._taken_at = -float("inf")
         self._lock = threading.Lock()
         self._latest: tuple[int, dict] | None = None
         self.version = 0
-        self._sub = shell.session.declare_subscriber(shell.keys.weights, self._on_sample)
-        shell.session.get(shell.keys.weights, handler=zenoh.handlers.Callback(self._on_reply), timeout=5.0)
+        self.queries = 0  # weights queries sent (the first, and every period's when pulling)
+        self._sub = None if self.pull else shell.session.declare_subscriber(shell.keys.weights, self._on_sample)
+        self._ask(time.monotonic())
+
+    def _ask(self, now: float) -> None:
+        self._asked_at = now
+        self.queries += 1
+        self.shell.session.get(self.shell.keys.weights, handler=zenoh.handlers.Callback(self._on_reply),
+                               timeout=5.0)
 
     def _offer(self, payload: bytes) -> None:
         try:
@@ -316,6 +331,8 @@ class WeightsClient:
             return None
         with self._lock:
             latest, self._latest = self._latest, None
+        if self.pull and latest is None and now - self._asked_at >= self.period_s:
+            self._ask(now)  # its reply is taken by a later call
         if latest is None or latest[0] < self.version or (latest[0] == self.version and self.version > 0):
             return None
         self.version = latest[0]

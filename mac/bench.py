@@ -94,8 +94,10 @@ def _print_capacity(r: dict) -> None:
     from rich.console import Console
     from rich.table import Table
 
+    how = (f"weights pulled every {r['weights_period_s']:g} s" if r.get("weights_mode") == "pull"
+           else "weights pushed")
     t = Table(title=f"mac bench --capacity ({r['budget']}, {r['date']}, {r['steps_per_s_per_actor']:g} steps/s "
-                    f"per actor, durable log on)")
+                    f"per actor, durable log on, {how} as {r.get('weights_dtype', 'float32')})")
     for col in ("actors", "rows/s offered", "accepted", "share", "put p99 ms", "replay CPU", "router CPU",
                 "learner wait ms", "weights arrived"):
         t.add_column(col, justify="right")

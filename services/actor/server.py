@@ -139,7 +139,7 @@ class ActorServer:
         ag = config.agent
         self.policy = NetPolicy(self.obs_dim, ACT_DIM, ag.hidden)
         self.weights = WeightsClient(shell, {k: tuple(v.shape) for k, v in self.policy.net.state_dict().items()},
-                                     period_s=ac.weights_period_s)
+                                     period_s=ac.weights_period_s, pull=ac.weights_pull)
         episode_base = (actor_index << 40) | ((int(time.time()) & 0xFFFF) << 24)
         self.core = ActorCore(envs, obs_fn, self.policy, Noise(ag.noise, ag.noise_sigma, ag.ou_theta, len(envs), rng),
                               rng, n_step=ag.n_step, gamma=ag.gamma, warmup_steps=ag.warmup_steps,

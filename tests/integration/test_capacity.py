@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from benchmarks.capacity import TINY, weights_arrivals
+from benchmarks.capacity import TINY, pull_answers, weights_arrivals
 from benchmarks.capacity_model import fit_line
 from common.config import load_config
 from mac.bench import _print_capacity
@@ -33,6 +33,12 @@ def test_fit_line_and_arrivals():
     w = weights_arrivals(arrivals, 10.0, 14.0)
     assert w["period_s"] == pytest.approx(1.0) and w["broadcasts_counted"] == 4
     assert w["arrived_share"] == pytest.approx(6 / 8)
+    # pulling actors, a 1 s period: a's asks answered in time; b's second late, its third never
+    asks = {"a": [[10.0, 10.1], [11.0, 11.2], [12.0, 12.05]], "b": [[10.5, 10.6], [11.5, 12.9], [12.5, None]],
+            "c": [[13.5, 13.6]]}  # after t1 - period: not counted
+    p = pull_answers(asks, {"a": [(3, 10.1)], "b": [(3, 10.6)]}, 10.0, 14.0, 1.0)
+    assert p["mode"] == "pull" and p["broadcasts_counted"] == 6 and p["arrived_share"] == pytest.approx(4 / 6)
+    assert p["arrivals_per_s"] == pytest.approx(0.5) and p["broadcasts_per_s"] == 1.0
 
 
 @pytest.mark.slow
@@ -54,6 +60,7 @@ def test_capacity_tiny_budget(tmp_path, capsys, monkeypatch):
     assert [s["actors"] for s in ts] == list(TINY.transitions_ladder[:len(ts)]) and ts
     assert [s["subscribers"] for s in ws] == list(TINY.weights_ladder[:len(ws)]) and ws
     assert r["durable_log"] is True and r["obs_dim"] == load_config(None).obs_dim
+    assert r["weights_mode"] == "push" and r["weights_period_s"] is None and r["weights_dtype"] == "float32"
     for s in ts:
         assert s["offered_rows_per_s"] == pytest.approx(s["actors"] * r["steps_per_s_per_actor"])
         assert s["accepted_rows_per_s"] > 0, "the replay stored nothing from the synthetic actors"

@@ -86,6 +86,28 @@ def test_the_config_carries_the_state_only_for_asymmetric_vision_runs():
         load_config(None, {"agent.asymmetric": True, "env.obs_mode": "state"})
 
 
+def test_state_gap_gives_the_critics_of_a_vision_run_the_gap_size_and_leaves_the_actor_input_alone():
+    from common.agent.spec import ObsSpec, privileged_states
+    from common.sim.env import STATE_DIM
+
+    plain = load_config(None, {"agent.asymmetric": True, "env.gap_width": [0.28, 0.70]})
+    cfg = load_config(None, {"agent.asymmetric": True, "env.gap_width": [0.28, 0.70], "env.state_gap": True})
+    assert cfg.state_dim == STATE_DIM + 2 and plain.state_dim == STATE_DIM
+    assert cfg.obs_dim == plain.obs_dim == ObsSpec.of(cfg.env).dim  # the actor still sees depth latents and xi
+    env = cfg.env.make()
+    try:
+        env.reset(seed=3)
+        other = plain.env.make()
+        assert env.observation_space == other.observation_space
+        other.close()
+        state = privileged_states([env])
+        assert state.shape == (1, STATE_DIM + 2)
+        assert state[0, STATE_DIM:] == pytest.approx(env.unwrapped.scene.gap_size, abs=1e-6)
+        assert 0.28 <= state[0, STATE_DIM] <= 0.70
+    finally:
+        env.close()
+
+
 # ------------------------------------------------------------------------------------------------ learner
 
 
