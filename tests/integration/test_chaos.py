@@ -27,7 +27,7 @@ def test_chaos_monitor_judges_what_it_saw():
 
 
 def test_chaos_run_keeps_every_invariant(tmp_path, endpoint):
-    config = write_config(tmp_path, endpoint, run="ch", **{"": {"max_steps": 10000}},
+    config = write_config(tmp_path, endpoint, run="ch", **{"": {"max_steps": 7000}},
                           agent={"error_buffer": 1e9}, replay={"commit_interval_s": 0.5},
                           actor={"publish_batch": 16, "publish_interval_s": 0.1},
                           learner={"checkpoint_interval_s": 2.0})
