@@ -138,6 +138,8 @@ class SyntheticActor:
         self.insert_ok = True
         self.arrivals: list[tuple[int, float]] = []  # (weights version, wall time)
         self.asks: list[list] = []  # pulling: [asked at, answered at or None] (wall times)
+        self._querier = None
+        self._sn = 0
         self._lock = threading.Lock()
         self._weights = None if pull else self.session.declare_subscriber(keys.weights, zenoh.handlers.Callback(
             self._on_weights, indirect=False))
@@ -172,7 +174,11 @@ class SyntheticActor:
                     entry[1] = t
                     self.arrivals.append((version, t))
 
-        self.session.get(self.keys.weights, handler=zenoh.handlers.Callback(on_reply), timeout=5.0)
+        if self._querier is None:  # as the actor's WeightsClient: queries that carry this session's id
+            self._querier = self.session.declare_querier(self.keys.weights, timeout=5.0)
+        self._sn += 1
+        self._querier.get(handler=zenoh.handlers.Callback(on_reply),
+                          source_info=zenoh.SourceInfo(self._querier.id, self._sn))
 
     def take_asks(self) -> list[list]:
         with self._lock:

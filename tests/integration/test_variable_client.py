@@ -76,10 +76,13 @@ def test_a_pulling_client_asks_once_a_period_and_never_sees_a_broadcast(tmp_path
     cfg = load_config(write_config(tmp_path, endpoint, run="vp"))
     keys = protocol.Keys("vp")
     answered: list[int] = []
+    askers: set = set()
 
     def answer(query) -> None:
         v = 10 + len(answered)  # a newer version at every query, as a learner that keeps updating
         answered.append(v)
+        info = query.source_info  # the learner's per-querier limit keys on this: never "anonymous"
+        askers.add(str(info.source_id.zid) if info is not None and info.source_id is not None else None)
         query.reply(query.key_expr, protocol.encode_weights(v, _weights(v)))
 
     with bus.open_session(mode="client", connect=[endpoint]) as learner:
@@ -104,6 +107,7 @@ def test_a_pulling_client_asks_once_a_period_and_never_sees_a_broadcast(tmp_path
             assert (np.diff(taken_at) >= 0.4 - 0.02).all()
             # one query a period (about 2.5 / 0.4 of them, not one per call)
             assert len(takes) <= client.queries <= 2.5 / 0.4 + 2 and len(answered) == client.queries
+            assert askers == {str(shell.session.info.zid())}
         finally:
             shell.close()
             q.undeclare()
