@@ -139,6 +139,11 @@ class SampleProbe:
         self._thread.join(5)
 
 
+def _arrivals_per_s(arrivals: dict[str, list[tuple[int, float]]], t0: float, t1: float) -> float:
+    """Weights messages received a second in [t0, t1], over every subscriber (or pulling actor)."""
+    return sum(1 for g in arrivals.values() for _, t in g if t0 <= t <= t1) / max(1e-9, t1 - t0)
+
+
 def weights_arrivals(arrivals: dict[str, list[tuple[int, float]]], t0: float, t1: float) -> dict:
     """Of the broadcasts first seen in [t0, t1 - period], the share of (broadcast, subscriber) pairs that arrived
     within one broadcast period of the first subscriber to get it (the period: the median gap between
@@ -151,8 +156,7 @@ def weights_arrivals(arrivals: dict[str, list[tuple[int, float]]], t0: float, t1
     gaps = [b - a for a, b in zip(times, times[1:], strict=False)]
     period = statistics.median(gaps) if gaps else None
     out = {"mode": "push", "subscribers": len(arrivals), "broadcasts_seen": len(first), "period_s": period,
-           "arrived_share": None, "broadcasts_counted": 0,
-           "arrivals_per_s": sum(1 for g in arrivals.values() for _, t in g if t0 <= t <= t1) / max(1e-9, t1 - t0)}
+           "arrived_share": None, "broadcasts_counted": 0, "arrivals_per_s": _arrivals_per_s(arrivals, t0, t1)}
     if period is None or not arrivals:
         return out
     counted = [v for v, t in first.items() if t0 <= t <= t1 - period]
@@ -174,8 +178,7 @@ def pull_answers(asks: dict[str, list[list]], arrivals: dict[str, list[tuple[int
     return {"mode": "pull", "subscribers": len(asks),
             "broadcasts_seen": len({v for got in arrivals.values() for v, _ in got}), "period_s": period,
             "arrived_share": hits / len(counted) if counted else None, "broadcasts_counted": len(counted),
-            "arrivals_per_s": sum(1 for g in arrivals.values() for _, t in g if t0 <= t <= t1) / max(1e-9, t1 - t0),
-            "broadcasts_per_s": 1.0 / period}
+            "arrivals_per_s": _arrivals_per_s(arrivals, t0, t1), "broadcasts_per_s": 1.0 / period}
 
 
 class CapacityRun:

@@ -124,7 +124,7 @@ class SyntheticActor:
     def __init__(self, actor_id: str, endpoint: str, run: str, shared: _Shared, transitions: bool,
                  resend_rows: int, pull: bool = False):
         self.id = actor_id
-        self.keys = keys = protocol.Keys(run)
+        keys = protocol.Keys(run)
         self.shared = shared
         self.resend_rows = min(resend_rows, MAX_KEPT_ROWS)
         self.session = bus.open_session(mode="client", connect=[endpoint])
@@ -138,8 +138,8 @@ class SyntheticActor:
         self.insert_ok = True
         self.arrivals: list[tuple[int, float]] = []  # (weights version, wall time)
         self.asks: list[list] = []  # pulling: [asked at, answered at or None] (wall times)
-        self._querier = None
-        self._sn = 0
+        # pulling: queries that carry this session's id, as the actor's WeightsClient sends them
+        self._querier = bus.SourcedQuerier(self.session, keys.weights) if pull else None
         self._lock = threading.Lock()
         self._weights = None if pull else self.session.declare_subscriber(keys.weights, zenoh.handlers.Callback(
             self._on_weights, indirect=False))
@@ -174,11 +174,7 @@ class SyntheticActor:
                     entry[1] = t
                     self.arrivals.append((version, t))
 
-        if self._querier is None:  # as the actor's WeightsClient: queries that carry this session's id
-            self._querier = self.session.declare_querier(self.keys.weights, timeout=5.0)
-        self._sn += 1
-        self._querier.get(handler=zenoh.handlers.Callback(on_reply),
-                          source_info=zenoh.SourceInfo(self._querier.id, self._sn))
+        self._querier.get(zenoh.handlers.Callback(on_reply))
 
     def take_asks(self) -> list[list]:
         with self._lock:

@@ -300,19 +300,14 @@ class WeightsClient:
         self.version = 0
         self.queries = 0  # weights queries sent (the first, and every period's when pulling)
         self._sub = None if self.pull else shell.session.declare_subscriber(shell.keys.weights, self._on_sample)
-        # pulling: a querier whose queries carry this session's id, so that the learner's per-querier limit
-        # counts each actor apart (a query without source info is "anonymous", one budget for all)
-        self._querier = shell.session.declare_querier(shell.keys.weights, timeout=5.0) if self.pull else None
+        # queries that carry this session's id: the learner's per-querier limit counts each actor apart
+        self._querier = bus.SourcedQuerier(shell.session, shell.keys.weights)
         self._ask(time.monotonic())
 
     def _ask(self, now: float) -> None:
         self._asked_at = now
         self.queries += 1
-        handler = zenoh.handlers.Callback(self._on_reply)
-        if self._querier is not None:
-            self._querier.get(handler=handler, source_info=zenoh.SourceInfo(self._querier.id, self.queries))
-        else:
-            self.shell.session.get(self.shell.keys.weights, handler=handler, timeout=5.0)
+        self._querier.get(zenoh.handlers.Callback(self._on_reply))
 
     def _offer(self, payload: bytes) -> None:
         try:

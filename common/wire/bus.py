@@ -218,6 +218,21 @@ def _wait_matching(entity: Any, what: str, key_expr: str, timeout_s: float) -> N
         listener.undeclare()
 
 
+class SourcedQuerier:
+    """Queries of one key whose every query carries this session's id (Zenoh source info, numbered), so that a
+    queryable can tell its queriers apart: the learner's per-querier limit on weights queries. A plain
+    `session.get` sends none in Zenoh 1.10, and every such querier reads as one "anonymous" one."""
+
+    def __init__(self, session: zenoh.Session, key_expr: str, timeout_s: float = 5.0):
+        self._querier = session.declare_querier(key_expr, timeout=timeout_s)
+        self._sn = 0
+
+    def get(self, handler: Any) -> None:
+        """One query; replies go to `handler` (a zenoh handler, e.g. `zenoh.handlers.Callback`)."""
+        self._sn += 1
+        self._querier.get(handler=handler, source_info=zenoh.SourceInfo(self._querier.id, self._sn))
+
+
 def wait_matched(publisher: Any, key_expr: str, timeout_s: float = 30.0) -> None:
     """Wait until `publisher` has a matching subscriber: a put sent before the router knows the
     subscriber is dropped silently."""
