@@ -110,10 +110,10 @@ def supervise(config: RunConfig, config_file: Path, resume: bool, show_progress:
     try:
         while not sup.stop_requested.wait(0.25):
             sup.check_children()
-            if sup.status == "starting" and sup.all_alive():
+            if sup.status == "starting" and sup.all_up():
                 sup.status = "running"
                 sup.write_state()
-                log.info("all %d services alive after %.1f s", len(sup.children), time.monotonic() - started)
+                log.info("all %d services up after %.1f s", len(sup.children), time.monotonic() - started)
             totals = sup.totals()
             line = progress_line(totals, config.max_steps)
             if live is not None:

@@ -152,6 +152,18 @@ class ActorCore:
     def version(self) -> int:
         return self.policy.version
 
+    def catch_up_env_steps(self, steps_per_env: int) -> int:
+        """Count `steps_per_env` steps per env that the run made before this core's envs began (a resumed run, a
+        restarted actor) as theirs too, so what counts an env's steps (the energy term's ramp) goes on from where
+        the run is instead of from 0. Call it once. Returns the envs that count steps."""
+        moved = 0
+        for env in self.envs:
+            inner = env.unwrapped
+            if hasattr(inner, "total_steps") and steps_per_env > 0:
+                inner.total_steps += int(steps_per_env)
+                moved += 1
+        return moved
+
     def _new_episode_id(self) -> int:
         self._episode_counter += 1
         return self._episode_base + self._episode_counter
@@ -259,7 +271,13 @@ class ActorCore:
             "demo_episodes": self.demos,
             "demo_steps": self.demo_steps,
             "demo_success_rate": self.demo_successes / self.demos if self.demos else None,
+            "energy_weight": self.energy_weight(),
         }
+
+    def energy_weight(self) -> float | None:
+        """The envs' mean energy-term weight now, on its ramp (None for envs without one)."""
+        w = [env.unwrapped.energy_weight_now for env in self.envs if hasattr(env.unwrapped, "energy_weight_now")]
+        return float(np.mean(w)) if w else None
 
     def close(self) -> None:
         for env in self.envs:

@@ -154,6 +154,16 @@ class Supervisor:
         alive = self.board.alive() if self.board is not None else set()
         return all(c.name in alive for c in self.children)
 
+    def all_up(self) -> bool:
+        """Every child alive (its liveliness token) and serving: its current process has published stats. A
+        service declares its token before it builds itself and publishes stats only once built, so a learner that
+        cannot open its device, which holds a token for a moment before it dies, never counts as up."""
+        if self.board is None or not self.all_alive():
+            return False
+        latest = self.board.latest()
+        return all(c.proc is not None and latest.get((c.service, c.id), {}).get("pid") == c.proc.pid
+                   for c in self.children)
+
     def check_children(self) -> None:
         """Restart children that exited while the run is up (exponential backoff); a crash loop fails the run."""
         sc = self.config.supervisor

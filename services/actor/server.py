@@ -148,6 +148,7 @@ class ActorServer:
         self.writer = TransitionWriter(shell, shell.id, ac.publish_batch, ac.resend_buffer, self.obs_dim,
                                        config.state_dim)
         self.publish_interval_s = ac.publish_interval_s
+        self.run_envs = config.actors * ac.envs_per_actor
         self.insert_ok = True
         self._flow_lock = threading.Lock()
         self._flow: protocol.Flow | None = None  # the newest flow message, not yet looked at
@@ -188,6 +189,8 @@ class ActorServer:
         if ours:
             w.acknowledge(mark.durable)
         now = time.monotonic()
+        if not self._replay_epoch:  # the first flow: what the run did before this actor began (a resume, a restart)
+            self.catch_up(flow.size)
         if flow.epoch != self._replay_epoch:
             if self._replay_epoch:
                 rows = w.resend(received)
@@ -200,6 +203,15 @@ class ActorServer:
             rows = w.resend(received)
             self._last_resend = now
             log.warning("actor %s: the replay did not get rows from %d on; resent %d", w.actor_id, received, rows)
+
+    def catch_up(self, replay_rows: int) -> None:
+        """Count the run's env steps before this actor began (the replay's rows, one a step, shared over every
+        env of the run) as every env's own, so the energy term's ramp goes on where the run left it. Once, at the
+        first flow message (a replay loads its snapshot before it sends any)."""
+        per_env = replay_rows // max(1, self.run_envs)
+        if per_env and self.core.catch_up_env_steps(per_env):
+            log.info("actor %s: the replay holds %d rows: the envs go on from step %d of their ramp", self.shell.id,
+                     replay_rows, per_env)
 
     def stats(self) -> dict:
         return {

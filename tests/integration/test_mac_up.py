@@ -43,7 +43,9 @@ def test_up_foreground_until_max_steps(tmp_path, endpoint):
 
 @pytest.mark.slow
 def test_detached_run_status_kill_restart_down_resume(tmp_path, endpoint):
-    config = write_config(tmp_path, endpoint, run="det")
+    # an energy ramp far longer than the run: a resumed actor's envs must go on along it, not from 0
+    config = write_config(tmp_path, endpoint, run="det", env={"max_episode_steps": 200, "energy_weight": 1.0,
+                                                             "energy_ramp_steps": RAMP})
     run_dir = tmp_path / "runs"
     run = run_dir / "det"
     up = mac("up", "--actors", "2", "--config", str(config), "--detach")
@@ -87,6 +89,7 @@ def test_detached_run_status_kill_restart_down_resume(tmp_path, endpoint):
 
     with np.load(run / "replay" / "replay.npz") as z:
         stored = int(z["meta_total_inserted"])
+        stored_rows = int(z["meta_size"])
     up = mac("up", "--run", "det", "--run-dir", str(run_dir), "--resume", "--detach", "--listen", endpoint)
     assert up.returncode == 0, up.stderr[-3000:]
     try:
@@ -95,10 +98,16 @@ def test_detached_run_status_kill_restart_down_resume(tmp_path, endpoint):
         s = status_json("det", run_dir)
         assert s["replay"]["total_inserted"] >= stored
         assert s["learner"]["policy_version"] >= updates
+        # The ramp goes on: each env counts the run's rows before it (shared over its 2 envs) beside its own steps.
+        for a in s["actors"]:
+            assert round(a["energy_weight"] * RAMP) - a["env_steps"] >= stored_rows // 2 > 0, (a, stored_rows)
     finally:
         down = mac("down", "--run", "det", "--run-dir", str(run_dir))
     assert down.returncode == 0
     assert "learner resumed from" in (run / "logs" / "learner-0.log").read_text()
+
+
+RAMP = 10_000_000  # env steps of the energy term's ramp in the detached run's config
 
 
 def _moving(s: dict) -> bool:

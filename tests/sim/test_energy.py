@@ -114,6 +114,28 @@ def test_energy_term_ramps_over_the_envs_own_steps_and_terms_sum():
     off.close()
 
 
+def test_an_actor_core_of_a_resumed_run_goes_on_along_the_ramp_from_the_runs_steps():
+    import gymnasium as gym
+
+    from common.agent.actor import ActorCore, NetPolicy
+    from common.agent.spec import state_obs
+    from common.sim.registration import ENV_ID
+
+    envs = [gym.make(ENV_ID, morphology="fixed-h", obs_mode="state", energy_weight=2.0, energy_ramp_steps=100)
+            for _ in range(2)]
+    core = ActorCore(envs, state_obs, NetPolicy(ObsSpec(obs_mode="state").dim, 5, (8,)), None,
+                     np.random.default_rng(0))
+    core.reset([0, 1])
+    core.step()
+    assert core.stats()["energy_weight"] == pytest.approx(2.0 * 1 / 100)
+    assert core.catch_up_env_steps(40) == 2  # the run made 40 steps an env before this core began
+    core.step()
+    assert [e.unwrapped.total_steps for e in envs] == [42, 42]
+    assert core.stats()["energy_weight"] == pytest.approx(2.0 * 42 / 100)
+    assert core.catch_up_env_steps(0) == 0
+    core.close()
+
+
 def test_gap_size_in_the_privileged_state_is_opt_in_and_bounded():
     plain = SqueezeDroneEnv(obs_mode="state", gap_width=(0.28, 0.70), gap_height=(0.4, 0.6))
     obs, _ = plain.reset(seed=5)
