@@ -128,6 +128,12 @@ def test_study_writes_summary_report_plots_and_resumes(results):
     # other settings (more scenes): flown afresh
     more = StudyPlan(widths=(0.40,), episodes=3, seed=3_000_000, max_steps=10, robust_episodes=0)
     assert [r["episodes"] for r in sweep_policy(results, done, more, _quiet)] == [3]
+    # the run trained further: another policy at the same path is flown afresh, not read from the old rows
+    kept = sweep_policy(results, done, more, _quiet)[0]["wall_s"]
+    torch.manual_seed(1)
+    save_policy(run_folder(results, "fixed", 0) / "policy.pt", Actor(65, 5, (16, 16)), "depth",
+                env=policy_settings(EnvConfig(morphology="fixed", obs_mode="depth")))
+    assert sweep_policy(results, done, more, _quiet)[0]["wall_s"] != kept
 
 
 def test_cli_help_lists_the_new_options():

@@ -16,6 +16,7 @@ and a width added later costs only that width. Other settings start the file afr
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import logging
 import time
@@ -71,6 +72,12 @@ def run_policy(out: Path, done: dict) -> tuple[Path, RunConfig]:
     return folder / "student" / "student.pt", load_config(Path(out) / "config.toml")
 
 
+def policy_digest(path: Path) -> str:
+    """The policy file's content (SHA-256, 16 hex digits): rows flown for one policy are not kept for another
+    written at the same path (a run trained further)."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+
+
 def run_steps(done: dict) -> int:
     """A finished run's env steps: the service's, or the local runner's teacher plus student steps."""
     if "env_steps" in done:
@@ -111,8 +118,9 @@ def sweep_policy(out: Path, done: dict, study: StudyPlan, progress: Callable[[st
     body, seed = done["body"], done["seed"]
     path, cfg = run_policy(out, done)
     pol = load_policy(path)
-    settings = {"policy": str(path.relative_to(out)), "body": body, "episodes": study.episodes, "seed": study.seed,
-                "max_steps": study.max_steps, "profile_edges_m": PROFILE_EDGES}
+    settings = {"policy": str(path.relative_to(out)), "policy_sha256": policy_digest(path), "body": body,
+                "episodes": study.episodes, "seed": study.seed, "max_steps": study.max_steps,
+                "profile_edges_m": PROFILE_EDGES}
 
     def at(width: float) -> dict:
         progress(f"{body} s{seed}: gap {width:.2f} m, {study.episodes} scenes")
@@ -149,8 +157,8 @@ def robustness_policy(out: Path, done: dict, study: StudyPlan, progress: Callabl
     path, cfg = run_policy(out, done)
     pol = load_policy(path)
     rel = str(path.relative_to(out))
-    settings = {"policy": rel, "body": body, "episodes": study.robust_episodes, "seed": study.seed,
-                "max_steps": study.max_steps}
+    settings = {"policy": rel, "policy_sha256": policy_digest(path), "body": body, "episodes": study.robust_episodes,
+                "seed": study.seed, "max_steps": study.max_steps}
     by_name = {c.name: c for c in CONDITIONS}
 
     def under(name: str) -> dict:
