@@ -26,7 +26,7 @@ up: $(VENV)/.installed-test
 
 test: $(VENV)/.installed-test
 	$(VENV)/bin/ruff check .
-	$(VENV)/bin/pytest -q
+	$(VENV)/bin/pytest -q --durations=15
 
 compose-test: $(VENV)/.installed-test
 	VENV=$(VENV) deploy/compose-test.sh

@@ -197,6 +197,9 @@ TEST_SEEDS = 2_000_000
 # The co-design study's block (`mac experiment --study codesign`, `mac sweep`, `mac robustness`): fresh scenes, flown
 # at every gap width and robustness condition of the study; used for nothing else.
 STUDY_SEEDS = 3_000_000
+# The fresh block for the committed policies' one re-evaluation (issue 20, part 7: 200 episodes each), flown once,
+# after every rule and setting was fixed.
+FRESH_SEEDS = 4_000_000
 STUDY_WIDTHS = (0.28, 0.32, 0.40, 0.50, 0.60, 0.70)  # the study's gap widths (m): just past H (0.246) to past X (0.47)
 
 

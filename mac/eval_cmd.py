@@ -30,7 +30,8 @@ def eval_cmd(
     episodes: Annotated[int, typer.Option("--episodes", "-n", help="Episodes; scene k uses seed + k.",
                                           min=1)] = HELD_OUT.episodes,
     seed: Annotated[int, typer.Option(help="Seed of the first held-out scene (keep it out of training): "
-                                           "900000 on is the tuning block, 2000000 on the test block.")
+                                           "900000 on is the tuning block, 2000000 on the test block, 3000000 on the "
+                                           "co-design study's, 4000000 on the committed policies' fresh block.")
                  ] = HELD_OUT.seed,
     gap_width: Annotated[str, typer.Option(help="Gap width in metres (the paper: 0.50), or a range MIN,MAX drawn "
                                                 "per scene, e.g. 0.45,0.55.")] = "0.5",
