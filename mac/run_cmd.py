@@ -174,7 +174,8 @@ def up(
                                               "deny); the router listens on tls/ only.")] = False,
     certs: Annotated[Path | None, typer.Option(help="With --secure: certificates from mac certs (default: made in "
                                                     "the run folder's certs/).")] = None,
-    detach: Annotated[bool, typer.Option(help="Return once every service is alive; stop with mac down.")] = False,
+    detach: Annotated[bool, typer.Option(help="Return once every service is up (alive, and serving: its first stats "
+                                              "out); stop with mac down.")] = False,
     start_timeout: Annotated[float, typer.Option(help="With --detach: seconds for every service to come up; past "
                                                       "them the run is stopped and mac up fails.")] = 180.0,
 ) -> None:
