@@ -158,7 +158,7 @@ class ActorCore:
         the run is instead of from 0. Call it once. Returns the envs that count steps."""
         moved = 0
         for env in self.envs:
-            inner = env.unwrapped
+            inner = getattr(env, "unwrapped", env)  # under Gymnasium's wrappers
             if hasattr(inner, "total_steps") and steps_per_env > 0:
                 inner.total_steps += int(steps_per_env)
                 moved += 1
@@ -276,7 +276,8 @@ class ActorCore:
 
     def energy_weight(self) -> float | None:
         """The envs' mean energy-term weight now, on its ramp (None for envs without one)."""
-        w = [env.unwrapped.energy_weight_now for env in self.envs if hasattr(env.unwrapped, "energy_weight_now")]
+        inner = [getattr(env, "unwrapped", env) for env in self.envs]
+        w = [e.energy_weight_now for e in inner if hasattr(e, "energy_weight_now")]
         return float(np.mean(w)) if w else None
 
     def close(self) -> None:

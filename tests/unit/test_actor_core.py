@@ -55,6 +55,7 @@ def test_one_step_rows_terminated_truncated_and_reset_mid_batch():
     assert env1[5][0] == 0 and env1[5][4] != env1[4][4]
     assert core.episodes == 3 and envs[0].resets == 3 and envs[1].resets == 2
     assert core.stats()["success_rate"] == 1 / 3 * 2  # env 0's two terminations succeed, env 1's timeout does not
+    assert core.stats()["energy_weight"] is None and core.catch_up_env_steps(10) == 0  # envs without an energy term
     assert all(b.n_steps.tolist() == [1, 1] for b in batches)
 
 
