@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from common.config import EvalConfig
+from common.config import FRESH_SEEDS, STUDY_SEEDS, TEST_SEEDS, TUNING_SEEDS, EvalConfig
 from common.sim.registration import ENV_ID, MAX_EPISODE_STEPS
 from common.sim.scene import SceneParams
 
@@ -19,6 +19,9 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("mac.eval")
 HELD_OUT = EvalConfig()  # the [eval] defaults: the tuning block's first scene, 30 episodes
+SEED_HELP = (f"Seed of the first held-out scene (keep it out of training): {TUNING_SEEDS} on is the tuning block, "
+             f"{TEST_SEEDS} on the test block, {STUDY_SEEDS} on the co-design study's, {FRESH_SEEDS} on the committed "
+             "policies' fresh block.")
 _SCENE = SceneParams()  # the training scenes' ranges
 
 
@@ -29,10 +32,7 @@ def eval_cmd(
         help="squeezable, fixed or fixed-h; default: the one the policy was trained on.")] = None,
     episodes: Annotated[int, typer.Option("--episodes", "-n", help="Episodes; scene k uses seed + k.",
                                           min=1)] = HELD_OUT.episodes,
-    seed: Annotated[int, typer.Option(help="Seed of the first held-out scene (keep it out of training): "
-                                           "900000 on is the tuning block, 2000000 on the test block, 3000000 on the "
-                                           "co-design study's, 4000000 on the committed policies' fresh block.")
-                 ] = HELD_OUT.seed,
+    seed: Annotated[int, typer.Option(help=SEED_HELP)] = HELD_OUT.seed,
     gap_width: Annotated[str, typer.Option(help="Gap width in metres (the paper: 0.50), or a range MIN,MAX drawn "
                                                 "per scene, e.g. 0.45,0.55.")] = "0.5",
     gap_lateral: Annotated[str | None, typer.Option(

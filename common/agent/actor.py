@@ -152,17 +152,21 @@ class ActorCore:
     def version(self) -> int:
         return self.policy.version
 
+    def _ramped_envs(self) -> list:
+        """The envs (under Gymnasium's wrappers) that have an energy term's ramp; a pure core's fakes have none."""
+        inner = [getattr(env, "unwrapped", env) for env in self.envs]
+        return [e for e in inner if hasattr(e, "count_earlier_steps")]
+
     def catch_up_env_steps(self, steps_per_env: int) -> int:
         """Count `steps_per_env` steps per env that the run made before this core's envs began (a resumed run, a
-        restarted actor) as theirs too, so what counts an env's steps (the energy term's ramp) goes on from where
-        the run is instead of from 0. Call it once. Returns the envs that count steps."""
-        moved = 0
-        for env in self.envs:
-            inner = getattr(env, "unwrapped", env)  # under Gymnasium's wrappers
-            if hasattr(inner, "total_steps") and steps_per_env > 0:
-                inner.total_steps += int(steps_per_env)
-                moved += 1
-        return moved
+        restarted actor) as theirs too, so the energy term's ramp goes on from where the run is instead of from 0.
+        Call it once. Returns the envs moved on."""
+        if steps_per_env <= 0:
+            return 0
+        envs = self._ramped_envs()
+        for env in envs:
+            env.count_earlier_steps(steps_per_env)
+        return len(envs)
 
     def _new_episode_id(self) -> int:
         self._episode_counter += 1
@@ -276,8 +280,7 @@ class ActorCore:
 
     def energy_weight(self) -> float | None:
         """The envs' mean energy-term weight now, on its ramp (None for envs without one)."""
-        inner = [getattr(env, "unwrapped", env) for env in self.envs]
-        w = [e.energy_weight_now for e in inner if hasattr(e, "energy_weight_now")]
+        w = [e.energy_weight_now for e in self._ramped_envs()]
         return float(np.mean(w)) if w else None
 
     def close(self) -> None:

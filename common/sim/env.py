@@ -120,7 +120,7 @@ class SqueezeDroneEnv(gym.Env):
       (P - P_X) / P_X lies in [-1, `energy.max_relative_excess`] (3.77 with the default drone). `w`
       ramps linearly from 0 to `energy_weight` over the first `energy_ramp_steps` env steps of this
       env instance (counted from its creation, across episodes; 0: no ramp; an actor of a resumed or
-      restarted run adds the run's steps per env before it, `ActorCore.catch_up_env_steps`).
+      restarted run adds the run's steps per env before it, `count_earlier_steps`).
     `lateral_weight` k >= 1 (1 in the paper's rules) shapes the approach as a funnel: before the
     wall the distance to the gap centre is sqrt(dx^2 + k^2 (dy^2 + dz^2)), so lining up with the
     gap pays k times more than closing in, and the two branches still agree at the gap centre.
@@ -437,6 +437,11 @@ class SqueezeDroneEnv(gym.Env):
         if gap_fields:
             out[STATE_DIM:] = self.scene.gap_size  # metres / 1 m
         return np.clip(out, -STATE_BOUND, STATE_BOUND, out=out)
+
+    def count_earlier_steps(self, steps: int) -> None:
+        """Count `steps` steps made before this env instance was (a resumed or restarted run's), so the energy
+        term's ramp goes on from there."""
+        self.total_steps += int(steps)
 
     @property
     def energy_weight_now(self) -> float:

@@ -189,13 +189,13 @@ class ActorServer:
         if ours:
             w.acknowledge(mark.durable)
         now = time.monotonic()
-        if not self._replay_epoch:  # the first flow: what the run did before this actor began (a resume, a restart)
-            self.catch_up(flow.size)
         if flow.epoch != self._replay_epoch:
             if self._replay_epoch:
                 rows = w.resend(received)
                 log.info("actor %s: replay restarted (epoch %x); resent %d transitions from row %d",
                          w.actor_id, flow.epoch, rows, received)
+            else:  # the first flow: what the run did before this actor began (a resume, a restart)
+                self.catch_up(flow.size)
             self._replay_epoch = flow.epoch
             self._last_resend = now
         elif (received < w.seq and now - self._last_resend > self.RESEND_AFTER_S

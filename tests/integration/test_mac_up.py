@@ -44,8 +44,7 @@ def test_up_foreground_until_max_steps(tmp_path, endpoint):
 @pytest.mark.slow
 def test_detached_run_status_kill_restart_down_resume(tmp_path, endpoint):
     # an energy ramp far longer than the run: a resumed actor's envs must go on along it, not from 0
-    config = write_config(tmp_path, endpoint, run="det", env={"max_episode_steps": 200, "energy_weight": 1.0,
-                                                             "energy_ramp_steps": RAMP})
+    config = write_config(tmp_path, endpoint, run="det", env={"energy_weight": 1.0, "energy_ramp_steps": RAMP})
     run_dir = tmp_path / "runs"
     run = run_dir / "det"
     up = mac("up", "--actors", "2", "--config", str(config), "--detach")
