@@ -292,10 +292,10 @@ def replay_figures(base: RunConfig, tmp: Path, seconds: float, stored: int, publ
         stop.set()
         for t in threads:
             t.join(10)
-        if not sample:
-            return {"inserts_per_s": ingest}
-        batches = _sample_rate(run.config.listen, run.config.run, seconds)
-    return {"inserts_per_s": ingest, "sampled_batches_per_s": batches}
+        out = {"inserts_per_s": ingest, "log_direct": bool(run.stats("replay").get("log_direct"))}
+        if sample:
+            out["sampled_batches_per_s"] = _sample_rate(run.config.listen, run.config.run, seconds)
+    return out
 
 
 def _sample_rate(endpoint: str, run: str, seconds: float, in_flight: int = 16) -> float:

@@ -256,6 +256,8 @@ class ReplayConfig:
     snapshot_interval_s: float = 300.0
     log: bool = True  # append-only log of accepted batches: a kill -9 loses nothing durable
     commit_interval_s: float = 1.0  # group commit (fsync) of the log; actors resend what is not durable
+    # the log writes around the page cache (O_DIRECT) where its file system allows: a seventh of the CPU
+    log_direct: bool = True
     # Hostile or runaway actors (docs: services/replay/server.py, "Admission"). An actor id not heard from for
     # actor_expiry_s (once its rows are durable) leaves the stream marks, the flow messages and the snapshot.
     actor_expiry_s: float = 3600.0

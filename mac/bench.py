@@ -34,7 +34,8 @@ def _print_table(r: dict) -> None:
     for key, size in zip(("replay_small", "replay_large"), r["replay_sizes"], strict=True):
         t.add_row(f"replay at {size:,}: inserts/s | batches of 64/s", f"{r[key]['inserts_per_s']:,.0f}",
                   f"{r[key]['sampled_batches_per_s']:,.0f}", "")
-    t.add_row(f"replay ingest/s: durable log on vs off (same size, {r['rounds']} runs each, in turns)",
+    how = "direct" if r["replay_small"].get("log_direct") else "through the page cache"
+    t.add_row(f"replay ingest/s: durable log on ({how}) vs off (same size, {r['rounds']} runs each, in turns)",
               f"{r['replay_small']['inserts_per_s']:,.0f}",
               f"{r['replay_small_nolog']['inserts_per_s']:,.0f}", f"{r['durability_ratio']:.2f}")
     t.add_row(f"system env steps/s: mTLS + access control vs plain TCP ({r['secure']['actors']} actors x "

@@ -1,20 +1,30 @@
 """The replay's append-only log: accepted transition messages, group-committed, replayed on restart.
 
 Segments ``log-<n>.bin`` hold frames ``b"MACL" + <u32 length> + payload`` (the payload is the
-transitions message as it arrived; its arrays carry their own CRC-32). An append only queues the
-frame in memory; a writer thread of the log writes the queued frames with one ``writev`` (the kernel
-copies them once, without the GIL) each time they pass ``buffer_bytes``, and at each group commit
+transitions message as it arrived; its arrays carry their own CRC-32). An append copies the frame into a
+staging buffer in memory; a writer thread of the log writes each staging buffer with one ``pwrite``
+(without the GIL) once ``buffer_bytes`` have been appended, and at each group commit
 (:meth:`ReplayLog.flush` then :meth:`ReplayLog.sync`, about once a second), which returns only once
 every frame appended before the flush is written and fsync'ed. So ingest never waits on the disk
 (unless the writer falls ``max_queued_bytes`` behind), and what the replay calls durable is on disk:
 a kill -9 loses only frames no commit has reported. A snapshot rotates to a new segment and records
 it: recovery loads the snapshot, then reads the segments from there on. A torn last frame (a kill in
 the middle of a write) ends its segment's replay.
+
+Where the file system allows it the segments are written around the page cache (``O_DIRECT``): the disk
+reads the staging buffer itself, so the kernel neither copies the bytes into its cache nor writes them back
+later. That costs a seventh of the CPU a buffered write does (a gigabyte on this project's machine: 0.21 s
+of system time against 1.42 s), and at a flood of transitions that CPU is what the log takes from ingest.
+Direct writes are whole ``BLOCK`` bytes at block offsets: a commit writes the last block padded with
+zeros, and the next write starts again at that block, so a segment may end in zeros (read as its end).
+Where ``O_DIRECT`` is refused (tmpfs, some overlay file systems) the same buffers are written buffered.
 """
 
 from __future__ import annotations
 
+import errno
 import logging
+import mmap
 import os
 import re
 import struct
@@ -31,9 +41,10 @@ MAGIC = b"MACL"
 _HEADER = struct.Struct("<4sI")
 _SEGMENT_RE = re.compile(r"log-(\d{8})\.bin")
 MAX_FRAME = 256 << 20
-BUFFER_BYTES = 2 << 20  # queued frames are written once they pass this (and at every commit)
-_IOV_MAX = os.sysconf("SC_IOV_MAX") if hasattr(os, "sysconf") else 1024
-
+BUFFER_BYTES = 8 << 20  # appended frames are written once they pass this (and at every commit)
+BLOCK = 4096  # direct writes: alignment of the buffer's address, the write's length and its file offset
+_ZERO_BLOCK = mmap.mmap(-1, BLOCK)  # page-aligned zeros: the probe write of a direct segment
+_POOL = 8  # staging buffers kept for reuse
 
 def segment_path(folder: Path, n: int) -> Path:
     return Path(folder) / f"log-{n:08d}.bin"
@@ -60,6 +71,8 @@ def read_segments(folder: Path, first: int) -> Iterator[bytes]:
                 log.warning("%s: torn frame header at byte %d of %d; the rest is ignored", path.name, pos, len(data))
                 break
             magic, length = _HEADER.unpack_from(data, pos)
+            if magic == b"\0\0\0\0" and not data[pos:].strip(b"\0"):
+                break  # a direct segment's padding after its last commit: the end, not a tear
             end = pos + _HEADER.size + length
             if magic != MAGIC or length > MAX_FRAME or end > len(data):
                 log.warning("%s: bad or torn frame at byte %d of %d; the rest is ignored", path.name, pos, len(data))
@@ -68,44 +81,68 @@ def read_segments(folder: Path, first: int) -> Iterator[bytes]:
             pos = end
 
 
-def _open_segment(path: Path) -> int:
+def _open_segment(path: Path, direct: bool) -> tuple[int, bool]:
     """Open (create) a segment and fsync its folder: after a power cut the new name is still there, so the
-    frames group-committed into it (and called durable) are found by recovery."""
-    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    frames group-committed into it (and called durable) are found by recovery. `direct`: try ``O_DIRECT``
+    (probed with one block written and cut off again); returns the descriptor and whether it is direct."""
+    flags = os.O_WRONLY | os.O_CREAT | os.O_CLOEXEC
+    fd = None
+    if direct and hasattr(os, "O_DIRECT"):
+        try:
+            fd = os.open(path, flags | os.O_DIRECT, 0o644)
+            os.pwrite(fd, _ZERO_BLOCK, 0)
+            os.ftruncate(fd, 0)
+        except OSError as exc:
+            if fd is not None:
+                os.close(fd)
+                fd = None
+            if exc.errno not in (errno.EINVAL, errno.EOPNOTSUPP, errno.ENOTSUP):
+                raise
+            log.info("replay log: %s refuses direct writes (%s); writing through the page cache", path.parent, exc)
+    direct = fd is not None
+    if fd is None:
+        fd = os.open(path, flags, 0o644)
     try:
         fsync_dir(path.parent)
     except OSError:
         os.close(fd)
         raise
-    return fd
+    return fd, direct
 
 
-def _write_all(fd: int, chunks: list[bytes | memoryview], size: int) -> None:
-    """Write `chunks` (``size`` bytes in all, none empty) at the end of `fd`, ``IOV_MAX`` buffers a ``writev``,
-    going on after a partial write; a full disk raises (ENOSPC) and leaves the last frame torn."""
-    pos = done = 0
-    while pos < len(chunks):
-        n = os.writev(fd, chunks[pos : pos + _IOV_MAX])
+def _write_all(fd: int, data: memoryview, offset: int) -> None:
+    """Write `data` (not empty) at `offset` of `fd`, going on after a partial write; a full disk raises
+    (ENOSPC) and leaves the last frame torn."""
+    done = 0
+    while done < len(data):
+        n = os.pwrite(fd, data[done:], offset + done)
         if n <= 0:
-            raise OSError(f"replay log: writev wrote nothing ({done} of {size} bytes written)")
+            raise OSError(f"replay log: pwrite wrote nothing ({done} of {len(data)} bytes written)")
         done += n
-        while pos < len(chunks) and n >= len(chunks[pos]):
-            n -= len(chunks[pos])
-            pos += 1
-        if n:  # the tail of a buffer written in part
-            chunks[pos] = memoryview(chunks[pos])[n:]
+
+
+class _Staging:
+    """A page-aligned buffer of frames bound for `offset` of a segment: bytes ``[0, used)`` hold data,
+    ``[0, fresh)`` of it already written once (the block a commit padded, copied to write it again)."""
+
+    __slots__ = ("mem", "view", "used", "fresh", "offset")
+
+    def __init__(self, capacity: int):
+        self.mem = mmap.mmap(-1, capacity)
+        self.view = memoryview(self.mem)
+        self.used = self.fresh = self.offset = 0
 
 
 class ReplayLog:
     """Appends and commits from any thread (the replay calls them under its lock); one writer thread.
 
     The calling loop is ``append(p)...; token = flush(); sync(token)``: `flush` (cheap, under the caller's
-    lock, where it also reads the marks the commit covers) hands the queued frames to the writer; `sync`
+    lock, where it also reads the marks the commit covers) hands the staged frames to the writer; `sync`
     (outside that lock) waits until they are written, then fsyncs. A write error is kept: the next
     append, flush or sync raises it, until :meth:`rotate` starts a new segment."""
 
     def __init__(self, folder: Path, fresh: bool, buffer_bytes: int = BUFFER_BYTES,
-                 max_queued_bytes: int | None = None):
+                 max_queued_bytes: int | None = None, direct: bool = True):
         if buffer_bytes < 1:
             raise ValueError(f"buffer_bytes: expected >= 1, got {buffer_bytes}")
         self.folder = Path(folder)
@@ -115,19 +152,23 @@ class ReplayLog:
                 segment_path(self.folder, n).unlink()
         existing = segments(self.folder)
         self.segment = (existing[-1] + 1) if existing else 1
-        self._fh: int | None = _open_segment(segment_path(self.folder, self.segment))
+        self.want_direct = direct
+        self._fh: int | None
+        self._fh, self.direct = _open_segment(segment_path(self.folder, self.segment), direct)
         self.buffer_bytes = buffer_bytes
+        self._capacity = -(-(buffer_bytes + BLOCK) // BLOCK) * BLOCK  # room for a commit's copied block
         self.max_queued_bytes = max_queued_bytes if max_queued_bytes is not None else 4 * buffer_bytes
         self._cv = threading.Condition()  # guards everything below and orders appends, commits, rotations
-        self._pending: list[bytes | memoryview] = []  # frames (header, payload, ...) not yet handed over
-        self._pending_bytes = 0
-        self._queue: deque[tuple[int, list[bytes | memoryview], int]] = deque()  # (fd, chunks, bytes) to write
+        self._free: list[_Staging] = []
+        self._cur = self._staging(0)  # frames not yet handed over, bound for the current segment
+        # (fd, buffer, bytes to write from its start, new bytes among them) handed to the writer
+        self._queue: deque[tuple[int, _Staging, int, int]] = deque()
         self._queued_bytes = 0  # handed over, not yet written
         self._handed = self._written = 0  # batches handed to the writer / written (or failed) by it
         self._error: OSError | None = None
         self._reported = False  # the caller has seen `_error` (an append, flush or sync raised it)
         self._closed = False
-        self.bytes_written = 0
+        self.bytes_written = 0  # frame bytes written (a block written again at a commit counts once)
         self.writes = 0
         self.commits = 0
         self._writer = threading.Thread(target=self._write_loop, name="replay-log-writer", daemon=True)
@@ -140,14 +181,34 @@ class ReplayLog:
         if self._fh is None:
             raise OSError(f"replay log segment {self.segment} could not be opened")
 
+    def _staging(self, offset: int) -> _Staging:
+        buf = self._free.pop() if self._free else _Staging(self._capacity)
+        buf.used = buf.fresh = 0
+        buf.offset = offset
+        return buf
+
     def _hand_over(self) -> None:
-        """Queue the pending frames for the writer (under the condition)."""
-        if self._pending:
-            self._queue.append((self._fh, self._pending, self._pending_bytes))
-            self._queued_bytes += self._pending_bytes
-            self._pending, self._pending_bytes = [], 0
-            self._handed += 1
-            self._cv.notify_all()
+        """Queue the current buffer's new frames for the writer (under the condition). A direct segment is
+        written in whole blocks: the last one padded with zeros, and copied to the next buffer's start so
+        that the next write goes on from that block."""
+        cur = self._cur
+        if cur.used == cur.fresh:
+            return
+        if self.direct:
+            size = -(-cur.used // BLOCK) * BLOCK
+            cur.mem[cur.used:size] = bytes(size - cur.used)
+            keep = cur.used % BLOCK
+        else:
+            size, keep = cur.used, 0
+        nxt = self._staging(cur.offset + cur.used - keep)
+        if keep:
+            nxt.mem[:keep] = cur.mem[cur.used - keep:cur.used]
+            nxt.used = nxt.fresh = keep
+        self._queue.append((self._fh, cur, size, cur.used - cur.fresh))
+        self._queued_bytes += size
+        self._cur = nxt
+        self._handed += 1
+        self._cv.notify_all()
 
     def _drain(self) -> None:
         """Wait (under the condition) until the writer has done every batch handed over."""
@@ -162,12 +223,12 @@ class ReplayLog:
                     self._cv.wait()
                 if not self._queue:
                     return
-                fd, chunks, size = self._queue[0]
+                fd, buf, size, new = self._queue[0]
                 failed = self._error is not None
             error = None
             if not failed:  # after a failure nothing more goes into this segment: it ends torn
                 try:
-                    _write_all(fd, chunks, size)
+                    _write_all(fd, buf.view[:size], buf.offset)
                 except OSError as exc:
                     error = exc
                 except Exception as exc:  # a bug here must not leave a commit waiting for ever
@@ -177,24 +238,45 @@ class ReplayLog:
                 self._queue.popleft()
                 self._queued_bytes -= size
                 self._written += 1
+                if len(self._free) < _POOL:
+                    self._free.append(buf)
                 if error is not None and self._error is None:
                     self._error = error
                 elif not failed:
-                    self.bytes_written += size
+                    self.bytes_written += new
                     self.writes += 1
                 self._cv.notify_all()
 
+    def _stage(self, data: bytes | memoryview) -> None:
+        """Copy `data` into the staging buffers (under the condition), handing each full one over."""
+        view = memoryview(data).cast("B")
+        pos = 0
+        while pos < len(view):
+            cur = self._cur
+            n = min(len(view) - pos, self._capacity - cur.used)
+            cur.mem[cur.used:cur.used + n] = view[pos:pos + n]
+            cur.used += n
+            pos += n
+            if cur.used == self._capacity:
+                self._hand_over()
+
     def append(self, payload: bytes | memoryview) -> None:
-        """Queue one frame (the caller keeps `payload` unchanged); raises a write error seen before."""
+        """Stage one frame (copied: the caller may reuse `payload`); raises a write error seen before."""
         header = _HEADER.pack(MAGIC, len(payload))
         with self._cv:
             self._check()
-            self._pending += (header, payload) if len(payload) else (header,)
-            self._pending_bytes += len(header) + len(payload)
-            if self._pending_bytes >= self.buffer_bytes:
+            handed = self._handed
+            self._stage(header)
+            self._stage(payload)
+            if self._cur.used - self._cur.fresh >= self.buffer_bytes:
                 self._hand_over()
+            if self._handed != handed:
                 while self._queued_bytes > self.max_queued_bytes and self._error is None:
                     self._cv.wait()  # the disk is behind: hold ingest back rather than queue without bound
+
+    def _segment_bytes(self) -> int:
+        """Bytes of frames in the current segment (under the condition, with nothing handed over unwritten)."""
+        return self._cur.offset + self._cur.used
 
     def flush(self) -> tuple[int, int]:
         """Hand every frame appended so far to the writer; returns the token for :meth:`sync`."""
@@ -224,16 +306,22 @@ class ReplayLog:
             self._hand_over()
             self._drain()
             error = self._error if not self._reported else None  # the old segment's: new one starts clean
+            failed = self._error is not None
             self._error, self._reported = None, False
             if self._fh is not None:
                 try:
+                    if self.direct and not failed:
+                        os.ftruncate(self._fh, self._segment_bytes())  # the last commit's padding
                     os.fsync(self._fh)
                 except OSError as exc:
                     error = error or exc
                 os.close(self._fh)
             self.segment += 1
+            if len(self._free) < _POOL:
+                self._free.append(self._cur)
+            self._cur = self._staging(0)
             try:
-                self._fh = _open_segment(segment_path(self.folder, self.segment))
+                self._fh, self.direct = _open_segment(segment_path(self.folder, self.segment), self.want_direct)
             except OSError as exc:
                 self._fh = None
                 error = error or exc
@@ -263,6 +351,8 @@ class ReplayLog:
             if self._fh is not None:
                 try:
                     if error is None:
+                        if self.direct:
+                            os.ftruncate(self._fh, self._segment_bytes())  # the last commit's padding
                         os.fsync(self._fh)
                 finally:
                     os.close(self._fh)

@@ -109,7 +109,8 @@ class ReplayServer:
     def __init__(self, shell: ServiceShell, capacity: int, samples_per_insert: float, min_size_to_sample: int,
                  error_buffer: float, max_sample_batch: int, snapshot_file: Path, snapshot_interval_s: float,
                  seed: int, resume: bool, log_enabled: bool = True, commit_interval_s: float = 1.0,
-                 obs_dim: int = OBS_DIM, actor_expiry_s: float = 3600.0, max_actors: int = 1024,
+                 log_direct: bool = True, obs_dim: int = OBS_DIM, actor_expiry_s: float = 3600.0,
+                 max_actors: int = 1024,
                  max_rows_per_s_per_actor: float = 0.0, max_share_per_actor: float = 1.0,
                  reward_bound: float | None = None, max_n_step: int | None = None, obs_bound: float | None = None,
                  state_dim: int = 0, state_bound: float | None = None):
@@ -176,7 +177,7 @@ class ReplayServer:
         self._owner = np.full(self.buffer.capacity, -1, np.int32)  # which actor wrote each slot (-1: unknown)
         now = time.monotonic()
         self._heard = {a: now for a in self.tracker.actors}  # restored actors get a full expiry window
-        self.log = ReplayLog(log_folder, fresh=not resume) if log_enabled else None
+        self.log = ReplayLog(log_folder, fresh=not resume, direct=log_direct) if log_enabled else None
         self._prev_log_from = log_from
         self.rng = np.random.default_rng(seed)
         self.inserts = RateMeter()
@@ -454,6 +455,7 @@ class ReplayServer:
                 "log": self.log is not None,
                 "log_bytes": self.log.bytes_written if self.log else 0,
                 "log_writes": self.log.writes if self.log else 0,
+                "log_direct": bool(self.log is not None and self.log.direct),
                 "epoch": self.epoch,
                 "encode_errors": self.encode_errors,
                 "rejected_bounds": self.rejected_bounds,
@@ -563,7 +565,7 @@ def _make_server(shell: ServiceShell, config: RunConfig, resume: bool) -> Replay
         min_size_to_sample=ag.min_size_to_sample, error_buffer=ag.error_buffer,
         max_sample_batch=rc.max_sample_batch, snapshot_file=config.paths.snapshot,
         snapshot_interval_s=rc.snapshot_interval_s, seed=config.seed, resume=resume,
-        log_enabled=rc.log, commit_interval_s=rc.commit_interval_s, obs_dim=config.obs_dim,
+        log_enabled=rc.log, commit_interval_s=rc.commit_interval_s, log_direct=rc.log_direct, obs_dim=config.obs_dim,
         actor_expiry_s=rc.actor_expiry_s, max_actors=rc.max_actors,
         max_rows_per_s_per_actor=rc.max_rows_per_s_per_actor, max_share_per_actor=rc.max_share_per_actor,
         reward_bound=protocol.reward_bound(config.env, ag.n_step) if rc.check_reward_bound else None,

@@ -10,7 +10,7 @@ import pytest
 from common import persist
 from common.agent.spec import OBS_DIM
 from common.wire import protocol as P
-from services.replay.log import ReplayLog, read_segments, segment_path, segments
+from services.replay.log import BLOCK, ReplayLog, read_segments, segment_path, segments
 from services.replay.streams import StreamTracker
 
 
@@ -138,70 +138,132 @@ def test_stream_and_flow_marks_travel_and_bad_ones_are_refused():
 
 
 def _record(monkeypatch, events: list) -> None:
-    real_writev, real_fsync = os.writev, os.fsync
+    real_pwrite, real_fsync = os.pwrite, os.fsync
 
-    def writev(fd, bufs):
-        n = real_writev(fd, bufs)
-        events.append(("writev", len(bufs), n))
+    def pwrite(fd, data, offset):
+        n = real_pwrite(fd, data, offset)
+        events.append(("pwrite", offset, n))
         return n
 
     def fsync(fd):
         events.append(("fsync",))
         return real_fsync(fd)
 
-    monkeypatch.setattr(os, "writev", writev)
+    monkeypatch.setattr(os, "pwrite", pwrite)
     monkeypatch.setattr(os, "fsync", fsync)
+
+
+def _direct_or_skip(folder) -> None:
+    """Skip where the test folder's file system refuses O_DIRECT (tmpfs): there the buffered path runs."""
+    probe = ReplayLog(folder, fresh=True)
+    probe.close()
+    if not probe.direct:
+        pytest.skip(f"{folder} refuses O_DIRECT")
 
 
 def test_appends_are_written_in_groups_and_a_commit_returns_once_they_are_written_and_fsynced(tmp_path, monkeypatch):
     events: list = []
     _record(monkeypatch, events)
-    log = ReplayLog(tmp_path, fresh=True, buffer_bytes=1000)
+    log = ReplayLog(tmp_path, fresh=True, buffer_bytes=1000, direct=False)
     frames = [bytes([i]) * 100 for i in range(23)]  # 108 bytes a frame: a group of 10 passes 1000
     for f in frames[:3]:
         log.append(f)
-    assert segment_path(tmp_path, log.segment).stat().st_size == 0  # queued in memory, not written yet
+    assert segment_path(tmp_path, log.segment).stat().st_size == 0  # staged in memory, not written yet
     for f in frames[3:]:
         log.append(f)
     events.clear()
     log.sync(log.flush())
     assert log.writes == 3 and log.bytes_written == 23 * 108  # frames 0-9, 10-19 (size), 20-22 (commit)
-    assert events[-1] == ("fsync",) and ("writev", 6, 3 * 108) in events[:-1]  # the commit's group, then fsync
+    assert events[-1] == ("fsync",) and ("pwrite", 20 * 108, 3 * 108) in events[:-1]  # the commit's, then fsync
     assert list(read_segments(tmp_path, 0)) == frames
     log.close()
 
 
-def test_a_failed_write_is_raised_at_the_commit_and_the_next_segment_starts_clean(tmp_path, monkeypatch):
+def test_direct_writes_are_whole_blocks_a_commit_pads_the_last_and_the_next_write_goes_on_from_it(
+        tmp_path, monkeypatch, caplog):
+    _direct_or_skip(tmp_path)
+    events: list = []
+    _record(monkeypatch, events)
+    log = ReplayLog(tmp_path, fresh=True, buffer_bytes=5000)
+    assert log.direct
+    frames = [bytes([i % 251 + 1]) * (300 + 37 * i) for i in range(40)]
+    seen = []
+    for i, f in enumerate(frames):
+        log.append(f)
+        if i % 7 == 3:  # commits between appends: each pads its last block, the next write starts there
+            log.sync(log.flush())
+            seen = list(read_segments(tmp_path, 0))
+            assert seen == frames[: i + 1]  # everything committed is there, the padding read as the end
+    log.sync(log.flush())
+    writes = [(off, n) for kind, *rest in events if kind == "pwrite" for off, n in [rest]]
+    assert writes and all(off % BLOCK == 0 and n % BLOCK == 0 for off, n in writes)
+    size = segment_path(tmp_path, log.segment).stat().st_size
+    total = sum(8 + len(f) for f in frames)
+    assert size % BLOCK == 0 and total <= size < total + BLOCK  # padded to the block
+    assert log.bytes_written == total  # a block written again counts once
+    with caplog.at_level("WARNING"):
+        assert list(read_segments(tmp_path, 0)) == frames
+    assert "torn" not in caplog.text
+    log.close()
+    assert segment_path(tmp_path, log.segment).stat().st_size == total  # the padding cut at the close
+    assert list(read_segments(tmp_path, 0)) == frames
+
+
+def test_a_file_system_refusing_direct_writes_gets_buffered_ones(tmp_path, monkeypatch):
+    real_open = os.open
+
+    def refusing(path, flags, *args):
+        if flags & getattr(os, "O_DIRECT", 0):
+            raise OSError(22, os.strerror(22))  # what tmpfs answers
+        return real_open(path, flags, *args)
+
+    monkeypatch.setattr(os, "open", refusing)
     log = ReplayLog(tmp_path, fresh=True)
+    assert not log.direct
+    log.append(b"one")
+    log.sync(log.flush())
+    log.append(b"two")
+    log.rotate()
+    log.append(b"three")
+    log.close()
+    assert list(read_segments(tmp_path, 0)) == [b"one", b"two", b"three"]
+    assert segment_path(tmp_path, 1).stat().st_size == 2 * 8 + 6  # exact: no padding
+
+
+@pytest.mark.parametrize("direct", [False, True])
+def test_a_failed_write_is_raised_at_the_commit_and_the_next_segment_starts_clean(tmp_path, monkeypatch, direct):
+    if direct:
+        _direct_or_skip(tmp_path)
+    log = ReplayLog(tmp_path, fresh=True, direct=direct)
     log.append(b"a" * 50)
     log.sync(log.flush())
-    real, calls = os.writev, []
+    real, calls = os.pwrite, []
 
-    def filling(fd, bufs):  # a disk filling up: a partial write, then ENOSPC
-        calls.append(len(bufs))
-        if len(calls) > 1:
+    def filling(fd, data, offset):  # a disk filling up: a partial write (buffered), then ENOSPC
+        calls.append(len(data))
+        if len(calls) > 1 or direct:
             raise OSError(28, os.strerror(28))
-        return real(fd, [bytes(bufs[0])[:5]])
+        return real(fd, bytes(data)[:5], offset)
 
-    monkeypatch.setattr(os, "writev", filling)
+    monkeypatch.setattr(os, "pwrite", filling)
     log.append(b"b" * 50)
     token = log.flush()
     with pytest.raises(OSError, match="No space"):
         log.sync(token)  # nothing may be called durable
     with pytest.raises(OSError, match="No space"):
         log.append(b"c" * 50)
-    monkeypatch.setattr(os, "writev", real)
+    monkeypatch.setattr(os, "pwrite", real)
     assert log.rotate() == 2  # the caller knows of the failure already: no second raise
     log.append(b"d" * 50)
     log.sync(log.flush())
     log.close()
-    assert list(read_segments(tmp_path, 0)) == [b"a" * 50, b"d" * 50]  # b ended segment 1 torn
+    assert list(read_segments(tmp_path, 0)) == [b"a" * 50, b"d" * 50]  # b ended segment 1 torn (or never came)
 
 
 def test_a_partial_write_goes_on_from_where_it_stopped(tmp_path, monkeypatch):
-    real = os.writev
-    monkeypatch.setattr(os, "writev", lambda fd, bufs: real(fd, [bytes(bufs[0])[:3]]))  # 3 bytes a call
-    log = ReplayLog(tmp_path, fresh=True)
+    real = os.pwrite
+    monkeypatch.setattr(os, "pwrite", lambda fd, data, off: real(fd, bytes(data)[:3], off))  # 3 bytes a call
+    log = ReplayLog(tmp_path, fresh=True, direct=False)
     frames = [b"", b"xy" * 20, b"z"]
     for f in frames:
         log.append(f)
@@ -210,13 +272,16 @@ def test_a_partial_write_goes_on_from_where_it_stopped(tmp_path, monkeypatch):
     assert list(read_segments(tmp_path, 0)) == frames and log.bytes_written == 3 * 8 + 41
 
 
-def test_a_write_failure_no_caller_has_seen_is_raised_by_the_rotation(tmp_path, monkeypatch):
-    log = ReplayLog(tmp_path, fresh=True, buffer_bytes=10)
+@pytest.mark.parametrize("direct", [False, True])
+def test_a_write_failure_no_caller_has_seen_is_raised_by_the_rotation(tmp_path, monkeypatch, direct):
+    if direct:
+        _direct_or_skip(tmp_path)
+    log = ReplayLog(tmp_path, fresh=True, buffer_bytes=10, direct=direct)
 
-    def full(fd, bufs):
+    def full(fd, data, offset):
         raise OSError(28, os.strerror(28))
 
-    monkeypatch.setattr(os, "writev", full)
+    monkeypatch.setattr(os, "pwrite", full)
     log.append(b"x" * 50)  # passes buffer_bytes: handed to the writer, which fails
     monkeypatch.undo()
     with pytest.raises(OSError, match="No space"):
@@ -267,10 +332,10 @@ def test_a_kill_9_loses_nothing_reported_durable_and_recovery_reads_whole_frames
 def test_a_bug_in_the_writer_fails_the_commit_instead_of_hanging_it(tmp_path, monkeypatch):
     log = ReplayLog(tmp_path, fresh=True)
 
-    def broken(fd, bufs):
+    def broken(fd, data, offset):
         raise TypeError("not a buffer")
 
-    monkeypatch.setattr(os, "writev", broken)
+    monkeypatch.setattr(os, "pwrite", broken)
     log.append(b"x" * 10)
     with pytest.raises(OSError, match="not a buffer"):
         log.sync(log.flush())
