@@ -67,12 +67,12 @@ def read_segments(folder: Path, first: int) -> Iterator[bytes]:
             data = fh.read()
         pos = 0
         while pos < len(data):
+            if data[pos] == 0 and not data[pos:].strip(b"\0"):
+                break  # a direct segment's padding after its last commit: the end, not a tear
             if pos + _HEADER.size > len(data):
                 log.warning("%s: torn frame header at byte %d of %d; the rest is ignored", path.name, pos, len(data))
                 break
             magic, length = _HEADER.unpack_from(data, pos)
-            if magic == b"\0\0\0\0" and not data[pos:].strip(b"\0"):
-                break  # a direct segment's padding after its last commit: the end, not a tear
             end = pos + _HEADER.size + length
             if magic != MAGIC or length > MAX_FRAME or end > len(data):
                 log.warning("%s: bad or torn frame at byte %d of %d; the rest is ignored", path.name, pos, len(data))
@@ -92,13 +92,12 @@ def _open_segment(path: Path, direct: bool) -> tuple[int, bool]:
             fd = os.open(path, flags | os.O_DIRECT, 0o644)
             os.pwrite(fd, _ZERO_BLOCK, 0)
             os.ftruncate(fd, 0)
-        except OSError as exc:
-            if fd is not None:
+        except OSError as exc:  # refused (tmpfs: EINVAL), or the probe failed (a full disk): buffered, and the
+            if fd is not None:  # log's own write errors take it from there; the next segment probes again
                 os.close(fd)
                 fd = None
-            if exc.errno not in (errno.EINVAL, errno.EOPNOTSUPP, errno.ENOTSUP):
-                raise
-            log.info("replay log: %s refuses direct writes (%s); writing through the page cache", path.parent, exc)
+            how = log.info if exc.errno in (errno.EINVAL, errno.EOPNOTSUPP, errno.ENOTSUP) else log.warning
+            how("replay log: no direct writes to %s (%s); writing through the page cache", path.name, exc)
     direct = fd is not None
     if fd is None:
         fd = os.open(path, flags, 0o644)
@@ -110,14 +109,16 @@ def _open_segment(path: Path, direct: bool) -> tuple[int, bool]:
     return fd, direct
 
 
-def _write_all(fd: int, data: memoryview, offset: int) -> None:
+def _write_all(fd: int, data: memoryview, offset: int, direct: bool) -> None:
     """Write `data` (not empty) at `offset` of `fd`, going on after a partial write; a full disk raises
-    (ENOSPC) and leaves the last frame torn."""
+    (ENOSPC) and leaves the last frame torn. A direct write cut short is an error (the rest of it could not
+    be aligned): what the disk answers when it fills."""
     done = 0
     while done < len(data):
         n = os.pwrite(fd, data[done:], offset + done)
-        if n <= 0:
-            raise OSError(f"replay log: pwrite wrote nothing ({done} of {len(data)} bytes written)")
+        if n <= 0 or (direct and n < len(data) - done):
+            raise OSError(errno.ENOSPC if n > 0 else errno.EIO,
+                          f"replay log: pwrite wrote {done + max(n, 0)} of {len(data)} bytes")
         done += n
 
 
@@ -225,10 +226,11 @@ class ReplayLog:
                     return
                 fd, buf, size, new = self._queue[0]
                 failed = self._error is not None
+                direct = self.direct
             error = None
             if not failed:  # after a failure nothing more goes into this segment: it ends torn
                 try:
-                    _write_all(fd, buf.view[:size], buf.offset)
+                    _write_all(fd, buf.view[:size], buf.offset, direct)
                 except OSError as exc:
                     error = exc
                 except Exception as exc:  # a bug here must not leave a commit waiting for ever
@@ -303,6 +305,8 @@ class ReplayLog:
         snapshot holds everything up to here. Raises the first OSError after switching, a failed write
         of the old segment among them unless an append, flush or sync raised it already."""
         with self._cv:
+            if self._closed:
+                raise OSError(errno.EBADF, "replay log: rotate after close")
             self._hand_over()
             self._drain()
             error = self._error if not self._reported else None  # the old segment's: new one starts clean

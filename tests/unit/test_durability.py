@@ -230,6 +230,51 @@ def test_a_file_system_refusing_direct_writes_gets_buffered_ones(tmp_path, monke
     assert segment_path(tmp_path, 1).stat().st_size == 2 * 8 + 6  # exact: no padding
 
 
+def test_padding_shorter_than_a_frame_header_reads_as_the_end_not_a_tear(tmp_path, caplog):
+    _direct_or_skip(tmp_path)
+    log = ReplayLog(tmp_path, fresh=True)
+    frame = b"q" * (BLOCK - 8 - 3)  # a commit leaves 3 bytes of padding in the block
+    log.append(frame)
+    log.sync(log.flush())
+    with caplog.at_level("WARNING"):
+        assert list(read_segments(tmp_path, 0)) == [frame]
+    assert "torn" not in caplog.text
+    log.close()
+
+
+def test_a_full_disk_at_the_direct_probe_still_starts_the_log_and_its_writes_fail_clearly(tmp_path, monkeypatch):
+    _direct_or_skip(tmp_path)
+
+    def full(fd, data, offset):
+        raise OSError(28, os.strerror(28))
+
+    monkeypatch.setattr(os, "pwrite", full)
+    log = ReplayLog(tmp_path, fresh=True)  # the replay must come up (and count the failure), not crash-loop
+    assert not log.direct
+    log.append(b"x" * 10)
+    with pytest.raises(OSError, match="No space"):
+        log.sync(log.flush())
+    monkeypatch.undo()
+    assert log.rotate() == 2 and log.direct  # space again: the next segment probes anew
+    log.append(b"y" * 10)
+    log.sync(log.flush())
+    log.close()
+    assert list(read_segments(tmp_path, 0)) == [b"y" * 10]
+    with pytest.raises(OSError, match="after close"):
+        log.rotate()
+
+
+def test_a_direct_write_cut_short_is_a_full_disk(tmp_path, monkeypatch):
+    _direct_or_skip(tmp_path)
+    log = ReplayLog(tmp_path, fresh=True)
+    real = os.pwrite
+    monkeypatch.setattr(os, "pwrite", lambda fd, data, off: real(fd, data[:BLOCK], off) if len(data) > BLOCK
+                        else real(fd, data, off))
+    log.append(b"z" * (3 * BLOCK))
+    with pytest.raises(OSError, match="wrote 4096 of"):
+        log.sync(log.flush())
+
+
 @pytest.mark.parametrize("direct", [False, True])
 def test_a_failed_write_is_raised_at_the_commit_and_the_next_segment_starts_clean(tmp_path, monkeypatch, direct):
     if direct:
