@@ -41,10 +41,12 @@ MAGIC = b"MACL"
 _HEADER = struct.Struct("<4sI")
 _SEGMENT_RE = re.compile(r"log-(\d{8})\.bin")
 MAX_FRAME = 256 << 20
-BUFFER_BYTES = 8 << 20  # appended frames are written once they pass this (and at every commit)
+# Appended frames are written once they pass this (and at every commit). In `mac bench`'s burst 8 MiB writes kept
+# 0.72 of the ingest without the log, 32 MiB 0.85 (this machine's disk: 270-430 MB/s direct).
+BUFFER_BYTES = 32 << 20
 BLOCK = 4096  # direct writes: alignment of the buffer's address, the write's length and its file offset
 _ZERO_BLOCK = mmap.mmap(-1, BLOCK)  # page-aligned zeros: the probe write of a direct segment
-_POOL = 8  # staging buffers kept for reuse
+_POOL = 4  # staging buffers kept for reuse (one written, one filling, the commit's copy)
 
 def segment_path(folder: Path, n: int) -> Path:
     return Path(folder) / f"log-{n:08d}.bin"
@@ -158,7 +160,7 @@ class ReplayLog:
         self._fh, self.direct = _open_segment(segment_path(self.folder, self.segment), direct)
         self.buffer_bytes = buffer_bytes
         self._capacity = -(-(buffer_bytes + BLOCK) // BLOCK) * BLOCK  # room for a commit's copied block
-        self.max_queued_bytes = max_queued_bytes if max_queued_bytes is not None else 4 * buffer_bytes
+        self.max_queued_bytes = max_queued_bytes if max_queued_bytes is not None else 2 * buffer_bytes
         self._cv = threading.Condition()  # guards everything below and orders appends, commits, rotations
         self._free: list[_Staging] = []
         self._cur = self._staging(0)  # frames not yet handed over, bound for the current segment
