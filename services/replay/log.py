@@ -48,6 +48,11 @@ BLOCK = 4096  # direct writes: alignment of the buffer's address, the write's le
 _ZERO_BLOCK = mmap.mmap(-1, BLOCK)  # page-aligned zeros: the probe write of a direct segment
 _POOL = 4  # staging buffers kept for reuse (one written, one filling, the commit's copy)
 
+def _round_up(n: int) -> int:
+    """`n` rounded up to whole blocks."""
+    return -(-n // BLOCK) * BLOCK
+
+
 def segment_path(folder: Path, n: int) -> Path:
     return Path(folder) / f"log-{n:08d}.bin"
 
@@ -159,7 +164,7 @@ class ReplayLog:
         self._fh: int | None
         self._fh, self.direct = _open_segment(segment_path(self.folder, self.segment), direct)
         self.buffer_bytes = buffer_bytes
-        self._capacity = -(-(buffer_bytes + BLOCK) // BLOCK) * BLOCK  # room for a commit's copied block
+        self._capacity = _round_up(buffer_bytes + BLOCK)  # room for a commit's copied block
         self.max_queued_bytes = max_queued_bytes if max_queued_bytes is not None else 2 * buffer_bytes
         self._cv = threading.Condition()  # guards everything below and orders appends, commits, rotations
         self._free: list[_Staging] = []
@@ -190,6 +195,17 @@ class ReplayLog:
         buf.offset = offset
         return buf
 
+    def _recycle(self, buf: _Staging) -> None:
+        """Keep a buffer no write holds any more for reuse (under the condition)."""
+        if len(self._free) < _POOL:
+            self._free.append(buf)
+
+    def _end_segment(self) -> None:
+        """Cut a direct segment's last padding off and fsync it (under the condition, nothing unwritten)."""
+        if self.direct:
+            os.ftruncate(self._fh, self._segment_bytes())
+        os.fsync(self._fh)
+
     def _hand_over(self) -> None:
         """Queue the current buffer's new frames for the writer (under the condition). A direct segment is
         written in whole blocks: the last one padded with zeros, and copied to the next buffer's start so
@@ -198,7 +214,7 @@ class ReplayLog:
         if cur.used == cur.fresh:
             return
         if self.direct:
-            size = -(-cur.used // BLOCK) * BLOCK
+            size = _round_up(cur.used)
             cur.mem[cur.used:size] = bytes(size - cur.used)
             keep = cur.used % BLOCK
         else:
@@ -242,8 +258,7 @@ class ReplayLog:
                 self._queue.popleft()
                 self._queued_bytes -= size
                 self._written += 1
-                if len(self._free) < _POOL:
-                    self._free.append(buf)
+                self._recycle(buf)
                 if error is not None and self._error is None:
                     self._error = error
                 elif not failed:
@@ -316,15 +331,15 @@ class ReplayLog:
             self._error, self._reported = None, False
             if self._fh is not None:
                 try:
-                    if self.direct and not failed:
-                        os.ftruncate(self._fh, self._segment_bytes())  # the last commit's padding
-                    os.fsync(self._fh)
+                    if failed:  # the segment ends torn where the failed write left it
+                        os.fsync(self._fh)
+                    else:
+                        self._end_segment()
                 except OSError as exc:
                     error = error or exc
                 os.close(self._fh)
             self.segment += 1
-            if len(self._free) < _POOL:
-                self._free.append(self._cur)
+            self._recycle(self._cur)
             self._cur = self._staging(0)
             try:
                 self._fh, self.direct = _open_segment(segment_path(self.folder, self.segment), self.want_direct)
@@ -357,9 +372,7 @@ class ReplayLog:
             if self._fh is not None:
                 try:
                     if error is None:
-                        if self.direct:
-                            os.ftruncate(self._fh, self._segment_bytes())  # the last commit's padding
-                        os.fsync(self._fh)
+                        self._end_segment()
                 finally:
                     os.close(self._fh)
                     self._fh = None

@@ -110,8 +110,7 @@ class ReplayServer:
                  error_buffer: float, max_sample_batch: int, snapshot_file: Path, snapshot_interval_s: float,
                  seed: int, resume: bool, log_enabled: bool = True, commit_interval_s: float = 1.0,
                  log_direct: bool = True, obs_dim: int = OBS_DIM, actor_expiry_s: float = 3600.0,
-                 max_actors: int = 1024,
-                 max_rows_per_s_per_actor: float = 0.0, max_share_per_actor: float = 1.0,
+                 max_actors: int = 1024, max_rows_per_s_per_actor: float = 0.0, max_share_per_actor: float = 1.0,
                  reward_bound: float | None = None, max_n_step: int | None = None, obs_bound: float | None = None,
                  state_dim: int = 0, state_bound: float | None = None):
         self.shell = shell
