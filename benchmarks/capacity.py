@@ -9,7 +9,9 @@ The replay and the learner run as real service processes behind a router in this
 transition batches of the config's obs_dim and publish_batch at a real actor's env rate, the replay's flow
 honoured, the learner's weights received) run in one or two worker processes. The learner's limiter is open
 (it samples as fast as it can, as a learner on an accelerator would), so back-pressure comes from the bus and
-the replay, not from this machine's slow learner.
+the replay, not from this machine's slow learner. On one small host that learner takes a core the services
+measured and the load generator need; `learner_nice` (`mac bench --capacity --learner-nice N`) lowers its CPU
+priority, every thread of it, so that it takes what the others leave (on a real cluster it has a host of its own).
 1. transitions: 1, 2, 4, ... actors, one window each, until the replay accepts less than ACCEPT_MIN of the
    rows offered (actors x steps_per_s) or the actors' put latency p99 exceeds P99_MAX_S; per step: rows/s
    offered, published and accepted, put latency, the CPU of the replay, the router, the learner and the
@@ -92,6 +94,19 @@ def cpu_seconds(pid: int) -> float | None:
     except (OSError, IndexError):
         return None
     return (int(fields[11]) + int(fields[12])) / _TICK
+
+
+def renice(pid: int, nice: int) -> list[int]:
+    """Give every thread of process `pid` the niceness `nice` (on Linux a nice value is a thread's; threads made
+    later inherit it from the thread that makes them) and return each thread's niceness read back."""
+    got = []
+    for tid in sorted(int(t) for t in os.listdir(f"/proc/{pid}/task")):
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, nice)
+            got.append(os.getpriority(os.PRIO_PROCESS, tid))
+        except ProcessLookupError:  # a thread that ended meanwhile
+            continue
+    return got
 
 
 def _cpu_all(pids: dict[str, list[int]]) -> dict[str, float | None]:
@@ -184,8 +199,11 @@ def pull_answers(asks: dict[str, list[list]], arrivals: dict[str, list[tuple[int
 class CapacityRun:
     """One replay + one learner behind this process's router, and a pool of synthetic actors."""
 
-    def __init__(self, config: RunConfig, budget: CapacityBudget, tmp: Path, steps_per_s: float, honour_flow: bool):
+    def __init__(self, config: RunConfig, budget: CapacityBudget, tmp: Path, steps_per_s: float, honour_flow: bool,
+                 learner_nice: int = 0):
         self.config, self.budget, self.steps_per_s, self.honour_flow = config, budget, steps_per_s, honour_flow
+        self.learner_nice = learner_nice
+        self.learner_nice_read: list[int] = []  # each learner thread's niceness after the renice
         self.service = ServiceRun(config, [("replay", "0"), ("learner", "0")], tmp, "capacity",
                                   replay={"snapshot_interval_s": 0.0, "log": True},
                                   agent={"error_buffer": 1e12, "min_size_to_sample": 1000,
@@ -203,6 +221,8 @@ class CapacityRun:
             self.pool = ActorPool(cfg.listen, cfg.run, cfg.obs_dim, cfg.state_dim, cfg.actor.publish_batch,
                                   cfg.actor.resend_buffer, self.budget.processes, pull_s=self.pull_s)
             child = {c.service: c.pid for c in run.sup.children}
+            if self.learner_nice:
+                self.learner_nice_read = renice(child["learner"], self.learner_nice)
             self.pids = {"replay": [child["replay"]], "learner": [child["learner"]], "router": [os.getpid()],
                          "synthetic_actors": self.pool.pids}
         except BaseException:
@@ -392,20 +412,25 @@ def _weights_failed(s: dict) -> str:
 
 
 def run_capacity(config: RunConfig, budget: CapacityBudget, steps_per_s: float = 100.0, honour_flow: bool = True,
-                 progress=None) -> dict:
-    """Both ladders, the model and the projection; `progress(phase)` is called as each step begins."""
+                 progress=None, learner_nice: int = 0) -> dict:
+    """Both ladders, the model and the projection; `progress(phase)` is called as each step begins;
+    `learner_nice` (0-19) lowers the learner's CPU priority for the whole run."""
     if steps_per_s <= 0:
         raise ValueError(f"steps_per_s: expected > 0, got {steps_per_s}")
+    if not 0 <= learner_nice <= 19:
+        raise ValueError(f"learner_nice: expected 0-19, got {learner_nice}")
     tmp = Path(tempfile.mkdtemp(prefix="mac-capacity-"))
     t0 = time.monotonic()
     try:
-        with CapacityRun(config, budget, tmp, steps_per_s, honour_flow) as run:
+        with CapacityRun(config, budget, tmp, steps_per_s, honour_flow, learner_nice) as run:
             tr = _ladder(run, budget.transitions_ladder, "cap", True, _transitions_failed, progress)
             wt = _ladder(run, budget.weights_ladder, "w", False, _weights_failed, progress)
-            cfg = run.service.config
+            cfg, nice_read = run.service.config, run.learner_nice_read
     finally:  # the durable log of every step
         shutil.rmtree(tmp, ignore_errors=True)
-    return summarise(tr, wt, budget, cfg, steps_per_s, honour_flow, time.monotonic() - t0)
+    out = summarise(tr, wt, budget, cfg, steps_per_s, honour_flow, time.monotonic() - t0)
+    out.update(learner_nice=learner_nice, learner_threads_nice=sorted(set(nice_read)))
+    return out
 
 
 def summarise(tr: dict, wt: dict, budget: CapacityBudget, cfg: RunConfig, steps_per_s: float, honour_flow: bool,

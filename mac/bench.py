@@ -98,7 +98,8 @@ def _print_capacity(r: dict) -> None:
     how = (f"weights pulled every {r['weights_period_s']:g} s" if r.get("weights_mode") == "pull"
            else "weights pushed")
     t = Table(title=f"mac bench --capacity ({r['budget']}, {r['date']}, {r['steps_per_s_per_actor']:g} steps/s "
-                    f"per actor, durable log on, {how} as {r.get('weights_dtype', 'float32')})")
+                    f"per actor, durable log on, {how} as {r.get('weights_dtype', 'float32')}"
+                    f"{', learner at nice ' + str(r['learner_nice']) if r.get('learner_nice') else ''})")
     for col in ("actors", "rows/s offered", "accepted", "share", "put p99 ms", "replay CPU", "router CPU",
                 "learner wait ms", "weights arrived"):
         t.add_column(col, justify="right")
@@ -181,11 +182,12 @@ def plot_capacity(r: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def _capacity(cfg, quick: bool, steps_per_s: float, honour_flow: bool, as_json: bool, out: Path | None) -> None:
+def _capacity(cfg, quick: bool, steps_per_s: float, honour_flow: bool, as_json: bool, out: Path | None,
+              learner_nice: int = 0) -> None:
     from benchmarks.capacity import FULL, QUICK, run_capacity
 
     results = run_capacity(cfg, QUICK if quick else FULL, steps_per_s=steps_per_s, honour_flow=honour_flow,
-                           progress=lambda phase: log.info("capacity: %s", phase))
+                           progress=lambda phase: log.info("capacity: %s", phase), learner_nice=learner_nice)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         (out / "capacity.json").write_text(json.dumps(results, indent=2))
@@ -211,6 +213,10 @@ def bench(
     honour_flow: Annotated[bool, typer.Option(help="With --capacity: synthetic actors pause while the replay raises "
                                                    "back-pressure, as real actors do (off: they only count "
                                                    "it).")] = True,
+    learner_nice: Annotated[int, typer.Option(min=0, max=19, help="With --capacity: the learner's niceness (every "
+                                                                  "thread), so that on one small host it takes "
+                                                                  "only the CPU that the replay, the router and "
+                                                                  "the synthetic actors leave.")] = 0,
 ) -> None:
     """Measure MAC against bare loops and Stable-Baselines3 DDPG, as ratios from one run (or, with --capacity,
     how many actors the services carry)."""
@@ -220,7 +226,7 @@ def bench(
 
     cfg = load_config(config)
     if capacity:
-        _capacity(cfg, quick, actor_steps_per_s, honour_flow, as_json, out)
+        _capacity(cfg, quick, actor_steps_per_s, honour_flow, as_json, out, learner_nice)
         return
     budget = QUICK if quick else FULL
     with Progress(transient=True) as progress:

@@ -43,13 +43,15 @@ def test_fit_line_and_arrivals():
 
 @pytest.mark.slow
 def test_capacity_tiny_budget(tmp_path, capsys, monkeypatch):
-    """Through the CLI (`mac bench --capacity --quick --json --out DIR`, its quick budget made the tiny one)."""
+    """Through the CLI (`mac bench --capacity --quick --json --out DIR --learner-nice 5`, its quick budget made the
+    tiny one)."""
     import benchmarks.capacity
 
     monkeypatch.setattr(benchmarks.capacity, "QUICK", TINY)
     temp = Path(tempfile.gettempdir())
     before = set(temp.glob("mac-capacity-*"))
-    result = CliRunner().invoke(app, ["bench", "--capacity", "--quick", "--json", "--out", str(tmp_path)])
+    result = CliRunner().invoke(app, ["bench", "--capacity", "--quick", "--json", "--out", str(tmp_path),
+                                         "--learner-nice", "5"])
     assert result.exit_code == 0, result.output
     assert set(temp.glob("mac-capacity-*")) <= before  # its run folder (the durable log) is gone
     r = json.loads((tmp_path / "capacity.json").read_text())
@@ -61,6 +63,8 @@ def test_capacity_tiny_budget(tmp_path, capsys, monkeypatch):
     assert [s["subscribers"] for s in ws] == list(TINY.weights_ladder[:len(ws)]) and ws
     assert r["durable_log"] is True and r["obs_dim"] == load_config(None).obs_dim
     assert r["weights_mode"] == "push" and r["weights_period_s"] is None and r["weights_dtype"] == "float32"
+    # every thread of the learner read back the niceness asked for (a nice value is per thread on Linux)
+    assert r["learner_nice"] == 5 and r["learner_threads_nice"] == [5]
     for s in ts:
         assert s["offered_rows_per_s"] == pytest.approx(s["actors"] * r["steps_per_s_per_actor"])
         assert s["accepted_rows_per_s"] > 0, "the replay stored nothing from the synthetic actors"
@@ -107,6 +111,16 @@ def test_capacity_tiny_budget(tmp_path, capsys, monkeypatch):
     _print_capacity(r)  # the table `mac bench --capacity` prints without --json
     printed = capsys.readouterr().out
     assert f"bottleneck at 1024 actors: {r['bottleneck_at_1024']}" in printed and "projected at 256 actors" in printed
+    assert "learner at nice 5" in printed
+
+
+def test_learner_nice_out_of_range_is_refused_before_anything_starts(tmp_path):
+    from benchmarks.capacity import run_capacity
+
+    with pytest.raises(ValueError, match="learner_nice"):
+        run_capacity(load_config(None), TINY, learner_nice=20)
+    result = CliRunner().invoke(app, ["bench", "--capacity", "--quick", "--learner-nice", "-1"])
+    assert result.exit_code != 0 and "learner-nice" in result.output
 
 
 @pytest.mark.slow
