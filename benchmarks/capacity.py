@@ -11,7 +11,8 @@ honoured, the learner's weights received) run in one or two worker processes. Th
 (it samples as fast as it can, as a learner on an accelerator would), so back-pressure comes from the bus and
 the replay, not from this machine's slow learner. On one small host that learner takes a core the services
 measured and the load generator need; `learner_nice` (`mac bench --capacity --learner-nice N`) lowers its CPU
-priority, every thread of it, so that it takes what the others leave (on a real cluster it has a host of its own).
+priority (every thread and its session group: `common.runtime.priority`), so that it takes what the others
+leave (on a real cluster it has a host of its own).
 1. transitions: 1, 2, 4, ... actors, one window each, until the replay accepts less than ACCEPT_MIN of the
    rows offered (actors x steps_per_s) or the actors' put latency p99 exceeds P99_MAX_S; per step: rows/s
    offered, published and accepted, put latency, the CPU of the replay, the router, the learner and the
@@ -43,6 +44,7 @@ from benchmarks.capacity_model import capacity_estimate, fit_model, project
 from benchmarks.figures import ServiceRun
 from benchmarks.synthetic_actors import ActorPool, synthetic_rows
 from common.config import RunConfig
+from common.runtime.priority import lower_priority
 from common.stats import number
 from common.wire import bus, protocol
 
@@ -94,19 +96,6 @@ def cpu_seconds(pid: int) -> float | None:
     except (OSError, IndexError):
         return None
     return (int(fields[11]) + int(fields[12])) / _TICK
-
-
-def renice(pid: int, nice: int) -> list[int]:
-    """Give every thread of process `pid` the niceness `nice` (on Linux a nice value is a thread's; threads made
-    later inherit it from the thread that makes them) and return each thread's niceness read back."""
-    got = []
-    for tid in sorted(int(t) for t in os.listdir(f"/proc/{pid}/task")):
-        try:
-            os.setpriority(os.PRIO_PROCESS, tid, nice)
-            got.append(os.getpriority(os.PRIO_PROCESS, tid))
-        except ProcessLookupError:  # a thread that ended meanwhile
-            continue
-    return got
 
 
 def _cpu_all(pids: dict[str, list[int]]) -> dict[str, float | None]:
@@ -203,7 +192,7 @@ class CapacityRun:
                  learner_nice: int = 0):
         self.config, self.budget, self.steps_per_s, self.honour_flow = config, budget, steps_per_s, honour_flow
         self.learner_nice = learner_nice
-        self.learner_nice_read: list[int] = []  # each learner thread's niceness after the renice
+        self.learner_nice_read: dict = {"threads": [], "autogroup": None}  # read back after lowering it
         self.service = ServiceRun(config, [("replay", "0"), ("learner", "0")], tmp, "capacity",
                                   replay={"snapshot_interval_s": 0.0, "log": True},
                                   agent={"error_buffer": 1e12, "min_size_to_sample": 1000,
@@ -222,7 +211,7 @@ class CapacityRun:
                                   cfg.actor.resend_buffer, self.budget.processes, pull_s=self.pull_s)
             child = {c.service: c.pid for c in run.sup.children}
             if self.learner_nice:
-                self.learner_nice_read = renice(child["learner"], self.learner_nice)
+                self.learner_nice_read = lower_priority(child["learner"], self.learner_nice)
             self.pids = {"replay": [child["replay"]], "learner": [child["learner"]], "router": [os.getpid()],
                          "synthetic_actors": self.pool.pids}
         except BaseException:
@@ -429,7 +418,8 @@ def run_capacity(config: RunConfig, budget: CapacityBudget, steps_per_s: float =
     finally:  # the durable log of every step
         shutil.rmtree(tmp, ignore_errors=True)
     out = summarise(tr, wt, budget, cfg, steps_per_s, honour_flow, time.monotonic() - t0)
-    out.update(learner_nice=learner_nice, learner_threads_nice=sorted(set(nice_read)))
+    out.update(learner_nice=learner_nice, learner_threads_nice=nice_read["threads"],
+               learner_autogroup_nice=nice_read["autogroup"])
     return out
 
 
@@ -465,6 +455,7 @@ def summarise(tr: dict, wt: dict, budget: CapacityBudget, cfg: RunConfig, steps_
         "weights_period_s": cfg.actor.weights_period_s if cfg.actor.weights_pull else None,
         "weights_dtype": cfg.learner.weights_dtype,
         "cores": constants["cores"],
+        "actor_processes": budget.processes,
         "criteria": {"accept_min": ACCEPT_MIN, "put_latency_p99_max_s": P99_MAX_S, "arrive_min": ARRIVE_MIN},
         "transitions_steps": t_steps,
         "weights_steps": w_steps,

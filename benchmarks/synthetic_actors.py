@@ -174,7 +174,9 @@ class SyntheticActor:
                     entry[1] = t
                     self.arrivals.append((version, t))
 
-        self._querier.get(zenoh.handlers.Callback(on_reply))
+        # on Zenoh's thread (indirect=False): an indirect callback starts a Python thread for every query, which
+        # at hundreds of pulling actors a process made the scheduling loop, not the services, the limit
+        self._querier.get(zenoh.handlers.Callback(on_reply, indirect=False))
 
     def take_asks(self) -> list[list]:
         with self._lock:

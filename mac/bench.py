@@ -183,10 +183,15 @@ def plot_capacity(r: dict, path: Path) -> None:
 
 
 def _capacity(cfg, quick: bool, steps_per_s: float, honour_flow: bool, as_json: bool, out: Path | None,
-              learner_nice: int = 0) -> None:
+              learner_nice: int = 0, actor_processes: int | None = None) -> None:
+    import dataclasses
+
     from benchmarks.capacity import FULL, QUICK, run_capacity
 
-    results = run_capacity(cfg, QUICK if quick else FULL, steps_per_s=steps_per_s, honour_flow=honour_flow,
+    budget = QUICK if quick else FULL
+    if actor_processes is not None:
+        budget = dataclasses.replace(budget, processes=actor_processes)
+    results = run_capacity(cfg, budget, steps_per_s=steps_per_s, honour_flow=honour_flow,
                            progress=lambda phase: log.info("capacity: %s", phase), learner_nice=learner_nice)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
@@ -217,6 +222,9 @@ def bench(
                                                                   "thread), so that on one small host it takes "
                                                                   "only the CPU that the replay, the router and "
                                                                   "the synthetic actors leave.")] = 0,
+    actor_processes: Annotated[int | None, typer.Option(min=1, max=64, help="With --capacity: worker processes the "
+                                                                            "synthetic actors are spread over "
+                                                                            "(default: the budget's, 2).")] = None,
 ) -> None:
     """Measure MAC against bare loops and Stable-Baselines3 DDPG, as ratios from one run (or, with --capacity,
     how many actors the services carry)."""
@@ -226,7 +234,7 @@ def bench(
 
     cfg = load_config(config)
     if capacity:
-        _capacity(cfg, quick, actor_steps_per_s, honour_flow, as_json, out, learner_nice)
+        _capacity(cfg, quick, actor_steps_per_s, honour_flow, as_json, out, learner_nice, actor_processes)
         return
     budget = QUICK if quick else FULL
     with Progress(transient=True) as progress:

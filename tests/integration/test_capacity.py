@@ -63,8 +63,9 @@ def test_capacity_tiny_budget(tmp_path, capsys, monkeypatch):
     assert [s["subscribers"] for s in ws] == list(TINY.weights_ladder[:len(ws)]) and ws
     assert r["durable_log"] is True and r["obs_dim"] == load_config(None).obs_dim
     assert r["weights_mode"] == "push" and r["weights_period_s"] is None and r["weights_dtype"] == "float32"
-    # every thread of the learner read back the niceness asked for (a nice value is per thread on Linux)
+    # every thread of the learner, and its session group where the kernel has them, read back the niceness asked
     assert r["learner_nice"] == 5 and r["learner_threads_nice"] == [5]
+    assert r["learner_autogroup_nice"] in (5, None) and r["actor_processes"] == TINY.processes
     for s in ts:
         assert s["offered_rows_per_s"] == pytest.approx(s["actors"] * r["steps_per_s_per_actor"])
         assert s["accepted_rows_per_s"] > 0, "the replay stored nothing from the synthetic actors"
