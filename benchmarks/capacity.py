@@ -299,6 +299,11 @@ class CapacityRun:
         # actors put of those their schedule called for (the whole drive), times the rows the replay stored of
         # those put within the replay's stats window (in flight at either end: about as many in as out)
         put_share = len(puts) / offered_msgs if offered_msgs else None
+        # the same share over the replay's window only (by the slots' due times): the steady state, without the
+        # warm-up in which the step's new sessions join; it is the criterion's
+        put_due = sum(1 for p in puts if t0 <= p[4] <= t1)
+        skipped_due = sum(1 for r in results for d in r["skipped"] if t0 <= d <= t1)
+        window_put_share = put_due / (put_due + skipped_due) if put_due + skipped_due else None
         stored_share = min(1.0, accepted / published) if published > 0 else (None if offered else 0.0)
         mono = max(1e-9, z["mono"] - a["mono"])
         cpu = {k: (None if z["cpu"][k] is None or a["cpu"][k] is None else (z["cpu"][k] - a["cpu"][k]) / mono)
@@ -312,8 +317,12 @@ class CapacityRun:
             "published_rows_per_s": published,
             "accepted_rows_per_s": accepted,
             "put_share": put_share,
+            "window_put_share": window_put_share,
+            "skipped_in_window": skipped_due,
             "stored_share": stored_share,
-            "accepted_share": put_share * stored_share if put_share is not None and stored_share is not None
+            "accepted_share": window_put_share * stored_share
+            if window_put_share is not None and stored_share is not None else None,
+            "drive_accepted_share": put_share * stored_share if put_share is not None and stored_share is not None
             else None,
             "messages_per_s": accepted / self.service.config.actor.publish_batch,
             "transitions_bytes_per_s": accepted / self.service.config.actor.publish_batch * message_bytes,

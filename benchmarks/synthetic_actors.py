@@ -253,10 +253,13 @@ def drive(actors: list[SyntheticActor], rows: TransitionBatch, seconds: float, s
     every len(rows) / steps_per_s seconds, phases staggered), for `seconds`. Held back by flow (when
     `honour_flow`) or by a full backlog, an actor waits RETRY_S and looks again; it never catches up later
     than one period (an actor that paused stepped no env meanwhile). `pull_s` > 0: every actor also asks for
-    the learner's weights every `pull_s` seconds (phases staggered)."""
+    the learner's weights every `pull_s` seconds (phases staggered). Each put is recorded with the wall time its
+    slot was due, and every slot of the schedule that was never put (skipped by a late loop, or still due at the
+    end) by its due wall time in `skipped`, so that a window's share of puts can be told from the whole drive's."""
     pubs = [a for a in actors if a.pub is not None]
     period = len(rows) / steps_per_s
     t0 = time.monotonic()
+    wall = time.time() - t0  # monotonic -> wall time
     end = t0 + seconds
     firsts = [t0 + period * i / max(1, len(pubs)) for i in range(len(pubs))]
     # what actors stepping at steps_per_s without a pause would have published before `end`
@@ -265,7 +268,8 @@ def drive(actors: list[SyntheticActor], rows: TransitionBatch, seconds: float, s
     if pull_s > 0:
         heap += [(t0 + pull_s * (i + 0.5) / max(1, len(actors)), 1, i) for i in range(len(actors))]
     heapq.heapify(heap)
-    puts: list[tuple[float, float, int, float]] = []  # (wall time, put seconds, rows, lateness seconds)
+    puts: list[tuple[float, float, int, float, float]] = []  # (wall time, put s, rows, lateness s, due wall time)
+    skipped: list[float] = []  # due wall times of the slots never put
     deferred = {"flow": 0, "backlog": 0}
     resent = 0
     cpu0 = os.times()
@@ -293,11 +297,18 @@ def drive(actors: list[SyntheticActor], rows: TransitionBatch, seconds: float, s
             heapq.heappush(heap, (now + RETRY_S, 0, i))
             continue
         dur = a.publish(rows)
-        puts.append((time.time(), dur, len(rows), now - due))
+        puts.append((time.time(), dur, len(rows), now - due, due + wall))
         nxt = due + period
+        while nxt <= now - period:  # more than one period late: the slots in between are not caught up
+            skipped.append(nxt + wall)
+            nxt += period
         heapq.heappush(heap, (nxt if nxt > now - period else now, 0, i))
+    for due, kind, _ in heap:  # slots due before the end that the loop did not reach
+        while kind == 0 and due < end:
+            skipped.append(due + wall)
+            due += period
     cpu1 = os.times()
-    return {"puts": puts, "offered_messages": offered, "deferred_flow": deferred["flow"],
+    return {"puts": puts, "skipped": skipped, "offered_messages": offered, "deferred_flow": deferred["flow"],
             "deferred_backlog": deferred["backlog"], "resent_rows": resent,
             "cpu_s": (cpu1.user - cpu0.user) + (cpu1.system - cpu0.system), "wall_s": time.monotonic() - t0}
 

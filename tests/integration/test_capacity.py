@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 import tempfile
+import time
 from pathlib import Path
 
 import pytest
@@ -70,6 +71,10 @@ def test_capacity_tiny_budget(tmp_path, capsys, monkeypatch):
         assert s["offered_rows_per_s"] == pytest.approx(s["actors"] * r["steps_per_s_per_actor"])
         assert s["accepted_rows_per_s"] > 0, "the replay stored nothing from the synthetic actors"
         assert 0 < s["accepted_share"] <= 1.5 and 0 <= s["put_latency_p99_s"] < 60
+        # the criterion's share is the window's (by the slots' due times); the whole drive's is kept beside it
+        assert 0 < s["window_put_share"] <= 1 and s["skipped_in_window"] >= 0
+        assert s["accepted_share"] == pytest.approx(s["window_put_share"] * s["stored_share"])
+        assert s["drive_accepted_share"] == pytest.approx(s["put_share"] * s["stored_share"])
         assert s["log_bytes_per_s"] > 0  # the durable log was on and written
         for key in ("replay_cpu", "router_cpu", "learner_cpu", "learner_updates_per_s", "weights_bytes_per_s"):
             assert _rate(s[key]), (key, s[key])
@@ -174,3 +179,41 @@ def test_a_ladder_whose_sessions_will_not_open_stops_there_and_reports_it():
     assert out["stopped_by"] == "open" and out["reached"] and out["capacity"] == 2
     assert out["open_failed"]["at"] == 4 and "Unable to connect" in out["open_failed"]["error"]
     assert [s["subscribers"] for s in out["steps"]] == [1, 2]
+
+
+class _SlowActor:
+    """What `drive` needs of a synthetic actor, with a put that takes `put_s` (a unit test of the schedule)."""
+
+    def __init__(self, put_s: float):
+        self.pub, self.put_s, self.puts = object(), put_s, 0
+
+    def maybe_resend(self) -> int:
+        return 0
+
+    def held_back(self) -> str:
+        return ""
+
+    def publish(self, rows) -> float:
+        time.sleep(self.put_s)
+        self.puts += 1
+        return self.put_s
+
+
+@pytest.mark.parametrize("put_s", [0.0, 0.035])
+def test_drive_accounts_for_every_slot_put_or_skipped_by_its_due_time(put_s):
+    """A loop that cannot keep its schedule (puts of 35 ms against a 10 ms period) skips slots rather than
+    catching up: each skipped slot is recorded by its due wall time, so puts and skipped slots together are the
+    schedule; a loop that keeps up skips none before the end."""
+    from benchmarks.synthetic_actors import drive
+
+    a = _SlowActor(put_s)
+    start = time.time()
+    out = drive([a], list(range(64)), seconds=0.6, steps_per_s=6400.0, honour_flow=True)  # a 10 ms period
+    end = time.time()
+    dues = [p[4] for p in out["puts"]] + out["skipped"]
+    assert len(out["puts"]) == a.puts and all(start - 0.01 <= d <= end for d in dues)
+    assert abs(len(dues) - out["offered_messages"]) <= 2, (len(dues), out["offered_messages"])
+    if put_s:
+        assert len(out["skipped"]) > len(out["puts"])  # about 3 of every 4 slots
+    else:
+        assert len(out["skipped"]) <= 1 and len(out["puts"]) >= out["offered_messages"] - 2
