@@ -446,7 +446,9 @@ def summarise(tr: dict, wt: dict, budget: CapacityBudget, cfg: RunConfig, steps_
                  "message_bytes": t_steps[0]["message_bytes"], "weights_bytes": weights_bytes,
                  "broadcasts_per_s": broadcasts_per_s, "cores": len(os.sched_getaffinity(0)),
                  "max_actors": cfg.replay.max_actors, "weights_ceiling_bytes_per_s": ceiling,
-                 "weights_ceiling_kind": "measured" if wt["reached"] else "lower bound"}
+                 # measured only where arrivals fell short; a ladder that ran out of steps or of sessions the
+                 # router would open ("open") carried all it was given: its most bytes/s are a lower bound
+                 "weights_ceiling_kind": "measured" if wt["stopped_by"] == "arrivals" else "lower bound"}
     model = fit_model(t_steps, w_steps, constants)
     projection = project(model, PROJECT_TO)
     return {

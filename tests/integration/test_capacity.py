@@ -110,6 +110,9 @@ def test_capacity_tiny_budget(tmp_path, capsys, monkeypatch):
         assert p["bottleneck"] == max(p["utilisation"], key=p["utilisation"].get)
     assert r["bottleneck_at_1024"] == r["projection"]["1024"]["bottleneck"]
     assert r["bottleneck_at_1024_limit_kind"] == m["limit_kinds"][r["bottleneck_at_1024"]]
+    # the router's bytes/s are a measured ceiling only where arrivals fell short, a lower bound otherwise
+    assert m["limit_kinds"]["weights_bandwidth"] == ("measured" if r["capacity_weights_stopped_by"] == "arrivals"
+                                                     else "lower bound")
     # demand grows with the actors
     assert r["projection"]["1024"]["demand"]["replay_cpu"] >= r["projection"]["64"]["demand"]["replay_cpu"]
 
