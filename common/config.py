@@ -248,6 +248,10 @@ class ActorConfig:
     # then carries one weights message per actor a period, whatever the learner's publish rate
     weights_pull: bool = False
     vae_path: str = ""  # empty: the shipped VAE for env.depth_shape
+    # the actor's CPU priority, its threads' and its session group's (`common.runtime.priority`): each service
+    # leads a session of its own, and the kernel's autogroups share the cores between them first; 5 on a 2-core
+    # host gave the learner, which paces a run, enough more to make a 2-actor run 20 % faster (README)
+    nice: int = 0
 
 
 @dataclass(frozen=True)
@@ -632,6 +636,7 @@ def _validate(c: RunConfig) -> None:
         rng("evaluator.seed", c.evaluator.seed, 0, (1 << 31) - 1),
         rng("evaluator.max_episode_steps", c.evaluator.max_episode_steps, 0),
         rng("evaluator.nice", c.evaluator.nice, 0, 19),
+        rng("actor.nice", c.actor.nice, 0, 19),
         rng("evaluator.torch_threads", c.evaluator.torch_threads, 1),
         rng("evaluator.max_cpu_share", c.evaluator.max_cpu_share, 0.01, 1.0),
         rng("actor.weights_period_s", a.weights_period_s, 0.0),

@@ -32,15 +32,16 @@ def autogroup_nice(pid: int) -> int | None:
 
 
 def lower_priority(pid: int, nice: int) -> dict:
-    """Set every thread of `pid` and its session group to niceness `nice` (0-19; raising a priority needs
-    privileges, lowering one does not); returns what each reads back: {"threads": sorted distinct values,
-    "autogroup": the group's or None}. A thread that ends meanwhile is skipped; a group that refuses is logged."""
+    """Lower every thread of `pid` to niceness `nice` (one already nicer keeps its own) and set its session
+    group to `nice` (0-19; raising a priority needs privileges, lowering one does not); returns what each reads
+    back: {"threads": sorted distinct values, "autogroup": the group's or None}. A thread that ends meanwhile is
+    skipped; a group that refuses is logged."""
     if not 0 <= nice <= 19:
         raise ValueError(f"nice: expected 0-19, got {nice}")
     threads = set()
     for tid in sorted(int(t) for t in os.listdir(f"/proc/{pid}/task")):
-        try:
-            os.setpriority(os.PRIO_PROCESS, tid, nice)
+        try:  # never raised: a thread that asked for less (Mesa's background queues run at 19) keeps it
+            os.setpriority(os.PRIO_PROCESS, tid, max(nice, os.getpriority(os.PRIO_PROCESS, tid)))
             threads.add(os.getpriority(os.PRIO_PROCESS, tid))
         except ProcessLookupError:
             continue

@@ -45,6 +45,7 @@ def test_every_thread_and_the_session_group_are_lowered_and_later_threads_inheri
         else:
             assert got["autogroup"] is None
         assert autogroup_nice(os.getpid()) == mine  # the caller's own group is left as it was
+        assert lower_priority(p.pid, 3)["threads"] == [7]  # never raised: a thread already nicer keeps its own
         p.stdin.write("\n")
         p.stdin.flush()
         assert p.stdout.readline().strip() == "made"
@@ -62,3 +63,12 @@ def test_out_of_range_is_refused_and_a_gone_process_is_an_error():
     time.sleep(0.05)
     with pytest.raises(FileNotFoundError):
         lower_priority(p.pid, 5)
+
+
+def test_actor_nice_is_range_checked():
+    from common.config import ConfigError, load_config
+
+    assert load_config(None).actor.nice == 0  # off unless asked
+    assert load_config(None, {"actor.nice": 5}).actor.nice == 5
+    with pytest.raises(ConfigError, match="actor.nice"):
+        load_config(None, {"actor.nice": 20})
