@@ -44,7 +44,7 @@ from benchmarks.capacity_model import capacity_estimate, fit_model, project
 from benchmarks.figures import ServiceRun
 from benchmarks.synthetic_actors import ActorPool, synthetic_rows
 from common.config import RunConfig
-from common.runtime.priority import lower_priority
+from common.runtime.priority import check_nice, lower_priority
 from common.stats import number
 from common.wire import bus, protocol
 
@@ -415,8 +415,7 @@ def run_capacity(config: RunConfig, budget: CapacityBudget, steps_per_s: float =
     `learner_nice` (0-19) lowers the learner's CPU priority for the whole run."""
     if steps_per_s <= 0:
         raise ValueError(f"steps_per_s: expected > 0, got {steps_per_s}")
-    if not 0 <= learner_nice <= 19:
-        raise ValueError(f"learner_nice: expected 0-19, got {learner_nice}")
+    check_nice("learner_nice", learner_nice)
     tmp = Path(tempfile.mkdtemp(prefix="mac-capacity-"))
     t0 = time.monotonic()
     try:

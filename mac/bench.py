@@ -219,9 +219,10 @@ def bench(
                                                    "back-pressure, as real actors do (off: they only count "
                                                    "it).")] = True,
     learner_nice: Annotated[int, typer.Option(min=0, max=19, help="With --capacity: the learner's niceness (every "
-                                                                  "thread), so that on one small host it takes "
-                                                                  "only the CPU that the replay, the router and "
-                                                                  "the synthetic actors leave.")] = 0,
+                                                                  "thread and its session group), so that on one "
+                                                                  "small host it takes only the CPU that the "
+                                                                  "replay, the router and the synthetic actors "
+                                                                  "leave.")] = 0,
     actor_processes: Annotated[int | None, typer.Option(min=1, max=64, help="With --capacity: worker processes the "
                                                                             "synthetic actors are spread over "
                                                                             "(default: the budget's, 2).")] = None,

@@ -31,13 +31,18 @@ def autogroup_nice(pid: int) -> int | None:
         return None
 
 
+def check_nice(name: str, nice: int) -> None:
+    """Raise ValueError unless `nice` is a niceness this module sets (0-19)."""
+    if not 0 <= nice <= 19:
+        raise ValueError(f"{name}: expected 0-19, got {nice}")
+
+
 def lower_priority(pid: int, nice: int) -> dict:
     """Lower every thread of `pid` to niceness `nice` (one already nicer keeps its own) and set its session
     group to `nice` (0-19; raising a priority needs privileges, lowering one does not); returns what each reads
     back: {"threads": sorted distinct values, "autogroup": the group's or None}. A thread that ends meanwhile is
     skipped; a group that refuses is logged."""
-    if not 0 <= nice <= 19:
-        raise ValueError(f"nice: expected 0-19, got {nice}")
+    check_nice("nice", nice)
     threads = set()
     for tid in sorted(int(t) for t in os.listdir(f"/proc/{pid}/task")):
         try:  # never raised: a thread that asked for less (Mesa's background queues run at 19) keeps it
@@ -45,9 +50,10 @@ def lower_priority(pid: int, nice: int) -> dict:
             threads.add(os.getpriority(os.PRIO_PROCESS, tid))
         except ProcessLookupError:
             continue
-    if autogroup_nice(pid) is not None:
+    group = Path(f"/proc/{pid}/autogroup")
+    if group.exists():
         try:
-            Path(f"/proc/{pid}/autogroup").write_text(str(nice))
+            group.write_text(str(nice))
         except OSError as exc:
             log.warning("could not lower the session group's priority of process %d (%s)", pid, exc)
     return {"threads": sorted(threads), "autogroup": autogroup_nice(pid)}
