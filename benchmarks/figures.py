@@ -288,11 +288,14 @@ def replay_figures(base: RunConfig, tmp: Path, seconds: float, stored: int, publ
         for t in threads:
             t.start()
         time.sleep(0.5)
-        ingest = run.window(seconds, {"inserts": ("replay", "0", "total_inserted")})["inserts"]
+        w = run.window(seconds, {"inserts": ("replay", "0", "total_inserted"), "log_wait": ("replay", "0", "log_wait_s")})
+        ingest = w["inserts"]
         stop.set()
         for t in threads:
             t.join(10)
-        out = {"inserts_per_s": ingest, "log_direct": bool(run.stats("replay").get("log_direct"))}
+        # log_wait_share: the share of the window the replay's ingest waited for the disk (the log's writer behind)
+        out = {"inserts_per_s": ingest, "log_direct": bool(run.stats("replay").get("log_direct")),
+               "log_wait_share": w["log_wait"]}
         if sample:
             out["sampled_batches_per_s"] = _sample_rate(run.config.listen, run.config.run, seconds)
     return out
@@ -480,7 +483,8 @@ def run_bench(config: RunConfig, budget: Budget, progress=None) -> dict:
     small, large = budget.stored
     tmp = Path(tempfile.mkdtemp(prefix="mac-bench-"))
     results: dict = {"budget": budget.name, "date": time.strftime("%Y-%m-%d"), "window_s": window,
-                     "replay_sizes": [small, large], "rounds": rounds}
+                     "replay_sizes": [small, large], "rounds": rounds,
+                     "actor_nice": config.actor.nice}  # the actors' niceness in the system runs
     bare: dict = {"parts": [], "updates": []}  # measured before and after the system runs
 
     def bare_parts():

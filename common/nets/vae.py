@@ -160,7 +160,9 @@ class DepthEncoder:
     """Frozen encoder: depth (n, 1, H, W) or (1, H, W) float32 in [0, 1] -> posterior mean (n, latent_dim)."""
 
     def __init__(self, model: DepthVAE, device: str = "cpu", meta: dict | None = None):
-        model = model.to(device).eval()
+        # channels-last convolutions: the same latents (to float rounding), 13-26 % less CPU an image on one
+        # thread at the batches actors encode (1-8 images; README, "the last 10 %")
+        model = model.to(device).eval().to(memory_format=torch.channels_last)
         for p in model.parameters():
             p.requires_grad_(False)
         self._model = model
@@ -181,7 +183,7 @@ class DepthEncoder:
         """Mean latent (n, latent_dim) float32; deterministic, no sampling."""
         x = self._check(depth)
         with torch.inference_mode():
-            t = torch.from_numpy(x).to(self.device)
+            t = torch.from_numpy(x).to(self.device).contiguous(memory_format=torch.channels_last)
             mean, _ = self._model.encode_stats(t)
             return mean.cpu().numpy()
 

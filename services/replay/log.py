@@ -29,6 +29,7 @@ import os
 import re
 import struct
 import threading
+import time
 from collections import deque
 from collections.abc import Iterator
 from pathlib import Path
@@ -179,6 +180,7 @@ class ReplayLog:
         self.bytes_written = 0  # frame bytes written (a block written again at a commit counts once)
         self.writes = 0
         self.commits = 0
+        self.wait_s = 0.0  # time appends were held back because the writer was max_queued_bytes behind
         self._writer = threading.Thread(target=self._write_loop, name="replay-log-writer", daemon=True)
         self._writer.start()
 
@@ -289,9 +291,11 @@ class ReplayLog:
             self._stage(payload)
             if self._cur.used - self._cur.fresh >= self.buffer_bytes:
                 self._hand_over()
-            if self._handed != handed:
+            if self._handed != handed and self._queued_bytes > self.max_queued_bytes:
+                t0 = time.monotonic()
                 while self._queued_bytes > self.max_queued_bytes and self._error is None:
                     self._cv.wait()  # the disk is behind: hold ingest back rather than queue without bound
+                self.wait_s += time.monotonic() - t0
 
     def _segment_bytes(self) -> int:
         """Bytes of frames in the current segment (under the condition, with nothing handed over unwritten)."""

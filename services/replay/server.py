@@ -455,6 +455,7 @@ class ReplayServer:
                 "log_bytes": self.log.bytes_written if self.log else 0,
                 "log_writes": self.log.writes if self.log else 0,
                 "log_direct": bool(self.log is not None and self.log.direct),
+                "log_wait_s": self.log.wait_s if self.log else 0.0,  # ingest held back by the disk
                 "epoch": self.epoch,
                 "encode_errors": self.encode_errors,
                 "rejected_bounds": self.rejected_bounds,
