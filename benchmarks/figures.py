@@ -288,7 +288,8 @@ def replay_figures(base: RunConfig, tmp: Path, seconds: float, stored: int, publ
         for t in threads:
             t.start()
         time.sleep(0.5)
-        w = run.window(seconds, {"inserts": ("replay", "0", "total_inserted"), "log_wait": ("replay", "0", "log_wait_s")})
+        w = run.window(seconds, {"inserts": ("replay", "0", "total_inserted"),
+                                 "log_wait": ("replay", "0", "log_wait_s")})
         ingest = w["inserts"]
         stop.set()
         for t in threads:

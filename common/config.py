@@ -451,9 +451,11 @@ PRESETS["mac-state"] = {**PRESETS["mac"], "env.obs_mode": "state", "actor.envs_p
 # The recipe from pixels (`make up`'s): the `mac` rules and TD3, an asymmetric actor-critic (the critics read the
 # privileged state, the actor depth latents, xi and proprioception).
 # The evaluator flies the training episodes' 400-step limit (a success takes about 100 steps; the final figures,
-# `mac eval`, keep the paper's 1 000).
+# `mac eval`, keep the paper's 1 000). The actors run at nice 5 (threads and session group): the learner paces this
+# recipe, and on 2 cores that made a 2-actor run 20 % faster and left no core idle in the learner-bound layouts
+# (README, "the last 10 %").
 PRESETS["pixels"] = {**PRESETS["mac"], "env.proprio": True, "agent.asymmetric": True,
-                     "evaluator.max_episode_steps": 400}
+                     "evaluator.max_episode_steps": 400, "actor.nice": 5}
 
 
 def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None,

@@ -39,6 +39,10 @@ def test_bench_tiny_budget(tmp_path):
     assert [(s["actors"], s["envs_per_actor"]) for s in results["scaling"]] == [(1, 1)]
     s = results["scaling"][0]
     assert s["env_steps_per_s"] > 0 and s["updates_per_s"] > 0 and s["policy_lag_mean"] is not None
+    assert results["actor_nice"] == 0
+    for run in results["durability_runs"]["log"]:  # the share of the window the ingest waited for the disk
+        assert run["log_wait_share"] >= 0.0 and run["log_direct"] in (True, False)
+    assert all(run["log_wait_share"] == 0.0 for run in results["durability_runs"]["no_log"])
     json.dumps(results)  # the --json output is plain JSON
     plot(results, tmp_path / "bench.png")
     assert (tmp_path / "bench.png").stat().st_size > 10_000

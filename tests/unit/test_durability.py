@@ -384,3 +384,23 @@ def test_a_bug_in_the_writer_fails_the_commit_instead_of_hanging_it(tmp_path, mo
     log.append(b"x" * 10)
     with pytest.raises(OSError, match="not a buffer"):
         log.sync(log.flush())
+
+
+def test_appends_held_back_by_a_slow_disk_are_counted(tmp_path, monkeypatch):
+    import time
+
+    log = ReplayLog(tmp_path, fresh=True, buffer_bytes=1000, max_queued_bytes=1000, direct=False)
+    real = os.pwrite
+
+    def slow(fd, data, offset):
+        time.sleep(0.05)
+        return real(fd, data, offset)
+
+    monkeypatch.setattr(os, "pwrite", slow)
+    assert log.wait_s == 0.0
+    for i in range(8):  # each passes buffer_bytes: the writer falls behind and the appends wait for it
+        log.append(bytes([i]) * 1200)
+    assert log.wait_s > 0.05
+    log.sync(log.flush())
+    log.close()
+    assert list(read_segments(tmp_path, 0)) == [bytes([i]) * 1200 for i in range(8)]

@@ -111,3 +111,14 @@ def test_short_training_lowers_validation_loss():
     assert hist["val_images"] == 32 and hist["train_images"] == 288  # 4 whole scenes held out
     assert hist["val_loss"][-1] < hist["initial_val_loss"]
     assert model.latent_dim == 64 and not model.training
+
+
+def test_the_channels_last_encoder_gives_the_latents_of_the_plain_model():
+    model, _ = load_vae()  # the shipped weights, NCHW as loaded
+    x = _depth(5, seed=3)
+    with torch.inference_mode():
+        plain = model.encode_stats(torch.from_numpy(x))[0].numpy()
+    enc = DepthEncoder(model)
+    assert next(enc._model.encoder.parameters()).is_contiguous(memory_format=torch.channels_last)
+    np.testing.assert_allclose(enc.encode(x), plain, atol=1e-4, rtol=1e-4)
+    np.testing.assert_allclose(enc.encode(x[1]), plain[1:2], atol=1e-4, rtol=1e-4)
