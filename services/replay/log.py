@@ -177,6 +177,7 @@ class ReplayLog:
         self._error: OSError | None = None
         self._reported = False  # the caller has seen `_error` (an append, flush or sync raised it)
         self._closed = False
+        self._syncing = 0  # syncs fsyncing the segment's file: it is closed only after them
         self.bytes_written = 0  # frame bytes written (a block written again at a commit counts once)
         self.writes = 0
         self.commits = 0
@@ -306,18 +307,34 @@ class ReplayLog:
         with self._cv:
             self._check()
             self._hand_over()
-            return self._handed, self._fh
+            return self._handed, self.segment
 
     def sync(self, token: tuple[int, int]) -> None:
         """Wait until what :meth:`flush` handed over is written, then fsync it (outside the replay's lock:
-        appends go on meanwhile). Raises the write error if a write failed: nothing may be called durable."""
-        handed, fd = token
+        appends go on meanwhile). Raises the write error if a write failed: nothing may be called durable.
+        A rotation since the flush (a snapshot) wrote and fsync'ed it already, and closed that file."""
+        handed, segment = token
         with self._cv:
             while self._written < handed:
                 self._cv.wait()
             self._check()
-        os.fsync(fd)
+            if segment != self.segment:
+                self.commits += 1
+                return
+            fd, self._syncing = self._fh, self._syncing + 1
+        try:
+            os.fsync(fd)
+        finally:
+            with self._cv:
+                self._syncing -= 1
+                self._cv.notify_all()
         self.commits += 1
+
+    def _close_segment(self) -> None:
+        """Close the segment's file once no :meth:`sync` is fsyncing it (under the condition)."""
+        while self._syncing:
+            self._cv.wait()
+        os.close(self._fh)
 
     def rotate(self) -> int:
         """Write and fsync the current segment, close it and start the next; returns its number.
@@ -341,7 +358,7 @@ class ReplayLog:
                         self._end_segment()
                 except OSError as exc:
                     error = error or exc
-                os.close(self._fh)
+                self._close_segment()
             self.segment += 1
             self._recycle(self._cur)
             self._cur = self._staging(0)
@@ -378,7 +395,7 @@ class ReplayLog:
                     if error is None:
                         self._end_segment()
                 finally:
-                    os.close(self._fh)
+                    self._close_segment()
                     self._fh = None
         self._writer.join()
         if error is not None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import threading
 
 import numpy as np
 import pytest
@@ -322,12 +323,15 @@ def test_a_write_failure_no_caller_has_seen_is_raised_by_the_rotation(tmp_path, 
     if direct:
         _direct_or_skip(tmp_path)
     log = ReplayLog(tmp_path, fresh=True, buffer_bytes=10, direct=direct)
+    failed = threading.Event()
 
     def full(fd, data, offset):
+        failed.set()
         raise OSError(28, os.strerror(28))
 
     monkeypatch.setattr(os, "pwrite", full)
     log.append(b"x" * 50)  # passes buffer_bytes: handed to the writer, which fails
+    assert failed.wait(10)  # (the writer thread's write, before the disk has room again)
     monkeypatch.undo()
     with pytest.raises(OSError, match="No space"):
         log.rotate()  # else the next commit would call rows durable that are on no disk
@@ -404,3 +408,17 @@ def test_appends_held_back_by_a_slow_disk_are_counted(tmp_path, monkeypatch):
     log.sync(log.flush())
     log.close()
     assert list(read_segments(tmp_path, 0)) == [bytes([i]) * 1200 for i in range(8)]
+
+
+def test_a_commit_whose_segment_was_rotated_since_its_flush_does_not_fsync_a_closed_file(tmp_path, monkeypatch):
+    log = ReplayLog(tmp_path, fresh=True)
+    log.append(b"x" * 10)
+    token = log.flush()
+    log.rotate()  # (a snapshot between the commit's flush and its sync): wrote and fsync'ed the frame
+    fsyncs: list = []
+    real = os.fsync
+    monkeypatch.setattr(os, "fsync", lambda fd: fsyncs.append(fd) or real(fd))
+    log.sync(token)
+    assert fsyncs == [] and log.commits == 1
+    log.close()
+    assert list(read_segments(tmp_path, 0)) == [b"x" * 10]
