@@ -526,9 +526,18 @@ def run_bench(config: RunConfig, budget: Budget, progress=None) -> dict:
         ("replay large", lambda: results.update(replay_large=replay_figures(config, tmp, window / 2, large))),
         ("sb3", lambda: results.update(sb3=sb3_figures(config, steps, min(200, 10 * steps)))),
     ]
+    # Each layout between two bare measurements: its limit is the mean of those two (the machine drifts by tens of
+    # per cent within a bench; a limit from the bench's ends alone let one layout read 1.03 of it).
+    adjacent: list[int] = []  # for each layout, the index of the bare measurement before it
+
+    def system_layout(n: int, envs: int) -> None:
+        adjacent.append(len(bare["parts"]) - 1)
+        results.setdefault("scaling", []).append(system(n, envs))
+
+    phases.append(("bare env + encode, bare learner (before the system runs)", bare_parts))
     for n, envs in layouts:
-        phases.append((f"system {n}x{envs}", lambda n=n, envs=envs: results.setdefault("scaling", []).append(
-            system(n, envs))))
+        phases.append((f"system {n}x{envs}", lambda n=n, envs=envs: system_layout(n, envs)))
+        phases.append((f"bare env + encode, bare learner (after {n}x{envs})", bare_parts))
     # What security costs: the same system over mutual TLS + access control and over plain TCP, in turns.
     phases.append((f"system {n_sec}x{envs_sec} over mTLS / TCP, {rounds} each", security))
     phases.append(("bare env + encode, bare learner (again)", bare_parts))
@@ -540,10 +549,14 @@ def run_bench(config: RunConfig, budget: Budget, progress=None) -> dict:
             fn()
     finally:  # the replay floods leave gigabytes of log there
         shutil.rmtree(tmp, ignore_errors=True)
+    for layout, i in zip(results["scaling"], adjacent, strict=True):  # against the bare costs next to it
+        near = system_limit(config, _mean(bare["parts"][i:i + 2]), sum(bare["updates"][i:i + 2]) / 2)
+        layout.update(limit_steps_per_s=near["steps_per_s"], efficiency=layout["env_steps_per_s"] / near["steps_per_s"])
     results["scaling"].sort(key=lambda r: budget.layouts.index((r["actors"], r["envs_per_actor"])))
     best = max(results["scaling"], key=lambda r: r["env_steps_per_s"])
+    closest = max(results["scaling"], key=lambda r: r["efficiency"])
     tls, tcp = results["secure"], results["secure_plain"]
-    # The limit from the bare costs before and after the system runs (the machine drifts meanwhile).
+    # The pooled limit: the bare costs over the whole bench (the figure's definition until 2026-12-20).
     parts, updates = _mean(bare["parts"]), sum(bare["updates"]) / len(bare["updates"])
     limit = system_limit(config, parts, updates)
     results.update(
@@ -564,6 +577,9 @@ def run_bench(config: RunConfig, budget: Budget, progress=None) -> dict:
         best_envs_per_actor=best["envs_per_actor"],
         system_limit=limit,
         system_limit_steps_per_s=limit["steps_per_s"],
-        system_efficiency=best["env_steps_per_s"] / limit["steps_per_s"],
+        # the layout closest to the limit of the cores, each against the bare costs measured next to it
+        system_efficiency=closest["efficiency"],
+        system_efficiency_layout=[closest["actors"], closest["envs_per_actor"]],
+        system_efficiency_pooled=best["env_steps_per_s"] / limit["steps_per_s"],
     )
     return results

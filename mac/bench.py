@@ -46,13 +46,19 @@ def _print_table(r: dict) -> None:
               f"{max(s['env_steps_per_s'] for s in r['scaling']):.0f}", f"{r['sb3']['env_steps_per_s']:.0f}",
               f"{r['vs_sb3_steps_ratio']:.2f}")
     lim = r["system_limit"]
-    t.add_row(f"system env steps/s vs the limit of {lim['cores']} cores (env {r['bare_parts']['env_step_ms']:.2f} + "
-              f"encode {r['bare_parts']['encode_ms_per_image']:.2f} + {lim['updates_per_env_step']:.2f} updates: "
-              f"{lim['per_step_ms']:.2f} ms a step)", f"{max(s['env_steps_per_s'] for s in r['scaling']):.0f}",
-              f"{r['system_limit_steps_per_s']:.0f}", f"{r['system_efficiency']:.2f}")
+    t.add_row(f"system env steps/s vs the limit of {lim['cores']} cores, pooled over the bench (env "
+              f"{r['bare_parts']['env_step_ms']:.2f} + encode {r['bare_parts']['encode_ms_per_image']:.2f} + "
+              f"{lim['updates_per_env_step']:.2f} updates: {lim['per_step_ms']:.2f} ms a step)",
+              f"{max(s['env_steps_per_s'] for s in r['scaling']):.0f}", f"{r['system_limit_steps_per_s']:.0f}",
+              f"{r['system_efficiency_pooled']:.2f}")
+    near = next(s for s in r["scaling"] if [s["actors"], s["envs_per_actor"]] == r["system_efficiency_layout"])
+    t.add_row(f"system efficiency: the layout closest to the limit ({near['actors']} x {near['envs_per_actor']}) vs "
+              "the limit measured next to it", f"{near['env_steps_per_s']:.0f}", f"{near['limit_steps_per_s']:.0f}",
+              f"{r['system_efficiency']:.2f}")
     for s in r["scaling"]:
-        t.add_row(f"system, {s['actors']} actor(s) x {s['envs_per_actor']} env(s): steps/s | updates/s | lag mean",
-                  f"{s['env_steps_per_s']:.0f}", f"{s['updates_per_s']:.0f}", _f(s["policy_lag_mean"]))
+        t.add_row(f"system, {s['actors']} actor(s) x {s['envs_per_actor']} env(s): steps/s | updates/s | lag mean; "
+                  f"vs its limit", f"{s['env_steps_per_s']:.0f}", f"{s['updates_per_s']:.0f}",
+                  f"{_f(s['policy_lag_mean'])}; {s['efficiency']:.2f}")
     Console().print(t)
 
 
@@ -64,7 +70,7 @@ def plot(r: dict, path: Path) -> None:
 
     fig, axes = plt.subplots(1, 4, figsize=(17, 4))
     ratios = {"actor\noverhead": (r["actor_overhead_ratio"], 0.9), "learner": (r["learner_ratio"], 0.9),
-              "system vs\nlimit": (r["system_efficiency"], 0.85), "vs SB3\nsteps": (r["vs_sb3_steps_ratio"], 3.0)}
+              "system vs\nlimit": (r["system_efficiency"], 0.90), "vs SB3\nsteps": (r["vs_sb3_steps_ratio"], 3.0)}
     axes[0].bar(list(ratios), [v for v, _ in ratios.values()],
                 color=["tab:blue", "tab:orange", "tab:olive", "tab:green"])
     axes[0].scatter(list(ratios), [g for _, g in ratios.values()], marker="_", s=600, c="k", zorder=3, label="goal")
@@ -73,7 +79,8 @@ def plot(r: dict, path: Path) -> None:
     n = [f"{s['actors']}x{s['envs_per_actor']}" for s in r["scaling"]]
     axes[1].plot(n, [s["env_steps_per_s"] for s in r["scaling"]], "o-", label="env steps/s")
     axes[1].plot(n, [s["updates_per_s"] for s in r["scaling"]], "s-", label="updates/s")
-    axes[1].axhline(r["system_limit_steps_per_s"], ls=":", c="gray", label="limit of the cores")
+    axes[1].plot(n, [s["limit_steps_per_s"] for s in r["scaling"]], "_", ms=30, c="gray",
+                 label="limit of the cores, measured next to each")
     axes[1].axhline(r["sb3"]["env_steps_per_s"], ls="--", c="tab:red", label="SB3 env steps/s")
     axes[1].set_xlabel("actors x envs per actor")
     axes[1].legend()

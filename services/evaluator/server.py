@@ -6,8 +6,9 @@
 
 The block of scene seeds is fixed (`[evaluator] seed`, checked against the run's training seeds by the config),
 so every evaluation flies the same scenes and two evaluations of the same weights give the same figures. It runs
-at a lower CPU priority (`nice`) with one torch thread, and waits between evaluations long enough to stay within
-`max_cpu_share` of one core (a block of timeouts costs more than one of quick passes).
+at a lower CPU priority (`nice`: its threads and its session group) with one torch thread, and waits between
+evaluations long enough to stay within `max_cpu_share` of one core (a block of timeouts costs more than one of
+quick passes).
 A restart (`--resume`) reads evals.jsonl back: the best figure and the evaluation count survive it.
 """
 
@@ -27,6 +28,7 @@ from common.agent.actor import NetPolicy
 from common.agent.evaluate import best_of, better, evaluate
 from common.config import RunConfig
 from common.nets.vae import DepthEncoder
+from common.runtime.priority import lower_priority
 from common.service import ServiceShell, WeightsClient
 from common.sim.registration import MAX_EPISODE_STEPS
 from common.stats import StatsBoard, number
@@ -204,10 +206,11 @@ class EvaluatorServer:
 
 def run(config: RunConfig, connect: list[str], service_id: str = "0", resume: bool = False) -> None:
     """Run the evaluator until stopped."""
-    try:
-        os.nice(config.evaluator.nice)
-    except OSError as exc:
-        log.warning("evaluator: could not lower its priority (%s)", exc)
+    if config.evaluator.nice:
+        try:  # its threads and its session group (the scheduler shares the CPU between groups first)
+            lower_priority(os.getpid(), config.evaluator.nice)
+        except OSError as exc:
+            log.warning("evaluator: could not lower its priority (%s)", exc)
     torch.set_num_threads(config.evaluator.torch_threads)
     with ServiceShell("evaluator", service_id, config, connect) as shell:
         EvaluatorServer(shell, config, resume).serve()

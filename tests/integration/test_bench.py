@@ -35,9 +35,18 @@ def test_bench_tiny_budget(tmp_path):
         1e3 / results["bare_learner_updates_per_s"] * lim["updates_per_env_step"]
     assert lim["steps_per_s"] == pytest.approx(lim["cores"] * 1e3 / per_step)
     best = max(s["env_steps_per_s"] for s in results["scaling"])
-    assert results["system_efficiency"] == pytest.approx(best / lim["steps_per_s"])
+    assert results["system_efficiency_pooled"] == pytest.approx(best / lim["steps_per_s"])
     assert [(s["actors"], s["envs_per_actor"]) for s in results["scaling"]] == [(1, 1)]
     s = results["scaling"][0]
+    # each layout against the bare costs measured just before and just after it: the 2nd and 3rd of 4 here
+    assert len(results["bare_parts_runs"]) == len(results["bare_learner_runs"]) == 4
+    runs = results["bare_parts_runs"][1:3]
+    near = {k: sum(p[k] for p in runs) / 2 for k in ("env_step_ms", "encode_ms_per_image")}
+    near_ms = near["env_step_ms"] + near["encode_ms_per_image"] + \
+        1e3 / (sum(results["bare_learner_runs"][1:3]) / 2) * lim["updates_per_env_step"]
+    assert s["limit_steps_per_s"] == pytest.approx(lim["cores"] * 1e3 / near_ms)
+    assert s["efficiency"] == pytest.approx(s["env_steps_per_s"] / s["limit_steps_per_s"])
+    assert results["system_efficiency"] == s["efficiency"] and results["system_efficiency_layout"] == [1, 1]
     assert s["env_steps_per_s"] > 0 and s["updates_per_s"] > 0 and s["policy_lag_mean"] is not None
     assert results["actor_nice"] == 0
     for run in results["durability_runs"]["log"]:  # the share of the window the ingest waited for the disk
