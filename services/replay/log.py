@@ -178,6 +178,7 @@ class ReplayLog:
         self._reported = False  # the caller has seen `_error` (an append, flush or sync raised it)
         self._closed = False
         self._syncing = 0  # syncs fsyncing the segment's file: it is closed only after them
+        self._failed_segments: dict[int, OSError] = {}  # segments (the last few) a write or their close failed
         self.bytes_written = 0  # frame bytes written (a block written again at a commit counts once)
         self.writes = 0
         self.commits = 0
@@ -312,13 +313,16 @@ class ReplayLog:
     def sync(self, token: tuple[int, int]) -> None:
         """Wait until what :meth:`flush` handed over is written, then fsync it (outside the replay's lock:
         appends go on meanwhile). Raises the write error if a write failed: nothing may be called durable.
-        A rotation since the flush (a snapshot) wrote and fsync'ed it already, and closed that file."""
+        A rotation since the flush (a snapshot) wrote and fsync'ed it already, and closed that file (or failed
+        to: then that failure is raised)."""
         handed, segment = token
         with self._cv:
             while self._written < handed:
                 self._cv.wait()
             self._check()
-            if segment != self.segment:
+            if segment != self.segment:  # rotated since: written and fsync'ed then, unless that failed
+                if segment in self._failed_segments:
+                    raise self._failed_segments[segment]
                 self.commits += 1
                 return
             fd, self._syncing = self._fh, self._syncing + 1
@@ -348,17 +352,22 @@ class ReplayLog:
             self._hand_over()
             self._drain()
             error = self._error if not self._reported else None  # the old segment's: new one starts clean
-            failed = self._error is not None
+            failed = self._error  # seen by a caller or not: a commit flushed before this must not pass
             self._error, self._reported = None, False
             if self._fh is not None:
                 try:
-                    if failed:  # the segment ends torn where the failed write left it
+                    if failed is not None:  # the segment ends torn where the failed write left it
                         os.fsync(self._fh)
                     else:
                         self._end_segment()
                 except OSError as exc:
                     error = error or exc
+                    failed = failed or exc
                 self._close_segment()
+            if failed is not None:
+                self._failed_segments[self.segment] = failed
+                for old in [n for n in self._failed_segments if n < self.segment - 16]:
+                    del self._failed_segments[old]
             self.segment += 1
             self._recycle(self._cur)
             self._cur = self._staging(0)

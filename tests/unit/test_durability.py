@@ -422,3 +422,26 @@ def test_a_commit_whose_segment_was_rotated_since_its_flush_does_not_fsync_a_clo
     assert fsyncs == [] and log.commits == 1
     log.close()
     assert list(read_segments(tmp_path, 0)) == [b"x" * 10]
+
+
+def test_a_commit_whose_segment_a_failed_rotation_ended_raises_that_failure(tmp_path, monkeypatch):
+    log = ReplayLog(tmp_path, fresh=True)
+    log.append(b"x" * 10)
+    token = log.flush()
+    real, calls = os.fsync, []
+
+    def failing_once(fd):
+        calls.append(fd)
+        if len(calls) == 1:
+            raise OSError(5, os.strerror(5))  # the rotation's fsync of the old segment
+        return real(fd)
+
+    monkeypatch.setattr(os, "fsync", failing_once)
+    with pytest.raises(OSError, match="Input/output"):
+        log.rotate()
+    with pytest.raises(OSError, match="Input/output"):
+        log.sync(token)  # its frames may be on no disk: not durable
+    log.append(b"y" * 10)
+    log.sync(log.flush())  # the new segment is fine
+    log.close()
+    assert log.segment == 2
