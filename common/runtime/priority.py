@@ -57,3 +57,14 @@ def lower_priority(pid: int, nice: int) -> dict:
         except OSError as exc:
             log.warning("could not lower the session group's priority of process %d (%s)", pid, exc)
     return {"threads": sorted(threads), "autogroup": autogroup_nice(pid)}
+
+
+def lower_own_priority(nice: int, who: str) -> None:
+    """A service lowering itself as it starts (before the bus, whose threads then inherit it): every thread and
+    its session group to `nice`; nothing at 0; a refusal is logged, never fatal."""
+    if not nice:
+        return
+    try:
+        lower_priority(os.getpid(), nice)
+    except OSError as exc:
+        log.warning("%s: could not lower its priority (%s)", who, exc)

@@ -16,7 +16,6 @@ with policy_version -1; see `ActorCore`); a restarted actor flies its N again. S
 from __future__ import annotations
 
 import logging
-import os
 import secrets
 import threading
 import time
@@ -30,7 +29,7 @@ from common.agent.actor import ActorCore, NetPolicy, Noise
 from common.agent.spec import privileged_states, state_obs
 from common.config import RunConfig
 from common.nets.vae import DepthEncoder
-from common.runtime.priority import lower_priority
+from common.runtime.priority import lower_own_priority
 from common.service import RateMeter, ServiceShell, WeightsClient
 from common.wire import protocol
 from common.wire.protocol import ACT_DIM, FIELD_NAMES, TransitionBatch
@@ -276,11 +275,7 @@ class ActorServer:
 def run(config: RunConfig, connect: list[str], service_id: str = "0", resume: bool = False) -> None:
     """Run one actor until stopped. `service_id` is its index ("0", "1", ...)."""
     del resume  # actors keep no state of their own: weights come from the learner
-    if config.actor.nice:
-        try:  # before the bus: its threads inherit the priority
-            lower_priority(os.getpid(), config.actor.nice)
-        except OSError as exc:
-            log.warning("actor %s: could not lower its priority (%s)", service_id, exc)
+    lower_own_priority(config.actor.nice, f"actor {service_id}")
     torch.set_num_threads(config.actor.torch_threads)
     with ServiceShell("actor", service_id, config, connect) as shell:
         ActorServer(shell, int(service_id), config).serve()

@@ -28,7 +28,7 @@ from common.agent.actor import NetPolicy
 from common.agent.evaluate import best_of, better, evaluate
 from common.config import RunConfig
 from common.nets.vae import DepthEncoder
-from common.runtime.priority import lower_priority
+from common.runtime.priority import lower_own_priority
 from common.service import ServiceShell, WeightsClient
 from common.sim.registration import MAX_EPISODE_STEPS
 from common.stats import StatsBoard, number
@@ -206,11 +206,7 @@ class EvaluatorServer:
 
 def run(config: RunConfig, connect: list[str], service_id: str = "0", resume: bool = False) -> None:
     """Run the evaluator until stopped."""
-    if config.evaluator.nice:
-        try:  # its threads and its session group (the scheduler shares the CPU between groups first)
-            lower_priority(os.getpid(), config.evaluator.nice)
-        except OSError as exc:
-            log.warning("evaluator: could not lower its priority (%s)", exc)
+    lower_own_priority(config.evaluator.nice, "evaluator")  # threads and session group, as the actors
     torch.set_num_threads(config.evaluator.torch_threads)
     with ServiceShell("evaluator", service_id, config, connect) as shell:
         EvaluatorServer(shell, config, resume).serve()

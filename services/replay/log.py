@@ -320,18 +320,18 @@ class ReplayLog:
             while self._written < handed:
                 self._cv.wait()
             self._check()
-            if segment != self.segment:  # rotated since: written and fsync'ed then, unless that failed
-                if segment in self._failed_segments:
-                    raise self._failed_segments[segment]
-                self.commits += 1
-                return
-            fd, self._syncing = self._fh, self._syncing + 1
-        try:
-            os.fsync(fd)
-        finally:
-            with self._cv:
-                self._syncing -= 1
-                self._cv.notify_all()
+            rotated = segment != self.segment  # since the flush: written and fsync'ed then, unless that failed
+            if rotated and segment in self._failed_segments:
+                raise self._failed_segments[segment]
+            if not rotated:
+                fd, self._syncing = self._fh, self._syncing + 1
+        if not rotated:
+            try:
+                os.fsync(fd)
+            finally:
+                with self._cv:
+                    self._syncing -= 1
+                    self._cv.notify_all()
         self.commits += 1
 
     def _close_segment(self) -> None:

@@ -15,26 +15,16 @@ from common.runtime.priority import autogroup_nice
 
 
 @pytest.mark.slow
-def test_a_supervised_actor_reads_back_its_configured_niceness(tmp_path):
+@pytest.mark.parametrize("service, nice", [("actor", 3), ("evaluator", 7)])
+def test_a_supervised_service_reads_back_its_configured_niceness(tmp_path, service, nice):
     mine = autogroup_nice(os.getpid())
-    with ServiceRun(load_config(None), [("actor", "0")], tmp_path, "nice", actor={"nice": 3}) as run:
+    with ServiceRun(load_config(None), [(service, "0")], tmp_path, "nice", **{service: {"nice": nice}}) as run:
         pid = run.sup.children[0].pid
         assert pid is not None and pid != os.getpid()
         threads = {os.getpriority(os.PRIO_PROCESS, int(t)) for t in os.listdir(f"/proc/{pid}/task")}
-        # every thread at 3, the bus's (made after) included; a thread that asked for less keeps it (with EGL,
+        # every thread at `nice`, the bus's (made after) included; a thread that asked for less keeps it (with EGL,
         # Mesa's background queue runs at 19)
-        assert 3 in threads and min(threads) == 3, threads
-        if Path(f"/proc/{pid}/autogroup").exists():
-            assert autogroup_nice(pid) == 3
-    assert autogroup_nice(os.getpid()) == mine  # the supervisor's own group is left as it was
-
-
-@pytest.mark.slow
-def test_a_supervised_evaluator_yields_by_its_session_group_too(tmp_path):
-    with ServiceRun(load_config(None), [("evaluator", "0")], tmp_path, "nice-eval", evaluator={"nice": 7}) as run:
-        pid = run.sup.children[0].pid
-        assert pid is not None and pid != os.getpid()
-        threads = {os.getpriority(os.PRIO_PROCESS, int(t)) for t in os.listdir(f"/proc/{pid}/task")}
-        assert 7 in threads and min(threads) == 7, threads
+        assert nice in threads and min(threads) == nice, threads
         if Path(f"/proc/{pid}/autogroup").exists():  # os.nice alone left the group at 0: no yield across services
-            assert autogroup_nice(pid) == 7
+            assert autogroup_nice(pid) == nice
+    assert autogroup_nice(os.getpid()) == mine  # the supervisor's own group is left as it was
