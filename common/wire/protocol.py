@@ -690,6 +690,7 @@ class Flow(NamedTuple):
     actors: dict[str, ActorMark]
     page: int = 0  # the marks are split over `pages` messages: actor a's mark is in page flow_page(a, pages)
     pages: int = 1
+    inserted: int = 0  # rows the run has taken in, ever (its env steps: the actors' share of --max-steps)
 
 
 MAX_FLOW_ACTORS = MAX_STATS_FIELDS - 8  # marks in one flow message (a msgpack map the decoder bounds)
@@ -714,13 +715,15 @@ def paginate_marks(actors: Mapping[str, ActorMark]) -> list[dict[str, ActorMark]
 
 
 def encode_flow(insert_ok: bool, size: int, epoch: int = 0, actors: Mapping[str, ActorMark] | None = None,
-                page: int = 0, pages: int = 1) -> bytes:
-    """Replay -> actors: whether inserts are welcome now, the stored item count, and per actor the
-    received and durable watermarks (actors resend what is not durable yet after a replay restart).
+                page: int = 0, pages: int = 1, inserted: int | None = None) -> bytes:
+    """Replay -> actors: whether inserts are welcome now, the stored item count, the rows taken in ever
+    (`inserted`, default `size`), and per actor the received and durable watermarks (actors resend what is
+    not durable yet after a replay restart).
     More actors than MAX_FLOW_ACTORS go out in several messages (`paginate_marks`), page of pages."""
+    inserted = size if inserted is None else inserted
     if type(insert_ok) is not bool:
         raise ValueError(f"insert_ok: expected a bool, got {insert_ok!r}")
-    for name, x in (("size", size), ("epoch", epoch)):
+    for name, x in (("size", size), ("epoch", epoch), ("inserted", inserted)):
         if type(x) is not int or not 0 <= x <= _INT_MAX:
             raise ValueError(f"{name}: expected an int >= 0, got {x!r}")
     if type(pages) is not int or type(page) is not int or not 0 <= page < pages <= MAX_FLOW_PAGES:
@@ -729,7 +732,7 @@ def encode_flow(insert_ok: bool, size: int, epoch: int = 0, actors: Mapping[str,
     if len(actors) > MAX_FLOW_ACTORS:
         raise ValueError(f"actors: at most {MAX_FLOW_ACTORS} actors per flow message, got {len(actors)}")
     marks = {_check_name("actor id", a): _check_mark(a, m) for a, m in actors.items()}
-    body = {"insert_ok": insert_ok, "size": size, "epoch": epoch, "actors": marks}
+    body = {"insert_ok": insert_ok, "size": size, "epoch": epoch, "actors": marks, "inserted": inserted}
     if pages > 1:
         body.update(page=page, pages=pages)
     return _pack("flow", body)
@@ -761,7 +764,9 @@ def decode_flow_state(payload: bytes) -> Flow:
         actors[a] = ActorMark(*m)
     pages = _get_int(msg, "pages", 1, MAX_FLOW_PAGES) if "pages" in msg else 1
     page = _get_int(msg, "page", 0, pages - 1) if "page" in msg else 0
-    return Flow(ok, _get_int(msg, "size", 0, _INT_MAX), _get_int(msg, "epoch", 0, _INT_MAX), actors, page, pages)
+    size = _get_int(msg, "size", 0, _INT_MAX)
+    inserted = _get_int(msg, "inserted", 0, _INT_MAX) if "inserted" in msg else size
+    return Flow(ok, size, _get_int(msg, "epoch", 0, _INT_MAX), actors, page, pages, inserted)
 
 
 def decode_flow(payload: bytes) -> tuple[bool, int]:

@@ -160,6 +160,12 @@ class ActorServer:
         self._flow_sub = shell.session.declare_subscriber(shell.keys.flow, self._on_flow)
         self.steps = RateMeter()
         self.throttled_s = 0.0
+        self.max_steps = config.max_steps
+        self.run_actors = max(1, config.actors)
+        # With --max-steps, the rows this actor may still add (its own stream index): its share of what the run
+        # has left, set at each flow message. None until the first one, when the actor does not step.
+        self.budget_seq: int | None = None
+        self.budget_wait_s = 0.0
         self._seed = config.seed * 10_000 + actor_index * 100
 
     def _on_flow(self, sample) -> None:
@@ -189,6 +195,8 @@ class ActorServer:
         self.replay_received = received
         if ours:
             w.acknowledge(mark.durable)
+        if self.max_steps:
+            self.share_budget(flow.inserted, received)
         now = time.monotonic()
         if flow.epoch != self._replay_epoch:
             if self._replay_epoch:
@@ -204,6 +212,18 @@ class ActorServer:
             rows = w.resend(received)
             self._last_resend = now
             log.warning("actor %s: the replay did not get rows from %d on; resent %d", w.actor_id, received, rows)
+
+    def share_budget(self, inserted: int, received: int) -> None:
+        """--max-steps counts the rows the replay has taken in: what the run has left, less this actor's rows on
+        the way, is split evenly over the run's actors until the next flow message (a quarter second), so the run
+        stops within a step or two of its budget instead of a stats interval and a shutdown later."""
+        w = self.writer
+        mine = w.seq + w.n
+        left = self.max_steps - inserted - max(0, mine - received)
+        self.budget_seq = mine + max(0, -(-left // self.run_actors))
+
+    def at_budget(self) -> bool:
+        return self.max_steps > 0 and (self.budget_seq is None or self.writer.seq + self.writer.n >= self.budget_seq)
 
     def catch_up(self, replay_rows: int) -> None:
         """Count the run's env steps before this actor began (the replay's rows, one a step, shared over every
@@ -223,6 +243,7 @@ class ActorServer:
             "not_durable": self.writer.backlog_rows,
             "blocked_s": self.blocked_s,
             "throttled_s": self.throttled_s,
+            "budget_wait_s": self.budget_wait_s,
         }
 
     def serve(self) -> None:
@@ -246,6 +267,14 @@ class ActorServer:
                 t0 = time.perf_counter()
                 stop.wait(0.01)
                 self.throttled_s += time.perf_counter() - t0
+                self.shell.maybe_publish_stats(self.stats)
+                continue
+            if self.at_budget():  # --max-steps: the run's steps are taken (or not known yet); send what we hold
+                self.writer.flush()
+                last_flush = time.monotonic()
+                t0 = time.perf_counter()
+                stop.wait(0.02)
+                self.budget_wait_s += time.perf_counter() - t0
                 self.shell.maybe_publish_stats(self.stats)
                 continue
             batch = core.step()

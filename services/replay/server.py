@@ -387,7 +387,8 @@ class ReplayServer:
         try:
             with self.lock:
                 pages = protocol.paginate_marks(self.tracker.marks())
-                payloads = [protocol.encode_flow(self._insert_ok, self.buffer.size, self.epoch, marks, i, len(pages))
+                payloads = [protocol.encode_flow(self._insert_ok, self.buffer.size, self.epoch, marks, i, len(pages),
+                                                self.buffer.total_inserted)
                             for i, marks in enumerate(pages)]
                 self.flow_pages = len(pages)
         except (ValueError, TypeError, OverflowError) as exc:

@@ -23,7 +23,7 @@ def test_a_tiny_distributed_experiment_writes_every_output_and_keeps_finished_ru
     assert first.returncode == 0, first.stderr[-3000:]
     assert json.loads(first.stdout.strip().splitlines()[-1])["runner"] == "distributed"
     done = json.loads((out / "runs" / "squeezable-s0" / "done.json").read_text())
-    assert done["runner"] == "distributed" and done["run"] == "tiny-squeezable-s0" and 700 <= done["env_steps"] < 1000
+    assert done["runner"] == "distributed" and done["run"] == "tiny-squeezable-s0" and 700 <= done["env_steps"] < 720
     assert done["heldout"]["episodes"] == 2 and done["test_seed"] == 2_000_000  # the test block
     assert done["wall_s"] > 0 and done["evals"] and all(e["train_wall_s"] >= 0 for e in done["evals"])
     pol = load_policy(out / "squeezable.pt")

@@ -165,6 +165,15 @@ def test_flow_round_trip():
         P.encode_flow(1, 5)
     with pytest.raises(ProtocolError, match="insert_ok"):
         P.decode_flow(repack({**raw(P.encode_flow(True, 1)), "insert_ok": 1}))
+    # the rows taken in ever: the budget the actors share; a flow without it reads its size
+    assert P.decode_flow_state(P.encode_flow(True, 50, inserted=7000)).inserted == 7000
+    assert P.decode_flow_state(P.encode_flow(True, 50)).inserted == 50
+    assert P.decode_flow_state(repack({k: v for k, v in raw(P.encode_flow(True, 9)).items()
+                                       if k != "inserted"})).inserted == 9
+    with pytest.raises(ValueError, match="inserted"):
+        P.encode_flow(True, 5, inserted=-1)
+    with pytest.raises(ProtocolError, match="inserted"):
+        P.decode_flow_state(repack({**raw(P.encode_flow(True, 1)), "inserted": "many"}))
 
 
 def test_control_round_trip():
