@@ -362,7 +362,11 @@ def system_figures(base: RunConfig, tmp: Path, actors: int, seconds: float, secu
         run.wait(lambda: number(run.stats("learner"), "updates") > 20, 240)
         fields = {f"a{i}": ("actor", str(i), "env_steps") for i in range(actors)}
         fields.update(updates=("learner", "0", "updates"), inserts=("replay", "0", "total_inserted"),
-                      sampled=("replay", "0", "total_sampled"))
+                      sampled=("replay", "0", "total_sampled"), learner_wait=("learner", "0", "wait_s"))
+        # the share of the window each side waited for the other (the limiter): the learner for rows, the actors
+        # for the learner (throttled) or for the replay's durable marks (blocked)
+        for c, counter in (("t", "throttled_s"), ("b", "blocked_s")):
+            fields.update({f"{c}{i}": ("actor", str(i), counter) for i in range(actors)})
         before = _cpu_counters()
         w = run.window(seconds, fields)
         after = _cpu_counters()
@@ -383,6 +387,9 @@ def system_figures(base: RunConfig, tmp: Path, actors: int, seconds: float, secu
             "idle_cores": idle,
             "policy_lag_mean": lrn.get("lag_mean"),
             "policy_lag_max": lrn.get("lag_max"),
+            "learner_wait_share": w["learner_wait"],
+            "actor_throttled_share": sum(w[f"t{i}"] for i in range(actors)) / actors,
+            "actor_blocked_share": sum(w[f"b{i}"] for i in range(actors)) / actors,
         }
 
 

@@ -249,9 +249,10 @@ class ActorConfig:
     weights_pull: bool = False
     vae_path: str = ""  # empty: the shipped VAE for env.depth_shape
     # the actor's CPU priority, its threads' and its session group's (`common.runtime.priority`): each service
-    # leads a session of its own, and the kernel's autogroups share the cores between them first; 5 on a 2-core
-    # host gave the learner, which paces a run, enough more to make a 2-actor run 20 % faster (README)
-    nice: int = 0
+    # leads a session of its own, and the kernel's autogroups share the cores between them first. At 0 the actors
+    # took the learner's core while the limiter then throttled them, and a core sat idle (0.15-0.22 of the machine
+    # in the bench's 2x4 layout); at 5 none did, and the layout ran 7-17 % faster in turns (README). 0: leave it.
+    nice: int = 5
 
 
 @dataclass(frozen=True)
@@ -451,11 +452,9 @@ PRESETS["mac-state"] = {**PRESETS["mac"], "env.obs_mode": "state", "actor.envs_p
 # The recipe from pixels (`make up`'s): the `mac` rules and TD3, an asymmetric actor-critic (the critics read the
 # privileged state, the actor depth latents, xi and proprioception).
 # The evaluator flies the training episodes' 400-step limit (a success takes about 100 steps; the final figures,
-# `mac eval`, keep the paper's 1 000). The actors run at nice 5 (threads and session group): the learner paces this
-# recipe, and on 2 cores that made a 2-actor run 20 % faster and left no core idle in the learner-bound layouts
-# (README, "the last 10 %").
+# `mac eval`, keep the paper's 1 000). Its actors run at nice 5, as every run's do by default (`actor.nice`).
 PRESETS["pixels"] = {**PRESETS["mac"], "env.proprio": True, "agent.asymmetric": True,
-                     "evaluator.max_episode_steps": 400, "actor.nice": 5}
+                     "evaluator.max_episode_steps": 400}
 
 
 def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None,

@@ -48,7 +48,9 @@ def test_bench_tiny_budget(tmp_path):
     assert s["efficiency"] == pytest.approx(s["env_steps_per_s"] / s["limit_steps_per_s"])
     assert results["system_efficiency"] == s["efficiency"] and results["system_efficiency_layout"] == [1, 1]
     assert s["env_steps_per_s"] > 0 and s["updates_per_s"] > 0 and s["policy_lag_mean"] is not None
-    assert results["actor_nice"] == 0
+    assert results["actor_nice"] == 5  # the default
+    for k in ("learner_wait_share", "actor_throttled_share", "actor_blocked_share"):  # shares of the window
+        assert 0.0 <= s[k] <= 1.05, (k, s[k])
     for run in results["durability_runs"]["log"]:  # the share of the window the ingest waited for the disk
         assert run["log_wait_share"] >= 0.0 and run["log_direct"] in (True, False)
     assert all(run["log_wait_share"] == 0.0 for run in results["durability_runs"]["no_log"])

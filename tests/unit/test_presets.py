@@ -51,7 +51,7 @@ def test_the_policy_input_size_follows_the_observation_settings():
 
 def test_the_pixels_recipe_lowers_its_actors_and_a_file_can_take_that_back(tmp_path):
     assert load_config(preset="pixels").actor.nice == 5
-    assert load_config(None).actor.nice == 0  # the plain default leaves priorities alone
+    assert load_config(None).actor.nice == 5  # every run's actors yield to the learner that paces it
     f = tmp_path / "c.toml"
     f.write_text("[actor]\nnice = 0\n")
     assert load_config(f, preset="pixels").actor.nice == 0

@@ -68,7 +68,7 @@ def test_out_of_range_is_refused_and_a_gone_process_is_an_error():
 def test_actor_nice_is_range_checked():
     from common.config import ConfigError, load_config
 
-    assert load_config(None).actor.nice == 0  # off unless asked
-    assert load_config(None, {"actor.nice": 5}).actor.nice == 5
+    assert load_config(None).actor.nice == 5  # the actors yield to the learner by default
+    assert load_config(None, {"actor.nice": 0}).actor.nice == 0  # 0 leaves priorities alone
     with pytest.raises(ConfigError, match="actor.nice"):
         load_config(None, {"actor.nice": 20})
