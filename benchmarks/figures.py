@@ -347,14 +347,15 @@ def _cpu_counters() -> tuple[int, int] | None:
 
 
 def system_figures(base: RunConfig, tmp: Path, actors: int, seconds: float, secure: bool = False,
-                   envs_per_actor: int | None = None) -> dict:
+                   envs_per_actor: int | None = None, error_buffer: float | None = None) -> dict:
     """The whole program (replay, learner, N actors of `envs_per_actor` envs each, default the config's) at
-    its configured update-to-data ratio (`secure`: over mutual TLS with access control)."""
+    its configured update-to-data ratio (`secure`: over mutual TLS with access control). `error_buffer`: the
+    limiter's window, default a narrow one."""
     envs = envs_per_actor or base.actor.envs_per_actor
     layout = [("replay", "0"), ("learner", "0")] + [("actor", str(i)) for i in range(actors)]
     # A narrow limiter window, so that the measured window runs at the configured update-to-data ratio.
     ag = base.agent
-    narrow = max(ag.samples_per_insert * base.actor.publish_batch * 2, 4 * ag.batch_size)
+    narrow = error_buffer or max(ag.samples_per_insert * base.actor.publish_batch * 2, 4 * ag.batch_size)
     name = f"bench-system-{actors}x{envs}" + ("-tls" if secure else "")
     with ServiceRun(base, layout, tmp, name, secure=secure, actor={"envs_per_actor": envs},
                     replay={"snapshot_interval_s": 0.0}, agent={"error_buffer": narrow, "min_size_to_sample": 500},
