@@ -18,56 +18,65 @@ def cpu(pid):
     return (int(t[11]) + int(t[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def system_2x4(cfg, name: str) -> ServiceRun:
+    """The bench's 2x4 layout at its narrow limiter window (as `benchmarks.figures.system_figures` runs it)."""
+    tmp = Path(tempfile.mkdtemp(prefix=f"mac-{name}-"))
+    layout = [("replay", "0"), ("learner", "0"), ("actor", "0"), ("actor", "1")]
+    ag = cfg.agent
+    narrow = max(ag.samples_per_insert * cfg.actor.publish_batch * 2, 4 * ag.batch_size)
+    return ServiceRun(
+        cfg,
+        layout,
+        tmp,
+        name,
+        actor={"envs_per_actor": 4},
+        replay={"snapshot_interval_s": 0.0},
+        agent={"error_buffer": narrow, "min_size_to_sample": 500},
+        learner={"checkpoint_interval_s": 0.0},
+    )
 
-cfg = load_config(sys.argv[1] if len(sys.argv) > 1 else None)
-parts = bare_env_and_encode(cfg, 1000)
-upd = bare_learner_updates_per_s(cfg, 1000)
-tmp = Path(tempfile.mkdtemp(prefix="mac-cpu-"))
-layout = [("replay", "0"), ("learner", "0"), ("actor", "0"), ("actor", "1")]
-ag = cfg.agent
-narrow = max(ag.samples_per_insert * cfg.actor.publish_batch * 2, 4 * ag.batch_size)
-with ServiceRun(
-    cfg,
-    layout,
-    tmp,
-    "cpu-split",
-    actor={"envs_per_actor": 4},
-    replay={"snapshot_interval_s": 0.0},
-    agent={"error_buffer": narrow, "min_size_to_sample": 500},
-    learner={"checkpoint_interval_s": 0.0},
-) as run:
-    run.wait(lambda: number(run.stats("learner"), "updates") > 20, 240)
-    time.sleep(3)
-    pids = {f"{c.service}/{c.id}": c.proc.pid for c in run.sup.children}
-    pids["bench (router, supervisor)"] = os.getpid()
 
-    def counters():
-        return (
-            {k: cpu(p) for k, p in pids.items()},
-            sum(number(run.stats("actor", str(i)), "env_steps") for i in (0, 1)),
-            number(run.stats("learner"), "updates"),
-            time.monotonic(),
-        )
+def main() -> None:
+    cfg = load_config(sys.argv[1] if len(sys.argv) > 1 else None)
+    parts = bare_env_and_encode(cfg, 1000)
+    upd = bare_learner_updates_per_s(cfg, 1000)
+    with system_2x4(cfg, "cpu-split") as run:
+        run.wait(lambda: number(run.stats("learner"), "updates") > 20, 240)
+        time.sleep(3)
+        pids = {f"{c.service}/{c.id}": c.proc.pid for c in run.sup.children}
+        pids["bench (router, supervisor)"] = os.getpid()
 
-    a = counters()
-    time.sleep(20)
-    b = counters()
-    dt = b[3] - a[3]
-    share = {k: (b[0][k] - a[0][k]) / dt for k in pids}
-    steps = (b[1] - a[1]) / dt
-    updates = (b[2] - a[2]) / dt
-    actors_cpu = share["actor/0"] + share["actor/1"]
-    out = {
-        "config": sys.argv[1] if len(sys.argv) > 1 else None,
-        "bare": parts,
-        "bare_updates_per_s": upd,
-        "cpu_share": share,
-        "env_steps_per_s": steps,
-        "updates_per_s": updates,
-        "actor_cpu_ms_per_env_step": 1e3 * actors_cpu / steps,
-        "bare_env_plus_encode_ms": parts["env_step_ms"] + parts["encode_ms_per_image"],
-        "learner_cpu_ms_per_update": 1e3 * share["learner/0"] / updates,
-        "bare_update_ms": 1e3 / upd,
-        "total_cpu": sum(share.values()),
-    }
-    print(json.dumps(out), flush=True)
+        def counters():
+            return (
+                {k: cpu(p) for k, p in pids.items()},
+                sum(number(run.stats("actor", str(i)), "env_steps") for i in (0, 1)),
+                number(run.stats("learner"), "updates"),
+                time.monotonic(),
+            )
+
+        a = counters()
+        time.sleep(20)
+        b = counters()
+        dt = b[3] - a[3]
+        share = {k: (b[0][k] - a[0][k]) / dt for k in pids}
+        steps = (b[1] - a[1]) / dt
+        updates = (b[2] - a[2]) / dt
+        actors_cpu = share["actor/0"] + share["actor/1"]
+        out = {
+            "config": sys.argv[1] if len(sys.argv) > 1 else None,
+            "bare": parts,
+            "bare_updates_per_s": upd,
+            "cpu_share": share,
+            "env_steps_per_s": steps,
+            "updates_per_s": updates,
+            "actor_cpu_ms_per_env_step": 1e3 * actors_cpu / steps,
+            "bare_env_plus_encode_ms": parts["env_step_ms"] + parts["encode_ms_per_image"],
+            "learner_cpu_ms_per_update": 1e3 * share["learner/0"] / updates,
+            "bare_update_ms": 1e3 / upd,
+            "total_cpu": sum(share.values()),
+        }
+        print(json.dumps(out), flush=True)
+
+
+if __name__ == "__main__":
+    main()
