@@ -77,6 +77,11 @@ class TransitionWriter:
         return self.backlog_rows >= self.resend_rows
 
     @property
+    def added(self) -> int:
+        """Stream index past the last row added: published rows and those waiting in the preallocated ones."""
+        return self.seq + self.n
+
+    @property
     def base(self) -> int:
         return self.backlog[0][0] if self.backlog else self.seq
 
@@ -217,13 +222,20 @@ class ActorServer:
         """--max-steps counts the rows the replay has taken in: what the run has left, less this actor's rows on
         the way, is split evenly over the run's actors until the next flow message (a quarter second), so the run
         stops within a step or two of its budget instead of a stats interval and a shutdown later."""
-        w = self.writer
-        mine = w.seq + w.n
+        mine = self.writer.added
         left = self.max_steps - inserted - max(0, mine - received)
         self.budget_seq = mine + max(0, -(-left // self.run_actors))
 
     def at_budget(self) -> bool:
-        return self.max_steps > 0 and (self.budget_seq is None or self.writer.seq + self.writer.n >= self.budget_seq)
+        return self.max_steps > 0 and (self.budget_seq is None or self.writer.added >= self.budget_seq)
+
+    def pause(self, seconds: float) -> float:
+        """Wait instead of stepping (stats still go out); returns the time waited."""
+        t0 = time.perf_counter()
+        self.shell.stop.wait(seconds)
+        waited = time.perf_counter() - t0
+        self.shell.maybe_publish_stats(self.stats)
+        return waited
 
     def catch_up(self, replay_rows: int) -> None:
         """Count the run's env steps before this actor began (the replay's rows, one a step, shared over every
@@ -258,24 +270,15 @@ class ActorServer:
                 log.debug("actor %s: weights version %d", self.shell.id, update[0])
             self.sync_with_replay()
             if self.writer.full_backlog():  # the replay has not made our rows durable: wait for it
-                t0 = time.perf_counter()
-                stop.wait(0.02)
-                self.blocked_s += time.perf_counter() - t0
-                self.shell.maybe_publish_stats(self.stats)
+                self.blocked_s += self.pause(0.02)
                 continue
             if not self.insert_ok:
-                t0 = time.perf_counter()
-                stop.wait(0.01)
-                self.throttled_s += time.perf_counter() - t0
-                self.shell.maybe_publish_stats(self.stats)
+                self.throttled_s += self.pause(0.01)
                 continue
             if self.at_budget():  # --max-steps: the run's steps are taken (or not known yet); send what we hold
                 self.writer.flush()
                 last_flush = time.monotonic()
-                t0 = time.perf_counter()
-                stop.wait(0.02)
-                self.budget_wait_s += time.perf_counter() - t0
-                self.shell.maybe_publish_stats(self.stats)
+                self.budget_wait_s += self.pause(0.02)
                 continue
             batch = core.step()
             self.steps.add(len(core.envs))
