@@ -237,6 +237,22 @@ class CapacityRun:
                 pub.put(payload)
             run.wait(lambda: number(run.stats("replay"), "total_inserted") >= rows, 60)
 
+    def settle(self, timeout_s: float = 300.0) -> float | None:
+        """Wait until the learner updates again (fresh stats, 20 more updates): a step past capacity leaves the
+        replay resends to take in and the learner starved (at 1 024 synthetic actors: 1.6 million rows resent, no
+        update for the whole window), and the next ladder must start from a system that serves. Returns the
+        seconds it took, or None when it did not settle in `timeout_s` (logged; the next ladder measures it so)."""
+        svc, t0 = self.service, time.monotonic()
+        try:
+            svc.wait(lambda: number(svc.stats("learner"), "time") > time.time() - 5, timeout_s)
+            before = number(svc.stats("learner"), "updates")
+            svc.wait(lambda: number(svc.stats("learner"), "updates") >= before + 20,
+                     max(1.0, timeout_s - (time.monotonic() - t0)))
+        except RuntimeError:
+            log.warning("capacity: the learner did not update again within %.0f s", timeout_s)
+            return None
+        return time.monotonic() - t0
+
     def _point(self) -> dict:
         """Counters of the replay and the learner as their latest stats carry them, and CPU seconds now."""
         rp, ln = self.service.stats("replay"), self.service.stats("learner")
@@ -421,12 +437,17 @@ def run_capacity(config: RunConfig, budget: CapacityBudget, steps_per_s: float =
     try:
         with CapacityRun(config, budget, tmp, steps_per_s, honour_flow, learner_nice) as run:
             tr = _ladder(run, budget.transitions_ladder, "cap", True, _transitions_failed, progress)
+            settle_s = run.settle()
             wt = _ladder(run, budget.weights_ladder, "w", False, _weights_failed, progress)
             cfg, nice_read = run.service.config, run.learner_nice_read
     finally:  # the durable log of every step
         shutil.rmtree(tmp, ignore_errors=True)
+    for name, ladder in (("transitions", tr), ("weights", wt)):
+        if not ladder["steps"]:  # nothing to fit a model to: say why rather than fail on an empty list
+            raise RuntimeError(f"capacity: the {name} ladder measured no step (stopped by {ladder['stopped_by']}: "
+                               f"{ladder['open_failed']})")
     out = summarise(tr, wt, budget, cfg, steps_per_s, honour_flow, time.monotonic() - t0)
-    out.update(learner_nice=learner_nice, learner_threads_nice=nice_read["threads"],
+    out.update(settle_s=settle_s, learner_nice=learner_nice, learner_threads_nice=nice_read["threads"],
                learner_autogroup_nice=nice_read["autogroup"])
     return out
 

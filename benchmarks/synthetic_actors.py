@@ -17,7 +17,8 @@ its actors at the nominal env rate (`steps_per_s` rows a second each, staggered)
 publish latency (BLOCK: a congested router makes it wait). Like real actors they keep what the replay has not
 made durable and resend what it did not receive (a batch its admission refused leaves a gap that holds back
 every later one until the resend), but they keep at most MAX_KEPT_ROWS (not the config's resend_buffer), so
-that hundreds of them fit in one process; a full backlog holds an actor back as it does a real one.
+that hundreds of them fit in one process; a full backlog holds an actor back as it does a real one. An actor
+opened with a publisher makes its first put at once (a publisher's first put is its dearest, see `_worker`).
 """
 
 from __future__ import annotations
@@ -243,8 +244,15 @@ class SyntheticActor:
             out, self.arrivals = self.arrivals, []
         return out
 
-    def close(self) -> None:
-        self.session.close()
+    def close(self) -> bool:
+        """Close the session; False when Zenoh's close timed out (the router swamped, as by a ladder's step of
+        1 024 sessions): the session is dropped with this object, and the other actors still close."""
+        try:
+            self.session.close()
+        except zenoh.ZError as exc:
+            log.debug("synthetic actor %s: close failed: %s", self.id, exc)
+            return False
+        return True
 
 
 def drive(actors: list[SyntheticActor], rows: TransitionBatch, seconds: float, steps_per_s: float,
@@ -325,10 +333,20 @@ def _worker(conn, endpoint: str, run: str, obs_dim: int, state_dim: int, publish
         try:
             if cmd == "open":
                 t0 = time.perf_counter()
-                for aid in args["ids"]:
-                    actors[aid] = SyntheticActor(aid, endpoint, run, shared, args["transitions"], resend_rows,
-                                                 pull=pull_s > 0)
-                conn.send({"open_s": time.perf_counter() - t0})
+                new = []
+                for aid in args["ids"]:  # each kept as it opens: a later one failing leaves them to close
+                    new.append(SyntheticActor(aid, endpoint, run, shared, args["transitions"], resend_rows,
+                                              pull=pull_s > 0))
+                    actors[aid] = new[-1]
+                t1 = time.perf_counter()
+                # Each new publisher's first put here, before any measured window: a first put costs this process
+                # 14-19 ms of CPU in Zenoh's threads and blocks meanwhile (steady puts: under 1 ms), so a step that
+                # opened 128 actors at once spent its first 3 s late on its schedule. A real actor pays that once,
+                # on its own host, not the services measured.
+                for a in new:
+                    if a.pub is not None:
+                        a.publish(rows)
+                conn.send({"open_s": t1 - t0, "first_puts_s": time.perf_counter() - t1})
             elif cmd == "drive":
                 for a in actors.values():
                     a.take_arrivals()  # arrivals (and asks) before the window are not its own
@@ -341,14 +359,11 @@ def _worker(conn, endpoint: str, run: str, obs_dim: int, state_dim: int, publish
                 out["message_bytes"] = len(protocol.encode_transitions("x" * 8, rows, protocol.Stream(1, 0, 0)))
                 conn.send(out)
             elif cmd == "close":
-                for aid in args["ids"]:
-                    if aid in actors:
-                        actors.pop(aid).close()
-                conn.send({})
+                closed = [actors.pop(aid).close() for aid in args["ids"] if aid in actors]
+                conn.send({"close_failed": closed.count(False)})
             elif cmd == "stop":
-                for a in actors.values():
-                    a.close()
-                conn.send({})
+                closed = [a.close() for a in actors.values()]
+                conn.send({"close_failed": closed.count(False)})
                 return
             else:
                 conn.send({"error": f"unknown command {cmd!r}"})
@@ -383,14 +398,16 @@ class ActorPool:
     def _all(self, cmd: str, args_for) -> list[dict]:
         for k, c in enumerate(self.conns):
             c.send((cmd, args_for(k)))
-        out = []
-        for k, c in enumerate(self.conns):
+        out, errors = [], []
+        for k, c in enumerate(self.conns):  # every answer read, so that the next command reads its own
             if not c.poll(600):
                 raise RuntimeError(f"synthetic actor process {k} did not answer {cmd!r} in 600 s")
             r = c.recv()
             if "error" in r:
-                raise RuntimeError(f"synthetic actor process {k}: {r['error']}")
+                errors.append(f"synthetic actor process {k}: {r['error']}")
             out.append(r)
+        if errors:
+            raise RuntimeError("; ".join(errors))
         return out
 
     def open(self, ids: list[str], transitions: bool) -> float:
@@ -408,9 +425,11 @@ class ActorPool:
 
     def close(self, ids: list[str]) -> None:
         per = [[a for a in ids if self.where.get(a) == k] for k in range(len(self.conns))]
-        self._all("close", lambda k: {"ids": per[k]})
+        failed = sum(r["close_failed"] for r in self._all("close", lambda k: {"ids": per[k]}))
         for a in ids:
             self.where.pop(a, None)
+        if failed:
+            log.warning("synthetic actors: %d of %d sessions timed out closing (dropped instead)", failed, len(ids))
 
     def stop(self) -> None:
         for k, c in enumerate(self.conns):

@@ -31,6 +31,7 @@ from common.wire.protocol import Keys
 log = logging.getLogger(__name__)
 
 MODES = ("peer", "client", "router")
+ROUTER_MAX_SESSIONS = 4096  # client sessions a router takes at once (benchmarks.capacity's ladder goes to 1 024)
 _ENDPOINT_RE = re.compile(r"(tcp|udp|tls|quic|ws|unixsock-stream)/\S+")
 _WILDCARD_HOSTS = ("0.0.0.0", "[::]")
 _log_initialised = False
@@ -128,7 +129,13 @@ def zenoh_config(
         "connect/endpoints": connect_eps,
         "scouting/multicast/enabled": bool(multicast),
         "scouting/gossip/enabled": bool(gossip),
+        # Zenoh's shared-memory transport is on by default, and its handshake takes a counter from a fixed segment
+        # for every session: a router refused its 352nd client session on this machine ("No available SHM
+        # counters"). MAC puts bytes, never shared-memory buffers, so it is off on every session.
+        "transport/shared_memory/enabled": False,
     }
+    if mode == "router":  # Zenoh's default is 1 000: fewer than the replay's actors (replay.max_actors) + services
+        settings["transport/unicast/max_sessions"] = ROUTER_MAX_SESSIONS
     if tls is not None:
         settings.update({
             "transport/link/protocols": ["tls"],

@@ -85,6 +85,31 @@ def test_config_is_explicit_and_loopback_only():
         bus.zenoh_config(connect="tcp/127.0.0.1:7447")
 
 
+def test_a_router_takes_hundreds_of_client_sessions():
+    """Zenoh's shared-memory handshake (on by default) made a router refuse its 352nd client session; with it off a
+    router takes the replay's actors and more (Zenoh's own default cap is 1 000)."""
+    endpoint = bus.free_tcp_endpoint()
+    cfg = bus.zenoh_config(mode="router", listen=[endpoint])
+    assert json.loads(cfg.get_json("transport/shared_memory/enabled")) is False
+    assert json.loads(cfg.get_json("transport/unicast/max_sessions")) == bus.ROUTER_MAX_SESSIONS >= 2048
+    router = bus.open_session(mode="router", listen=[endpoint])
+    clients = []
+    try:
+        for _ in range(400):
+            clients.append(bus.open_session(mode="client", connect=[endpoint]))
+        got = Inbox()
+        sub = clients[0].declare_subscriber(KEYS.stats("probe", "0"), got)
+        pub = clients[-1].declare_publisher(KEYS.stats("probe", "0"), congestion_control=BLOCK)
+        bus.wait_matched(pub, KEYS.stats("probe", "0"))
+        pub.put(b"hello")  # the 400th session still reaches the first through the router
+        assert got.expect(1)[0][1] == b"hello"
+        sub.undeclare()
+    finally:
+        for c in clients:
+            c.close()
+        router.close()
+
+
 def test_transitions_put_subscribe_round_trip(two_peers):
     replay, actor = two_peers
     inbox = Inbox()

@@ -67,6 +67,7 @@ def test_capacity_tiny_budget(tmp_path, capsys, monkeypatch):
     # every thread of the learner, and its session group where the kernel has them, read back the niceness asked
     assert r["learner_nice"] == 5 and r["learner_threads_nice"] == [5]
     assert r["learner_autogroup_nice"] in (5, None) and r["actor_processes"] == TINY.processes
+    assert _rate(r["settle_s"]) and r["settle_s"] < 60  # between the ladders the learner updated again
     for s in ts:
         assert s["offered_rows_per_s"] == pytest.approx(s["actors"] * r["steps_per_s_per_actor"])
         assert s["accepted_rows_per_s"] > 0, "the replay stored nothing from the synthetic actors"
@@ -146,6 +147,8 @@ def test_synthetic_actor_resends_what_the_replay_refused(tmp_path):
         pool = ActorPool(run.config.listen, run.config.run, cfg.obs_dim, cfg.state_dim, 64, 20_000, processes=1)
         try:
             pool.open(["r0"], transitions=True)
+            # its first put is made at open, before any drive (a publisher's first put is its dearest)
+            run.wait(lambda: number(run.stats("replay"), "total_inserted") == 64, 10)
             # 400 rows/s against a bucket of 100 rows/s (burst 200): most batches are refused at first
             out = pool.drive(6.0, 400.0, honour_flow=True)[0]
         finally:
@@ -220,3 +223,23 @@ def test_drive_accounts_for_every_slot_put_or_skipped_by_its_due_time(put_s):
         assert len(out["skipped"]) > len(out["puts"])  # about 3 of every 4 slots
     else:
         assert len(out["skipped"]) <= 1 and len(out["puts"]) >= out["offered_messages"] - 2
+
+
+def test_a_pool_whose_sessions_fail_to_open_still_answers_each_command_with_its_own_reply():
+    """Every process answers every command: when opening fails in each of two processes (no router there), both
+    failures are reported, and the next commands read their own replies, not the failed opens' (a ladder step the
+    router refused once left the pool answering every later command with a stale error)."""
+    from benchmarks.synthetic_actors import ActorPool
+    from common.wire import bus
+
+    cfg = load_config(None)
+    pool = ActorPool(bus.free_tcp_endpoint(), "nobody", cfg.obs_dim, cfg.state_dim, 64, 1024, processes=2)
+    try:
+        with pytest.raises(RuntimeError) as failed:
+            pool.open(["a0", "a1"], transitions=True)
+        assert "process 0" in str(failed.value) and "process 1" in str(failed.value)
+        pool.close(["a0", "a1"])  # nothing opened: each process answers this close, not the open
+        out = pool.drive(0.2, 100.0, honour_flow=True)
+        assert len(out) == 2 and all(r["puts"] == [] for r in out)
+    finally:
+        pool.stop()

@@ -196,7 +196,7 @@ def test_run_config_and_zenoh_client_config_agree(tmp_path):
     tls = load_identity(tmp_path / "certs", "operator").tls
     built = bus.zenoh_config(mode="client", connect=["tls/127.0.0.1:7447"], tls=tls)
     for key in ("mode", "connect/endpoints", "scouting/multicast/enabled", "scouting/gossip/enabled",
-                "transport/link/protocols", "transport/link/tls/enable_mtls",
+                "transport/shared_memory/enabled", "transport/link/protocols", "transport/link/tls/enable_mtls",
                 "transport/link/tls/verify_name_on_connect"):
         assert json.loads(built.get_json(key)) == json.loads(parsed.get_json(key)), key
     for key in ("root_ca_certificate", "connect_certificate", "connect_private_key", "listen_certificate",
