@@ -79,8 +79,8 @@ class CapacityBudget:
 
 
 _LADDER = (1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024)
-FULL = CapacityBudget("full", 10.0, 2.0, 900.0, _LADDER, _LADDER[:10])
-QUICK = CapacityBudget("quick", 4.0, 1.0, 180.0, _LADDER, _LADDER[:10])
+FULL = CapacityBudget("full", 10.0, 2.0, 900.0, _LADDER, _LADDER)
+QUICK = CapacityBudget("quick", 4.0, 1.0, 180.0, _LADDER, _LADDER)
 TINY = CapacityBudget("tiny", 1.5, 0.5, 14.0, (1, 2), (1, 2), processes=1, replay_capacity=20_000)  # its test
 
 
