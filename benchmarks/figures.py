@@ -468,7 +468,9 @@ class Budget:
             raise ValueError(f"rounds: expected >= 1, got {self.rounds}")
 
 
-FULL = Budget(15.0, 1500, (10_000, 500_000), ((1, 1), (2, 1), (4, 1), (2, 2), (2, 4)), (2, 4), "full")
+# 2 x 8 since 2026-12-22: in turns against 2 x 4 it stepped 8-15 % faster in four rounds of five (encoding 8 images
+# at once costs 1.09 ms an image against 1.26 at 4; docs/bench-2026-12-22/ab/layouts.jsonl).
+FULL = Budget(15.0, 1500, (10_000, 500_000), ((1, 1), (2, 1), (4, 1), (2, 2), (2, 4), (2, 8)), (2, 4), "full")
 # Quick: 10 s windows (4 s ones did not repeat) and the layout that matters here, two actors of four batched
 # envs (the best on 2 cores); the others are left to the full run.
 QUICK = Budget(10.0, 1000, (10_000, 100_000), ((2, 4),), (2, 4), "quick")

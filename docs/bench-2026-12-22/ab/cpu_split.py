@@ -18,10 +18,10 @@ def cpu(pid):
     return (int(t[11]) + int(t[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def system_2x4(cfg, name: str) -> ServiceRun:
-    """The bench's 2x4 layout at its narrow limiter window (as `benchmarks.figures.system_figures` runs it)."""
+def system_layout(cfg, name: str, actors: int = 2, envs: int = 4) -> ServiceRun:
+    """A bench system layout at its narrow limiter window (as `benchmarks.figures.system_figures` runs it)."""
     tmp = Path(tempfile.mkdtemp(prefix=f"mac-{name}-"))
-    layout = [("replay", "0"), ("learner", "0"), ("actor", "0"), ("actor", "1")]
+    layout = [("replay", "0"), ("learner", "0")] + [("actor", str(i)) for i in range(actors)]
     ag = cfg.agent
     narrow = max(ag.samples_per_insert * cfg.actor.publish_batch * 2, 4 * ag.batch_size)
     return ServiceRun(
@@ -29,11 +29,38 @@ def system_2x4(cfg, name: str) -> ServiceRun:
         layout,
         tmp,
         name,
-        actor={"envs_per_actor": 4},
+        actor={"envs_per_actor": envs},
         replay={"snapshot_interval_s": 0.0},
         agent={"error_buffer": narrow, "min_size_to_sample": 500},
         learner={"checkpoint_interval_s": 0.0},
     )
+
+
+def system_2x4(cfg, name: str) -> ServiceRun:
+    return system_layout(cfg, name)
+
+
+def measure(run: ServiceRun, actors: int, seconds: float) -> dict:
+    """Env steps/s, updates/s and each service's share of a core over `seconds` of a started layout."""
+    pids = {f"{c.service}/{c.id}": c.proc.pid for c in run.sup.children}
+
+    def snap():
+        return (
+            sum(number(run.stats("actor", str(i)), "env_steps") for i in range(actors)),
+            number(run.stats("learner"), "updates"),
+            {k: cpu(p) for k, p in pids.items()},
+            time.monotonic(),
+        )
+
+    a = snap()
+    time.sleep(seconds)
+    b = snap()
+    dt = b[3] - a[3]
+    return {
+        "env_steps_per_s": (b[0] - a[0]) / dt,
+        "updates_per_s": (b[1] - a[1]) / dt,
+        "cpu": {k: round((b[2][k] - a[2][k]) / dt, 3) for k in pids},
+    }
 
 
 def main() -> None:
