@@ -239,7 +239,7 @@ class CapacityRun:
 
     def settle(self, timeout_s: float = 300.0) -> float | None:
         """Wait until the learner updates again (fresh stats, 20 more updates): a step past capacity leaves the
-        replay resends to take in and the learner starved (at 1 024 synthetic actors: 1.6 million rows resent, no
+        replay resends to take in and the learner starved (at 1 024 synthetic actors: 1.0-1.6 million rows resent, no
         update for the whole window), and the next ladder must start from a system that serves. Returns the
         seconds it took, or None when it did not settle in `timeout_s` (logged; the next ladder measures it so)."""
         svc, t0 = self.service, time.monotonic()
