@@ -185,6 +185,10 @@ def pull_answers(asks: dict[str, list[list]], arrivals: dict[str, list[tuple[int
             "arrivals_per_s": _arrivals_per_s(arrivals, t0, t1), "broadcasts_per_s": 1.0 / period}
 
 
+class Stalled(RuntimeError):
+    """The replay and the learner sent no fresh stats for a step's window: the host was swamped past capacity."""
+
+
 class CapacityRun:
     """One replay + one learner behind this process's router, and a pool of synthetic actors."""
 
@@ -285,10 +289,14 @@ class CapacityRun:
         driver = threading.Thread(target=drive, daemon=True)
         driver.start()
         time.sleep(b.warmup_s)
-        with SampleProbe(self.service.sup.session, self.service.config.run) as probe:
-            a = self._fresh_point(time.time())
-            time.sleep(b.window_s)
-            z = self._fresh_point(time.time())
+        try:
+            with SampleProbe(self.service.sup.session, self.service.config.run) as probe:
+                a = self._fresh_point(time.time())
+                time.sleep(b.window_s)
+                z = self._fresh_point(time.time())
+        except RuntimeError as exc:  # no fresh stats within 30 s (1 024 actors on two cores did it once)
+            driver.join(drive_s + 120)  # the pool answers its drive before anything else is asked of it
+            raise Stalled(f"{actors} actors, {subscribers} subscribers: no fresh stats ({exc})") from exc
         driver.join(drive_s + 120)
         if err:
             raise err[0]
@@ -379,8 +387,8 @@ def _ladder(run: CapacityRun, counts: tuple[int, ...], prefix: str, transitions:
     t_start = time.monotonic()
     steps: list[dict] = []
     stop = "ladder"  # why it stopped: a criterion ("accept", "latency", "arrivals"), sessions that would not
-    # open ("open"), the "budget", or its end
-    opened, open_failed = 0, None
+    # open ("open"), services that stopped reporting ("stalled"), the "budget", or its end
+    opened, open_failed, stalled = 0, None, None
     for n in counts:
         if steps and time.monotonic() - t_start + step_s * (1 + n / 256) > b.phase_budget_s:
             stop = "budget"
@@ -395,7 +403,13 @@ def _ladder(run: CapacityRun, counts: tuple[int, ...], prefix: str, transitions:
             stop = "open"
             break
         opened = n
-        s = run.step(n if transitions else 0, n)
+        try:
+            s = run.step(n if transitions else 0, n)
+        except Stalled as exc:  # past capacity too: recorded, and the steps below it stand
+            log.warning("capacity %s %d: %s", prefix, n, exc)
+            stalled = {"at": n, "error": str(exc)[:500]}
+            stop = "stalled"
+            break
         why = passed(s)
         s["passed"] = not why
         steps.append(s)
@@ -409,7 +423,8 @@ def _ladder(run: CapacityRun, counts: tuple[int, ...], prefix: str, transitions:
         log.warning("capacity %s: closing the synthetic actors failed (%s)", prefix, exc)
     ok = [s for s in steps if s["passed"]]
     return {"steps": steps, "capacity": max((s["subscribers"] for s in ok), default=0),
-            "reached": stop not in ("ladder", "budget"), "stopped_by": stop, "open_failed": open_failed}
+            "reached": stop not in ("ladder", "budget"), "stopped_by": stop, "open_failed": open_failed,
+            "stalled": stalled}
 
 
 def _transitions_failed(s: dict) -> str:
@@ -501,6 +516,7 @@ def summarise(tr: dict, wt: dict, budget: CapacityBudget, cfg: RunConfig, steps_
         "capacity_weights_reached": wt["reached"],
         "capacity_weights_stopped_by": wt["stopped_by"],
         "open_failed": {"transitions": tr.get("open_failed"), "weights": wt.get("open_failed")},
+        "stalled": {"transitions": tr.get("stalled"), "weights": wt.get("stalled")},
         "weights_bytes_per_s_at_capacity": w_at_cap["weights_bytes_per_s"],
         "weights_bytes": weights_bytes,
         "broadcasts_per_s": broadcasts_per_s,

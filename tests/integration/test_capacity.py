@@ -187,6 +187,27 @@ def test_a_ladder_whose_sessions_will_not_open_stops_there_and_reports_it():
     assert [s["subscribers"] for s in out["steps"]] == [1, 2]
 
 
+def test_a_ladder_whose_services_stop_reporting_stops_there_and_reports_it():
+    """A step after which the replay and the learner send no fresh stats (the host swamped) ends the ladder as a
+    limit found, with what was measured below it, instead of the whole bench ending with no figures."""
+    from types import SimpleNamespace
+
+    from benchmarks.capacity import Stalled, _ladder
+
+    def step(actors, subscribers):
+        if actors > 2:
+            raise Stalled(f"{actors} actors, {subscribers} subscribers: no fresh stats")
+        return {"subscribers": subscribers}
+
+    pool = SimpleNamespace(open=lambda ids, transitions: None, close=lambda ids: None)
+    run = SimpleNamespace(budget=TINY, service=SimpleNamespace(config=SimpleNamespace(stats_interval_s=0.0)),
+                          pool=pool, step=step)
+    out = _ladder(run, (1, 2, 4, 8), "cap", True, lambda s: "", None)
+    assert out["stopped_by"] == "stalled" and out["reached"] and out["capacity"] == 2
+    assert out["stalled"]["at"] == 4 and "no fresh stats" in out["stalled"]["error"] and out["open_failed"] is None
+    assert [s["subscribers"] for s in out["steps"]] == [1, 2]
+
+
 class _SlowActor:
     """What `drive` needs of a synthetic actor, with a put that takes `put_s` (a unit test of the schedule)."""
 
