@@ -18,8 +18,9 @@ def cpu(pid):
     return (int(t[11]) + int(t[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def system_layout(cfg, name: str, actors: int = 2, envs: int = 4) -> ServiceRun:
-    """A bench system layout at its narrow limiter window (as `benchmarks.figures.system_figures` runs it)."""
+def system_layout(cfg, name: str, actors: int = 2, envs: int = 4, learner: dict | None = None) -> ServiceRun:
+    """A bench system layout at its narrow limiter window (as `benchmarks.figures.system_figures` runs it);
+    `learner`: more `[learner]` settings."""
     tmp = Path(tempfile.mkdtemp(prefix=f"mac-{name}-"))
     layout = [("replay", "0"), ("learner", "0")] + [("actor", str(i)) for i in range(actors)]
     ag = cfg.agent
@@ -32,7 +33,7 @@ def system_layout(cfg, name: str, actors: int = 2, envs: int = 4) -> ServiceRun:
         actor={"envs_per_actor": envs},
         replay={"snapshot_interval_s": 0.0},
         agent={"error_buffer": narrow, "min_size_to_sample": 500},
-        learner={"checkpoint_interval_s": 0.0},
+        learner={"checkpoint_interval_s": 0.0, **(learner or {})},
     )
 
 
@@ -56,10 +57,14 @@ def measure(run: ServiceRun, actors: int, seconds: float) -> dict:
     time.sleep(seconds)
     b = snap()
     dt = b[3] - a[3]
+    steps, updates = (b[0] - a[0]) / dt, (b[1] - a[1]) / dt
+    share = {k: round((b[2][k] - a[2][k]) / dt, 3) for k in pids}
     return {
-        "env_steps_per_s": (b[0] - a[0]) / dt,
-        "updates_per_s": (b[1] - a[1]) / dt,
-        "cpu": {k: round((b[2][k] - a[2][k]) / dt, 3) for k in pids},
+        "env_steps_per_s": steps,
+        "updates_per_s": updates,
+        "cpu": share,
+        "actor_cpu_ms_per_step": 1e3 * sum(v for k, v in share.items() if k.startswith("actor")) / steps,
+        "learner_cpu_ms_per_update": 1e3 * share["learner/0"] / updates,
     }
 
 

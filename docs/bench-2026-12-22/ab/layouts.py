@@ -18,14 +18,7 @@ def one(cfg, n, envs, window=15.0):
     with system_layout(cfg, f"lay{n}x{envs}", n, envs) as run:
         run.wait(lambda: number(run.stats("learner"), "updates") > 20, 240)
         time.sleep(3)
-        m = measure(run, n, window)
-        act = sum(v for k, v in m["cpu"].items() if k.startswith("actor"))
-        return {
-            "layout": f"{n}x{envs}",
-            **m,
-            "actor_cpu_ms_per_step": 1e3 * act / m["env_steps_per_s"],
-            "learner_cpu_ms_per_update": 1e3 * m["cpu"]["learner/0"] / m["updates_per_s"],
-        }
+        return {"layout": f"{n}x{envs}", **measure(run, n, window)}
 
 
 def main():
