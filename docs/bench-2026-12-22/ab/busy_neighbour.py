@@ -8,30 +8,9 @@ one that streams 16 MB through the caches, on the other core; and two, three or 
 import json
 import multiprocessing as mp
 import sys
-import time
 
 import numpy as np
-
-
-def env_loop(steps, q):
-    import torch
-
-    torch.set_num_threads(1)
-    from benchmarks.figures import ACT_DIM, _encoded_env
-    from common.config import load_config
-
-    env, enc = _encoded_env(load_config(None))
-    rng = np.random.default_rng(0)
-    obs, _ = env.reset(seed=0)
-    for _ in range(20):
-        env.step(np.zeros(ACT_DIM, np.float32))
-    c0 = time.process_time()
-    for _ in range(steps):
-        obs, _, term, trunc, _ = env.step(rng.normal(0, 0.2, ACT_DIM).astype(np.float32))
-        enc.policy_obs([obs] * 4)
-        if term or trunc:
-            obs, _ = env.reset()
-    q.put(1e3 * (time.process_time() - c0) / steps)
+from trio import env_loop  # beside this script: puts ("env", CPU ms a step, wall ms a step)
 
 
 def spin(stop):
@@ -60,7 +39,7 @@ def run(kind, steps=500):
     envs = [ctx.Process(target=env_loop, args=(steps, q)) for _ in range(n_env)]
     for p in side + envs:
         p.start()
-    out = [q.get() for _ in envs]
+    out = [q.get()[1] for _ in envs]
     stop.set()
     for p in side + envs:
         p.join()
