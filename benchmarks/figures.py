@@ -11,7 +11,8 @@ Every figure is measured in this one run, so ratios compare like with like on a 
 5. scaling: the whole system with 1, 2 and 4 actors, and with several envs per actor (batched encoding)
 6. what durability and security cost: the replay with its log on vs off, the whole system over mutual TLS
    vs plain TCP, each pair taken in turns (A B A B) so that the machine's drift falls on both sides
-7. the system limit: the bare env step, encode and update, measured before and after the system runs
+7. the system limit: the bare env step, encode and update, measured before and after the system runs, and
+   where each layout's cores went against it (`cpu_gap`: each service's CPU from /proc, ms an env step)
 """
 
 from __future__ import annotations
@@ -115,6 +116,36 @@ def system_limit(config: RunConfig, parts: dict, bare_updates_per_s: float, core
     per_step_ms = parts["env_step_ms"] + parts["encode_ms_per_image"] + 1e3 / bare_updates_per_s * updates_per_step
     return {"cores": cores, "updates_per_env_step": updates_per_step, "per_step_ms": per_step_ms,
             "steps_per_s": cores * 1e3 / per_step_ms}
+
+
+def cpu_gap(config: RunConfig, layout: dict, parts: dict, bare_updates_per_s: float, cores: int | None = None
+            ) -> dict | None:
+    """Where a system layout's cores went, in ms of CPU an env step, against the limit's bare costs (`parts` and
+    `bare_updates_per_s`, measured next to it): ``bare`` (the limit's per-step cost) plus what the actors spent
+    beyond the bare env step and encode, what the learner spent beyond its bare updates at the configured ratio
+    (extra updates the limiter let through included), the replay, router and supervisor, the idle cores and the
+    rest of the machine (``other``: anything else that ran, and the two windows' misalignment) add up to ``total``,
+    the machine's time an env step (cores / env steps per s). ``bare / total`` is the layout's efficiency.
+    None when the layout carries no CPU shares (not Linux)."""
+    share = layout.get("cpu_share")
+    if not share or any(v is None for v in share.values()) or not layout["env_steps_per_s"] > 0:
+        return None
+    cores = cores or len(os.sched_getaffinity(0))
+    steps, updates = layout["env_steps_per_s"], layout["updates_per_s"]
+    limit = system_limit(config, parts, bare_updates_per_s, cores)
+    update_ms = 1e3 / bare_updates_per_s
+    total = cores * 1e3 / steps
+    gap = {
+        "bare": limit["per_step_ms"],
+        "actors": 1e3 * share["actors"] / steps - parts["env_step_ms"] - parts["encode_ms_per_image"],
+        "learner": 1e3 * share["learner"] / steps - update_ms * limit["updates_per_env_step"],
+        "services": 1e3 * (share["replay"] + share["router_and_bench"]) / steps,
+        "idle": 1e3 * (layout.get("idle_cores") or 0.0) / steps,
+    }
+    gap["other"] = total - sum(gap.values())
+    gap["total"] = total
+    gap["learner_ms_per_update"] = 1e3 * share["learner"] / updates if updates > 0 else None
+    return gap
 
 
 def decode_us_per_batch(rows: int = 64, calls: int = 500) -> float:
@@ -336,6 +367,41 @@ def _sample_rate(endpoint: str, run: str, seconds: float, in_flight: int = 16) -
     return rate
 
 
+def _proc_cpu_s(pid: int | None) -> float | None:
+    """CPU seconds (user + system, every thread) process `pid` has used, from /proc; None where that cannot be
+    read (not Linux, no such process)."""
+    if pid is None:
+        return None
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            t = f.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(t[11]) + int(t[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _roles(run: ServiceRun) -> dict[str, list[int | None]]:
+    """The processes of a system run by role: the bench's own process hosts the router and the supervisor."""
+    out: dict[str, list[int | None]] = {"actors": [], "learner": [], "replay": [], "router_and_bench": [os.getpid()]}
+    for c in run.sup.children:
+        out.setdefault("actors" if c.service == "actor" else c.service, []).append(c.pid)
+    return out
+
+
+def _cpu_shares(a: dict[str, list[float | None]], b: dict[str, list[float | None]], seconds: float
+                ) -> dict[str, float | None]:
+    """Each role's share of a core between two `_proc_cpu_s` readings `seconds` apart (None if a process of it
+    could not be read at either end: gone, or restarted in between)."""
+    out: dict[str, float | None] = {}
+    for role, before in a.items():
+        after = b[role]
+        if any(x is None for x in before + after) or any(y < x for x, y in zip(before, after, strict=True)):
+            out[role] = None
+        else:
+            out[role] = sum(y - x for x, y in zip(before, after, strict=True)) / seconds
+    return out
+
+
 def _cpu_counters() -> tuple[int, int] | None:
     """(idle + iowait, all) jiffies of the machine from /proc/stat; None where there is none (not Linux)."""
     try:
@@ -368,9 +434,12 @@ def system_figures(base: RunConfig, tmp: Path, actors: int, seconds: float, secu
         # for the learner (throttled) or for the replay's durable marks (blocked)
         for c, counter in (("t", "throttled_s"), ("b", "blocked_s")):
             fields.update({f"{c}{i}": ("actor", str(i), counter) for i in range(actors)})
+        roles = _roles(run)
+        cpu_before, t_before = {r: [_proc_cpu_s(p) for p in ps] for r, ps in roles.items()}, time.monotonic()
         before = _cpu_counters()
         w = run.window(seconds, fields)
         after = _cpu_counters()
+        cpu_after, t_after = {r: [_proc_cpu_s(p) for p in ps] for r, ps in roles.items()}, time.monotonic()
         # the machine's idle cores over about the window: what no process used
         idle = (len(os.sched_getaffinity(0)) * (after[0] - before[0]) / max(1, after[1] - before[1])
                 if before and after else None)
@@ -391,6 +460,9 @@ def system_figures(base: RunConfig, tmp: Path, actors: int, seconds: float, secu
             "learner_wait_share": w["learner_wait"],
             "actor_throttled_share": sum(w[f"t{i}"] for i in range(actors)) / actors,
             "actor_blocked_share": sum(w[f"b{i}"] for i in range(actors)) / actors,
+            # each role's share of a core over about the window (/proc): the actors together, the learner, the
+            # replay, and this process (the router, the supervisor, the stats reader)
+            "cpu_share": _cpu_shares(cpu_before, cpu_after, t_after - t_before),
         }
 
 
@@ -560,8 +632,10 @@ def run_bench(config: RunConfig, budget: Budget, progress=None) -> dict:
     finally:  # the replay floods leave gigabytes of log there
         shutil.rmtree(tmp, ignore_errors=True)
     for layout, i in zip(results["scaling"], adjacent, strict=True):  # against the bare costs next to it
-        near = system_limit(config, _mean(bare["parts"][i:i + 2]), sum(bare["updates"][i:i + 2]) / 2)
-        layout.update(limit_steps_per_s=near["steps_per_s"], efficiency=layout["env_steps_per_s"] / near["steps_per_s"])
+        near_parts, near_updates = _mean(bare["parts"][i:i + 2]), sum(bare["updates"][i:i + 2]) / 2
+        near = system_limit(config, near_parts, near_updates)
+        layout.update(limit_steps_per_s=near["steps_per_s"], efficiency=layout["env_steps_per_s"] / near["steps_per_s"],
+                      cpu_gap_ms_per_env_step=cpu_gap(config, layout, near_parts, near_updates))
     results["scaling"].sort(key=lambda r: budget.layouts.index((r["actors"], r["envs_per_actor"])))
     best = max(results["scaling"], key=lambda r: r["env_steps_per_s"])
     closest = max(results["scaling"], key=lambda r: r["efficiency"])

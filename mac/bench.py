@@ -55,6 +55,12 @@ def _print_table(r: dict) -> None:
     t.add_row(f"system efficiency: the layout closest to the limit ({near['actors']} x {near['envs_per_actor']}) vs "
               "the limit measured next to it", f"{near['env_steps_per_s']:.0f}", f"{near['limit_steps_per_s']:.0f}",
               f"{r['system_efficiency']:.2f}")
+    gap = near.get("cpu_gap_ms_per_env_step")
+    if gap:
+        t.add_row(f"  where its cores went, ms an env step (the machine's vs the limit's bare costs): actors "
+                  f"{gap['actors']:+.2f}, learner {gap['learner']:+.2f}, replay + router {gap['services']:.2f}, "
+                  f"idle {gap['idle']:.2f}, other {gap['other']:+.2f} beyond the bare {gap['bare']:.2f}",
+                  f"{gap['total']:.2f}", f"{gap['bare']:.2f}", f"{gap['bare'] / gap['total']:.2f}")
     for s in r["scaling"]:
         t.add_row(f"system, {s['actors']} actor(s) x {s['envs_per_actor']} env(s): steps/s | updates/s | lag mean; "
                   f"vs its limit", f"{s['env_steps_per_s']:.0f}", f"{s['updates_per_s']:.0f}",
@@ -68,7 +74,7 @@ def plot(r: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 4, figsize=(17, 4))
+    fig, axes = plt.subplots(1, 5, figsize=(22, 4))
     ratios = {"actor\noverhead": (r["actor_overhead_ratio"], 0.9), "learner": (r["learner_ratio"], 0.9),
               "system vs\nlimit": (r["system_efficiency"], 0.90), "vs SB3\nsteps": (r["vs_sb3_steps_ratio"], 3.0)}
     axes[0].bar(list(ratios), [v for v, _ in ratios.values()],
@@ -93,9 +99,32 @@ def plot(r: dict, path: Path) -> None:
     axes[3].bar(labels, [r[k]["sampled_batches_per_s"] for k in keys], color="tab:brown")
     axes[3].axhline(2000, ls="--", c="gray", lw=1)
     axes[3].set_title("replay sampling, batches of 64/s (goal 2000)")
+    _plot_gap(axes[4], r["scaling"])
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+_GAP_PARTS = (("actors", "actors beyond env + encode", "tab:blue"),
+              ("learner", "learner beyond its updates", "tab:orange"),
+              ("services", "replay + router + supervisor", "tab:purple"),
+              ("idle", "idle cores", "lightgray"),
+              ("other", "other", "tab:gray"))
+
+
+def _plot_gap(ax, scaling: list[dict]) -> None:
+    """Each layout's ms of the machine an env step beyond the limit's bare costs, by where it went."""
+    rows = [(f"{s['actors']}x{s['envs_per_actor']}", s["cpu_gap_ms_per_env_step"]) for s in scaling
+            if s.get("cpu_gap_ms_per_env_step")]
+    width = 0.8 / len(_GAP_PARTS)
+    for k, (key, label, color) in enumerate(_GAP_PARTS):
+        ax.bar([i + (k - len(_GAP_PARTS) / 2 + 0.5) * width for i in range(len(rows))], [g[key] for _, g in rows],
+               width, color=color, label=label)
+    ax.axhline(0, c="k", lw=0.8)
+    ax.set_xticks(range(len(rows)), [name for name, _ in rows])
+    ax.set_xlabel("actors x envs per actor")
+    ax.legend(fontsize=7)
+    ax.set_title("ms of CPU an env step beyond the bare costs")
 
 
 def _print_capacity(r: dict) -> None:

@@ -51,6 +51,14 @@ def test_bench_tiny_budget(tmp_path):
     assert results["actor_nice"] == 5  # the default
     for k in ("learner_wait_share", "actor_throttled_share", "actor_blocked_share"):  # shares of the window
         assert 0.0 <= s[k] <= 1.05, (k, s[k])
+    share = s["cpu_share"]  # each role's share of a core over the window (/proc)
+    assert share["actors"] > 0 and share["learner"] > 0 and share["replay"] >= 0 and share["router_and_bench"] >= 0
+    assert sum(share.values()) <= lim["cores"] * 1.1
+    gap = s["cpu_gap_ms_per_env_step"]  # the machine's time an env step, split against the bare costs next to it
+    assert gap["total"] == pytest.approx(lim["cores"] * 1e3 / s["env_steps_per_s"])
+    assert gap["bare"] == pytest.approx(near_ms)
+    parts = ("bare", "actors", "learner", "services", "idle", "other")
+    assert sum(gap[k] for k in parts) == pytest.approx(gap["total"])
     for run in results["durability_runs"]["log"]:  # the share of the window the ingest waited for the disk
         assert run["log_wait_share"] >= 0.0 and run["log_direct"] in (True, False)
     assert all(run["log_wait_share"] == 0.0 for run in results["durability_runs"]["no_log"])
