@@ -41,7 +41,7 @@ from pathlib import Path
 import zenoh
 
 from benchmarks.capacity_model import capacity_estimate, fit_model, project
-from benchmarks.figures import ServiceRun
+from benchmarks.figures import ServiceRun, cpu_by_name
 from benchmarks.synthetic_actors import ActorPool, synthetic_rows
 from common.config import RunConfig
 from common.runtime.priority import check_nice, lower_priority
@@ -85,27 +85,6 @@ TINY = CapacityBudget("tiny", 1.5, 0.5, 14.0, (1, 2), (1, 2), processes=1, repla
 
 
 # --------------------------------------------------------------------------------------------- measuring
-_TICK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
-
-
-def cpu_seconds(pid: int) -> float | None:
-    """User + system CPU seconds of a process so far (/proc; None where there is none)."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            fields = f.read().rsplit(")", 1)[1].split()
-    except (OSError, IndexError):
-        return None
-    return (int(fields[11]) + int(fields[12])) / _TICK
-
-
-def _cpu_all(pids: dict[str, list[int]]) -> dict[str, float | None]:
-    out = {}
-    for name, ps in pids.items():
-        vals = [cpu_seconds(p) for p in ps]
-        out[name] = None if any(v is None for v in vals) else sum(vals)
-    return out
-
-
 def _percentile(xs: list[float], q: float) -> float | None:
     if not xs:
         return None
@@ -264,7 +243,7 @@ class CapacityRun:
                 **{k: number(rp, k) for k in REPLAY_COUNTERS},
                 "log_bytes": number(rp, "log_bytes"), "updates": number(ln, "updates"),
                 "wait_s": number(ln, "wait_s"), "learner_time": number(ln, "time"),
-                "cpu": _cpu_all(self.pids), "mono": time.monotonic()}
+                "cpu": cpu_by_name(self.pids), "mono": time.monotonic()}
 
     def _fresh_point(self, after_wall: float) -> dict:
         """A point from stats messages sent after `after_wall` (wall time)."""

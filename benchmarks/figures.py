@@ -118,11 +118,10 @@ def system_limit(config: RunConfig, parts: dict, bare_updates_per_s: float, core
             "steps_per_s": cores * 1e3 / per_step_ms}
 
 
-def cpu_gap(config: RunConfig, layout: dict, parts: dict, bare_updates_per_s: float, cores: int | None = None
-            ) -> dict | None:
-    """Where a system layout's cores went, in ms of CPU an env step, against the limit's bare costs (`parts` and
-    `bare_updates_per_s`, measured next to it): ``bare`` (the limit's per-step cost) plus what the actors spent
-    beyond the bare env step and encode, what the learner spent beyond its bare updates at the configured ratio
+def cpu_gap(layout: dict, parts: dict, limit: dict) -> dict | None:
+    """Where a system layout's cores went, in ms of CPU an env step, against the bare costs `parts` and the
+    `system_limit` made of them (both measured next to it): ``bare`` (the limit's per-step cost) plus what the actors
+    spent beyond the bare env step and encode, what the learner spent beyond its bare updates at the configured ratio
     (extra updates the limiter let through included), the replay, router and supervisor, the idle cores and the
     rest of the machine (``other``: anything else that ran, and the two windows' misalignment) add up to ``total``,
     the machine's time an env step (cores / env steps per s). ``bare / total`` is the layout's efficiency.
@@ -130,15 +129,13 @@ def cpu_gap(config: RunConfig, layout: dict, parts: dict, bare_updates_per_s: fl
     share = layout.get("cpu_share")
     if not share or any(v is None for v in share.values()) or not layout["env_steps_per_s"] > 0:
         return None
-    cores = cores or len(os.sched_getaffinity(0))
     steps, updates = layout["env_steps_per_s"], layout["updates_per_s"]
-    limit = system_limit(config, parts, bare_updates_per_s, cores)
-    update_ms = 1e3 / bare_updates_per_s
-    total = cores * 1e3 / steps
+    env_encode = parts["env_step_ms"] + parts["encode_ms_per_image"]
+    total = limit["cores"] * 1e3 / steps
     gap = {
         "bare": limit["per_step_ms"],
-        "actors": 1e3 * share["actors"] / steps - parts["env_step_ms"] - parts["encode_ms_per_image"],
-        "learner": 1e3 * share["learner"] / steps - update_ms * limit["updates_per_env_step"],
+        "actors": 1e3 * share["actors"] / steps - env_encode,
+        "learner": 1e3 * share["learner"] / steps - (limit["per_step_ms"] - env_encode),
         "services": 1e3 * (share["replay"] + share["router_and_bench"]) / steps,
         "idle": 1e3 * (layout.get("idle_cores") or 0.0) / steps,
     }
@@ -367,17 +364,26 @@ def _sample_rate(endpoint: str, run: str, seconds: float, in_flight: int = 16) -
     return rate
 
 
-def _proc_cpu_s(pid: int | None) -> float | None:
-    """CPU seconds (user + system, every thread) process `pid` has used, from /proc; None where that cannot be
-    read (not Linux, no such process)."""
-    if pid is None:
-        return None
+_TICK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+
+
+def cpu_seconds(pid: int | None) -> float | None:
+    """User + system CPU seconds of a process so far, every thread (/proc; None where there is none)."""
     try:
         with open(f"/proc/{pid}/stat") as f:
-            t = f.read().rsplit(")", 1)[1].split()
-    except OSError:
+            fields = f.read().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
         return None
-    return (int(t[11]) + int(t[12])) / os.sysconf("SC_CLK_TCK")
+    return (int(fields[11]) + int(fields[12])) / _TICK
+
+
+def cpu_by_name(pids: dict[str, list[int | None]]) -> dict[str, float | None]:
+    """`cpu_seconds` summed over each name's processes (None if one of them cannot be read)."""
+    out = {}
+    for name, ps in pids.items():
+        vals = [cpu_seconds(p) for p in ps]
+        out[name] = None if any(v is None for v in vals) else sum(vals)
+    return out
 
 
 def _roles(run: ServiceRun) -> dict[str, list[int | None]]:
@@ -388,18 +394,11 @@ def _roles(run: ServiceRun) -> dict[str, list[int | None]]:
     return out
 
 
-def _cpu_shares(a: dict[str, list[float | None]], b: dict[str, list[float | None]], seconds: float
-                ) -> dict[str, float | None]:
-    """Each role's share of a core between two `_proc_cpu_s` readings `seconds` apart (None if a process of it
-    could not be read at either end: gone, or restarted in between)."""
-    out: dict[str, float | None] = {}
-    for role, before in a.items():
-        after = b[role]
-        if any(x is None for x in before + after) or any(y < x for x, y in zip(before, after, strict=True)):
-            out[role] = None
-        else:
-            out[role] = sum(y - x for x, y in zip(before, after, strict=True)) / seconds
-    return out
+def _cpu_shares(a: dict[str, float | None], b: dict[str, float | None], seconds: float) -> dict[str, float | None]:
+    """Each role's share of a core between two `cpu_by_name` readings `seconds` apart (None if a process of it
+    could not be read at either end, gone or restarted in between, or its count went back: another process)."""
+    return {role: None if a[role] is None or b[role] is None or b[role] < a[role] else (b[role] - a[role]) / seconds
+            for role in a}
 
 
 def _cpu_counters() -> tuple[int, int] | None:
@@ -435,11 +434,11 @@ def system_figures(base: RunConfig, tmp: Path, actors: int, seconds: float, secu
         for c, counter in (("t", "throttled_s"), ("b", "blocked_s")):
             fields.update({f"{c}{i}": ("actor", str(i), counter) for i in range(actors)})
         roles = _roles(run)
-        cpu_before, t_before = {r: [_proc_cpu_s(p) for p in ps] for r, ps in roles.items()}, time.monotonic()
+        cpu_before, t_before = cpu_by_name(roles), time.monotonic()
         before = _cpu_counters()
         w = run.window(seconds, fields)
         after = _cpu_counters()
-        cpu_after, t_after = {r: [_proc_cpu_s(p) for p in ps] for r, ps in roles.items()}, time.monotonic()
+        cpu_after, t_after = cpu_by_name(roles), time.monotonic()
         # the machine's idle cores over about the window: what no process used
         idle = (len(os.sched_getaffinity(0)) * (after[0] - before[0]) / max(1, after[1] - before[1])
                 if before and after else None)
@@ -635,7 +634,7 @@ def run_bench(config: RunConfig, budget: Budget, progress=None) -> dict:
         near_parts, near_updates = _mean(bare["parts"][i:i + 2]), sum(bare["updates"][i:i + 2]) / 2
         near = system_limit(config, near_parts, near_updates)
         layout.update(limit_steps_per_s=near["steps_per_s"], efficiency=layout["env_steps_per_s"] / near["steps_per_s"],
-                      cpu_gap_ms_per_env_step=cpu_gap(config, layout, near_parts, near_updates))
+                      cpu_gap_ms_per_env_step=cpu_gap(layout, near_parts, near))
     results["scaling"].sort(key=lambda r: budget.layouts.index((r["actors"], r["envs_per_actor"])))
     best = max(results["scaling"], key=lambda r: r["env_steps_per_s"])
     closest = max(results["scaling"], key=lambda r: r["efficiency"])

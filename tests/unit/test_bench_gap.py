@@ -19,7 +19,7 @@ PARTS = {"env_step_ms": 2.6, "encode_ms_per_image": 1.0}
 
 def test_the_parts_add_up_to_the_machine_an_env_step():
     cfg = load_config(None)
-    g = cpu_gap(cfg, layout(), PARTS, 200.0, cores=2)
+    g = cpu_gap(layout(), PARTS, system_limit(cfg, PARTS, 200.0, cores=2))
     assert g["total"] == pytest.approx(2 * 1e3 / 250.0)  # 8 ms of two cores an env step
     assert g["bare"] == pytest.approx(system_limit(cfg, PARTS, 200.0, cores=2)["per_step_ms"])
     assert g["actors"] == pytest.approx(1.1e3 / 250 - 3.6)  # 4.4 ms a step against 3.6 bare
@@ -36,16 +36,16 @@ def test_the_parts_add_up_to_the_machine_an_env_step():
 
 
 def test_no_split_without_every_share():
-    cfg = load_config(None)
-    assert cpu_gap(cfg, layout(cpu_share=None), PARTS, 200.0, cores=2) is None
+    limit = system_limit(load_config(None), PARTS, 200.0, cores=2)
+    assert cpu_gap(layout(cpu_share=None), PARTS, limit) is None
     unread = layout(cpu_share={"actors": None, "learner": 0.7, "replay": 0.04, "router_and_bench": 0.03})
-    assert cpu_gap(cfg, unread, PARTS, 200.0, cores=2) is None  # a process gone or restarted in the window
-    assert cpu_gap(cfg, layout(env_steps_per_s=0.0), PARTS, 200.0, cores=2) is None
+    assert cpu_gap(unread, PARTS, limit) is None  # a process gone or restarted in the window
+    assert cpu_gap(layout(env_steps_per_s=0.0), PARTS, limit) is None
 
 
 def test_cpu_shares_by_role():
-    before = {"actors": [1.0, 2.0], "learner": [5.0], "replay": [None], "router_and_bench": [3.0]}
-    after = {"actors": [2.0, 3.5], "learner": [6.0], "replay": [1.0], "router_and_bench": [2.5]}
+    before = {"actors": 1.0 + 2.0, "learner": 5.0, "replay": None, "router_and_bench": 3.0}  # as cpu_by_name sums
+    after = {"actors": 2.0 + 3.5, "learner": 6.0, "replay": 1.0, "router_and_bench": 2.5}
     # two actors together; a process not read at one end, or one whose counter went back (a new process under
     # the same id), gives no share rather than a wrong one
     assert _cpu_shares(before, after, 2.0) == {"actors": 1.25, "learner": 0.5, "replay": None,
